@@ -1,0 +1,293 @@
+"""GralpConfig: every hyper-parameter of GRALP, grouped as the paper's stages are.
+
+Section numbers and equations refer to the GRALP paper (``docs/method.md`` summarises it). Where the
+paper leaves a choice open, the field's entry says which source the default follows: "paper", "authors'
+code" (talhazaidi13/GRALP) or "ours" (chosen here, with the reason).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+
+def _check(cond: bool, name: str, allowed: str, value) -> None:
+    if not cond:
+        raise ValueError(f"GralpConfig.{name} must be {allowed}; got {value!r}")
+
+
+@PreTrainedConfig.register_subclass("gralp")
+@dataclass
+class GralpConfig(PreTrainedConfig):
+    """Configuration of :class:`~lerobot_gralp.modeling_gralp.GralpPolicy`.
+
+    Inputs and outputs (LeRobot conventions):
+        ``observation.state`` is required; ``observation.environment_state`` is used when present (both
+        are concatenated into the planning state ``s``). ``action`` is the only output. GRALP is a
+        state-based method: image features are refused with a clear error unless
+        ``ignore_image_features=True`` drops them explicitly.
+
+        normalization_mapping: LeRobot normalization per feature type. States are standardised; actions
+            are mapped to [-1, 1] (MIN_MAX), the range the diffusion decoder clips its samples to.
+        ignore_image_features: drop ``observation.images.*`` inputs (logged) instead of refusing them.
+
+    CDAE, stage 1 (Sec. 3.2-3.3, Eq. 2-7):
+        horizon: skill length H: each latent z decodes into H actions and the critics bootstrap from
+            s_{t+H}. Paper: 8 or 12 by domain; H=1 is the Table 2 ablation.
+        latent_dim: size of z. Authors' code: 16.
+        encoder_layers / encoder_hidden_dim: GRU posterior q(z|tau) over the segment's (s_t, a_t) tokens.
+            Paper: 2 layers, hidden 256.
+        prior_hidden_dim / prior_layers: MLP of the state prior p(z|s) (Gaussian).
+        decoder_hidden_dim / decoder_blocks: width and number of FiLM residual blocks of the noise
+            predictor eps(a_k, k, s, z); the chunk of H actions is denoised jointly.
+        film_embed_dim: size of the (k, s, z) conditioning embedding that produces FiLM's gamma and beta.
+        num_train_timesteps: diffusion steps K of the forward process (Eq. 2).
+        num_inference_steps: deterministic DDIM steps used to decode a latent at acting time.
+        beta_schedule: ``diffusers`` beta schedule name. Authors' code: cosine
+            (``squaredcos_cap_v2``).
+        state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3).
+        zforce_weight: lambda of the Z-force barrier in Eq. 7.
+        zforce_eps: epsilon inside -log(||d pi_low / d z|| + eps) (Eq. 6).
+        beta_kl: weight of KL(q(z|tau) || p(z|s)) in Eq. 7 (summed over latent dims, averaged over the
+            batch). Authors' code ramps 5e-4 -> 4e-2; ours: a constant in that range.
+        latent_min_std: floor of the posterior / prior / planner standard deviations (authors: 0.005).
+
+    Critics, stage 2 (Sec. 3.4, Eq. 8-11):
+        critic_hidden_dim / critic_layers: width and depth of the shared trunk and of each head
+            (Q1, Q2, V). Paper: 3-layer MLPs of width 256.
+        discount: gamma; the H-step target is y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (Eq. 8).
+        expectile: tau of the expectile regression of V towards min(Q1, Q2) (Eq. 11, Algorithm 1 l.14).
+        cql_alpha: alpha of the latent CQL penalty E_mu[Q] - E_D[Q] (Eq. 10).
+        cql_num_samples: latents drawn per state from each of the three proposal sources of mu(z):
+            Gaussian perturbations of the encoder latent, samples of the state prior p(z|s) (local
+            variations of dataset skills at s) and samples of the proposal head.
+        cql_noise_std: std of the Gaussian perturbations of encoder latents.
+        target_update_tau: Polyak rate of the target critic, applied in ``update()``.
+        reward_scale: multiplies ``next.reward`` before it enters the targets.
+        episode_end: how a segment that runs past the last frame of its episode is bootstrapped.
+            ``"auto"`` reads from the dataset whether each episode ended in a terminal state
+            (``next.done`` on its last frame: no bootstrap) or a time-out (bootstrap from the last
+            state); ``"terminal"`` / ``"timeout"`` force one answer for every episode.
+        drop_n_last_frames: frames at the end of each episode that the LeRobot sampler never starts a
+            sample at. 0 (ours): segments reaching the end are kept, padded and masked, because with
+            sparse rewards the final segments are the ones that carry the reward.
+
+    Planner, stage 2 (Sec. 3.4, Eq. 11-12):
+        planner_layers / planner_heads / planner_dim: causal Transformer size. Paper: 8 layers, 8 heads.
+        planner_context: number of chunk boundaries the planner sees (its tokens): the current state and
+            the previous ``planner_context - 1`` chunk-boundary states with the skills executed between
+            them. The dataset window therefore spans ``(planner_context - 1) * H`` frames of history.
+        planner_dropout: dropout inside the Transformer.
+        use_rtg: add a return-to-go token input. At training time it is the chunk's H-step target y
+            (Eq. 8), at acting time the critic's V(s) (an upper expectile of the returns the data reaches
+            from s), so the planner is asked for better-than-average skills.
+        awr_temperature: tau in w = exp(A / tau) (Eq. 12). Authors' code: 2.0 (for dense rewards).
+        awr_weight_clip: upper clip of the AWR weights.
+        planner_kl_weight: weight of the KL of the planner Gaussian towards the frozen state prior
+            p(z|s), the "behaviour distribution" of Eq. 12.
+
+    CEM at acting time (Sec. 3.4):
+        use_cem: refine the planner Gaussian with CEM scored by min(Q1, Q2). False is the paper's
+            "Critic Ignore" ablation: the planner mean is decoded directly.
+        cem_iterations: CEM rounds. Paper: 3.
+        cem_population: latents sampled per round (per env).
+        cem_elite_fraction: fraction of the population refitted as the next Gaussian.
+        cem_min_std: floor of the CEM standard deviation.
+
+    Ablations (Table 2): ``use_zforce`` (W/O Z-force), ``use_state_dropout`` (W/O State Dropout), both
+    False (W/O Both), ``use_cql`` (W/O CQL), ``use_cem`` (Critic Ignore), ``horizon=1`` (H=1).
+
+    Schedule:
+        stage1_steps: optimizer steps of stage 1 (CDAE). From step ``stage1_steps`` on, the CDAE is frozen
+            and stage 2 trains the critics, the proposal head and the planner. LeRobot's ``--steps`` is
+            the total: set it to ``stage1_steps + stage2_steps``. The step counter is a model buffer, so it
+            is checkpointed and ``--resume`` continues in the right stage.
+        stage2_steps: planned optimizer steps of stage 2; a warning is logged once if training runs past
+            ``stage1_steps + stage2_steps`` (stage 2 simply continues).
+        cdae_lr / critic_lr / planner_lr: Adam learning rates of the three parameter groups.
+        grad_clip_norm: global gradient-norm clip applied by lerobot-train.
+    """
+
+    # ---- inputs / outputs ------------------------------------------------------------------
+    n_obs_steps: int = 1
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ENV": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+    ignore_image_features: bool = False
+
+    # ---- CDAE (stage 1) --------------------------------------------------------------------
+    horizon: int = 8
+    latent_dim: int = 16
+    encoder_layers: int = 2
+    encoder_hidden_dim: int = 256
+    prior_hidden_dim: int = 256
+    prior_layers: int = 2
+    decoder_hidden_dim: int = 512
+    decoder_blocks: int = 3
+    film_embed_dim: int = 128
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    beta_schedule: str = "squaredcos_cap_v2"
+    state_dropout: float = 0.3
+    zforce_weight: float = 0.01
+    zforce_eps: float = 1e-3
+    beta_kl: float = 0.005
+    latent_min_std: float = 0.005
+
+    # ---- critics (stage 2) -----------------------------------------------------------------
+    critic_hidden_dim: int = 256
+    critic_layers: int = 3
+    discount: float = 0.99
+    expectile: float = 0.7
+    cql_alpha: float = 1.0
+    cql_num_samples: int = 4
+    cql_noise_std: float = 0.5
+    target_update_tau: float = 0.005
+    reward_scale: float = 1.0
+    episode_end: Literal["auto", "terminal", "timeout"] = "auto"
+    drop_n_last_frames: int = 0
+
+    # ---- planner (stage 2) -----------------------------------------------------------------
+    planner_layers: int = 8
+    planner_heads: int = 8
+    planner_dim: int = 128
+    planner_context: int = 4
+    planner_dropout: float = 0.1
+    use_rtg: bool = False
+    awr_temperature: float = 0.3
+    awr_weight_clip: float = 100.0
+    planner_kl_weight: float = 0.01
+
+    # ---- CEM (acting) ----------------------------------------------------------------------
+    use_cem: bool = True
+    cem_iterations: int = 3
+    cem_population: int = 64
+    cem_elite_fraction: float = 0.1
+    cem_min_std: float = 0.05
+
+    # ---- ablation switches (Table 2) ---------------------------------------------------------
+    use_zforce: bool = True
+    use_state_dropout: bool = True
+    use_cql: bool = True
+
+    # ---- schedule --------------------------------------------------------------------------
+    stage1_steps: int = 20_000
+    stage2_steps: int = 20_000
+    cdae_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    planner_lr: float = 1e-4
+    grad_clip_norm: float = 10.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        positive_ints = [
+            "horizon", "latent_dim", "encoder_layers", "encoder_hidden_dim", "prior_hidden_dim",
+            "prior_layers", "decoder_hidden_dim", "decoder_blocks", "film_embed_dim", "num_train_timesteps",
+            "num_inference_steps", "critic_hidden_dim", "critic_layers", "cql_num_samples", "planner_layers",
+            "planner_heads", "planner_dim", "planner_context", "cem_iterations", "cem_population",
+        ]
+        for name in positive_ints:
+            value = getattr(self, name)
+            _check(isinstance(value, int) and value >= 1, name, "an integer >= 1", value)
+        _check(self.n_obs_steps == 1, "n_obs_steps", "1 (history enters through planner_context)",
+               self.n_obs_steps)
+        _check(self.num_inference_steps <= self.num_train_timesteps, "num_inference_steps",
+               f"<= num_train_timesteps ({self.num_train_timesteps})", self.num_inference_steps)
+        _check(self.beta_schedule in ("linear", "scaled_linear", "squaredcos_cap_v2"), "beta_schedule",
+               "one of 'linear', 'scaled_linear', 'squaredcos_cap_v2'", self.beta_schedule)
+        for name in ("state_dropout", "planner_dropout"):
+            value = getattr(self, name)
+            _check(0.0 <= value < 1.0, name, "in [0, 1)", value)
+        for name in ("discount", "expectile"):
+            value = getattr(self, name)
+            _check(0.0 < value < 1.0, name, "in (0, 1)", value)
+        _check(0.0 < self.target_update_tau <= 1.0, "target_update_tau", "in (0, 1]", self.target_update_tau)
+        _check(0.0 < self.cem_elite_fraction <= 1.0, "cem_elite_fraction", "in (0, 1]", self.cem_elite_fraction)
+        for name in ("zforce_weight", "beta_kl", "cql_alpha", "cql_noise_std", "planner_kl_weight",
+                     "cem_min_std", "grad_clip_norm"):
+            value = getattr(self, name)
+            _check(value >= 0.0, name, ">= 0", value)
+        for name in ("zforce_eps", "latent_min_std", "awr_temperature", "reward_scale", "cdae_lr",
+                     "critic_lr", "planner_lr"):
+            value = getattr(self, name)
+            _check(value > 0.0, name, "> 0", value)
+        _check(self.awr_weight_clip >= 1.0, "awr_weight_clip", ">= 1", self.awr_weight_clip)
+        _check(self.planner_dim % self.planner_heads == 0, "planner_dim",
+               f"divisible by planner_heads ({self.planner_heads})", self.planner_dim)
+        _check(self.episode_end in ("auto", "terminal", "timeout"), "episode_end",
+               "one of 'auto', 'terminal', 'timeout'", self.episode_end)
+        _check(isinstance(self.stage1_steps, int) and self.stage1_steps >= 0, "stage1_steps",
+               "an integer >= 0", self.stage1_steps)
+        _check(isinstance(self.stage2_steps, int) and self.stage2_steps >= 0, "stage2_steps",
+               "an integer >= 0", self.stage2_steps)
+        _check(isinstance(self.drop_n_last_frames, int) and 0 <= self.drop_n_last_frames < self.horizon,
+               "drop_n_last_frames", f"an integer in [0, horizon={self.horizon})", self.drop_n_last_frames)
+        action_mode = self.normalization_mapping.get("ACTION")
+        _check(action_mode is NormalizationMode.MIN_MAX, "normalization_mapping['ACTION']",
+               "MIN_MAX (the DDIM decoder clips samples to [-1, 1])", action_mode)
+
+    # ---- LeRobot hooks -----------------------------------------------------------------------
+    def get_optimizer_preset(self) -> AdamConfig:
+        # Per-group learning rates come from GralpPolicy.get_optim_params(); this lr is the fallback.
+        return AdamConfig(lr=self.cdae_lr, grad_clip_norm=self.grad_clip_norm)
+
+    def get_scheduler_preset(self) -> None:
+        # One LR scheduler would span both stages; constant rates suit both.
+        return None
+
+    def validate_features(self) -> None:
+        if OBS_STATE not in self.input_features:
+            raise ValueError(
+                f"GRALP needs '{OBS_STATE}' among the input features; got {sorted(self.input_features)}"
+            )
+        for key, ft in self.input_features.items():
+            if ft.type is FeatureType.VISUAL:
+                if not self.ignore_image_features:
+                    raise ValueError(
+                        f"GRALP is a state-based policy and cannot use the image feature '{key}' "
+                        f"{tuple(ft.shape)}; train on a dataset without images or pass "
+                        "--policy.ignore_image_features=true to drop image inputs"
+                    )
+            elif key not in (OBS_STATE, OBS_ENV_STATE):
+                raise ValueError(
+                    f"GRALP uses '{OBS_STATE}' and optionally '{OBS_ENV_STATE}'; it cannot use input "
+                    f"feature '{key}' ({ft.type.value}, shape {tuple(ft.shape)})"
+                )
+            elif len(ft.shape) != 1:
+                raise ValueError(f"'{key}' must be a flat vector; got shape {tuple(ft.shape)}")
+        if ACTION not in self.output_features or len(self.output_features) != 1:
+            raise ValueError(f"GRALP outputs exactly '{ACTION}'; got output features {sorted(self.output_features)}")
+        if len(self.output_features[ACTION].shape) != 1:
+            raise ValueError(f"'{ACTION}' must be a flat vector; got shape {tuple(self.output_features[ACTION].shape)}")
+
+    @property
+    def state_keys(self) -> list[str]:
+        """The observation keys concatenated (in this order) into the planning state s."""
+        return [k for k in (OBS_STATE, OBS_ENV_STATE) if k in self.input_features]
+
+    @property
+    def history_frames(self) -> int:
+        """Frames of history in the dataset window: (planner_context - 1) chunks of H frames."""
+        return (self.planner_context - 1) * self.horizon
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        # Past chunks for the planner context, the current segment, and the successor s_{t+H}.
+        return list(range(-self.history_frames, self.horizon + 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(-self.history_frames, self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> list[int]:
+        return list(range(self.horizon))

@@ -1,0 +1,211 @@
+"""The one feature layout shared by every converter, the scripted collector and the eval envs.
+
+A policy trained on a converted dataset must see exactly the same vectors when it is evaluated in
+the matching env, so every source format and every env builds its frames through the functions here.
+
+LeRobot keys (``lerobot.envs.utils.preprocess_observation`` maps env keys to policy keys at eval time:
+``agent_pos`` -> ``observation.state``, ``environment_state`` -> ``observation.environment_state``,
+``pixels[<cam>]`` -> ``observation.images.<cam>``):
+
+=================================  ==============================================================
+``observation.state``              robot proprioception (float32)
+``observation.environment_state``  object / task state (float32), where the suite has one
+``observation.images.<camera>``    optional HxWx3 uint8 camera frames (stored as video)
+``action``                         the env's action (float32)
+``next.reward``                    reward received after ``action`` (float32, shape (1,))
+``next.done``                      True on the last frame of an episode that *terminated*
+                                   (success or a real terminal state), False on time-outs
+``next.success``                   True on frames where the task is solved, where the source knows it
+``task``                           natural-language task string
+=================================  ==============================================================
+
+Suites:
+
+* **RoboSuite** (Panda, OSC_POSE): robomimic's standard low-dim set, so public robomimic datasets and
+  live RoboSuite observations line up. ``observation.state`` = ``robot0_eef_pos`` (3) +
+  ``robot0_eef_quat`` (4, xyzw) + ``robot0_gripper_qpos`` (2) = 9; ``observation.environment_state`` =
+  ``object-state`` (robomimic calls it ``object``): Lift 10, PickPlaceCan 14.
+* **Adroit** (D4RL ``pen/door/hammer/relocate``; gymnasium-robotics ``AdroitHand*-v1`` gives the same
+  flat vector): ``observation.state`` = the full observation vector; no environment state.
+* **Kitchen**: D4RL stores 60 dims = robot qpos (9) + object qpos (21) + goal (30); gymnasium-robotics
+  ``FrankaKitchen-v1`` gives 59 = robot qpos (9) + robot qvel (9) + object qpos (21) + object qvel (20).
+  The shared layout keeps what both have: ``observation.state`` = robot qpos (9),
+  ``observation.environment_state`` = object qpos (21). The D4RL goal block is dropped: it is the same
+  constant for every frame of a D4RL kitchen dataset (the fixed four-task goal), so it carries no
+  information a policy could use, and the live env does not expose it in that form.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+OBS_STATE = "observation.state"
+OBS_ENV_STATE = "observation.environment_state"
+OBS_IMAGES = "observation.images"
+ACTION = "action"
+REWARD = "next.reward"
+DONE = "next.done"
+SUCCESS = "next.success"
+
+# Env-side keys that lerobot.envs.utils.preprocess_observation maps to the policy keys above.
+ENV_AGENT_POS = "agent_pos"
+ENV_ENVIRONMENT_STATE = "environment_state"
+ENV_PIXELS = "pixels"
+
+# ----------------------------------------------------------------------------------------------
+# RoboSuite
+# ----------------------------------------------------------------------------------------------
+ROBOSUITE_STATE_KEYS: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+ROBOSUITE_STATE_DIMS: tuple[int, ...] = (3, 4, 2)
+#: live RoboSuite key -> robomimic hdf5 key for the object block
+ROBOSUITE_OBJECT_KEY = "object-state"
+ROBOMIMIC_OBJECT_KEY = "object"
+ROBOSUITE_OBJECT_DIMS: dict[str, int] = {"Lift": 10, "PickPlaceCan": 14}
+ROBOSUITE_ACTION_DIM = 7
+ROBOSUITE_TASK_TEXT: dict[str, str] = {
+    "Lift": "lift the cube",
+    "PickPlaceCan": "pick up the can and place it in the bin",
+}
+
+
+def robosuite_state(obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    """``observation.state`` from a RoboSuite observation dict (live env or robomimic ``obs/`` group)."""
+    missing = [k for k in ROBOSUITE_STATE_KEYS if k not in obs]
+    if missing:
+        raise KeyError(f"RoboSuite observation lacks {missing}; expected keys {list(ROBOSUITE_STATE_KEYS)}")
+    parts = [np.asarray(obs[k], dtype=np.float32) for k in ROBOSUITE_STATE_KEYS]
+    return np.concatenate(parts, axis=-1)
+
+
+def robosuite_environment_state(obs: Mapping[str, np.ndarray]) -> np.ndarray:
+    """``observation.environment_state`` from a live ``object-state`` or a robomimic ``object`` key."""
+    for key in (ROBOSUITE_OBJECT_KEY, ROBOMIMIC_OBJECT_KEY):
+        if key in obs:
+            return np.asarray(obs[key], dtype=np.float32)
+    raise KeyError(
+        f"RoboSuite observation lacks the object block: expected '{ROBOSUITE_OBJECT_KEY}' (live env) "
+        f"or '{ROBOMIMIC_OBJECT_KEY}' (robomimic hdf5)"
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Adroit (D4RL / gymnasium-robotics)
+# ----------------------------------------------------------------------------------------------
+ADROIT_OBS_DIMS: dict[str, int] = {"pen": 45, "door": 39, "hammer": 46, "relocate": 39}
+ADROIT_ACTION_DIMS: dict[str, int] = {"pen": 24, "door": 28, "hammer": 26, "relocate": 30}
+ADROIT_TASK_TEXT: dict[str, str] = {
+    "pen": "reorient the pen to the goal orientation",
+    "door": "open the door",
+    "hammer": "hammer the nail into the board",
+    "relocate": "move the ball to the target",
+}
+
+
+def adroit_state(obs: np.ndarray, env: str) -> np.ndarray:
+    """``observation.state`` for Adroit: the full D4RL / gymnasium-robotics observation vector."""
+    obs = np.asarray(obs, dtype=np.float32)
+    expected = ADROIT_OBS_DIMS[env]
+    if obs.shape[-1] != expected:
+        raise ValueError(f"Adroit '{env}' observation has {obs.shape[-1]} dims, expected {expected}")
+    return obs
+
+
+# ----------------------------------------------------------------------------------------------
+# Kitchen
+# ----------------------------------------------------------------------------------------------
+KITCHEN_ROBOT_QPOS_DIM = 9
+KITCHEN_OBJECT_QPOS_DIM = 21
+KITCHEN_ACTION_DIM = 9
+KITCHEN_D4RL_OBS_DIM = 60  # robot qpos 9 + object qpos 21 + goal 30
+KITCHEN_GYMNASIUM_OBS_DIM = 59  # robot qpos 9 + robot qvel 9 + object qpos 21 + object qvel 20
+KITCHEN_TASK_TEXT = "open the microwave, move the kettle, turn on the light and slide the cabinet"
+
+
+def kitchen_from_d4rl(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(state, environment_state) from a D4RL 60-dim kitchen observation (batch dims allowed)."""
+    obs = np.asarray(obs, dtype=np.float32)
+    if obs.shape[-1] != KITCHEN_D4RL_OBS_DIM:
+        raise ValueError(f"D4RL kitchen observation has {obs.shape[-1]} dims, expected {KITCHEN_D4RL_OBS_DIM}")
+    robot = obs[..., :KITCHEN_ROBOT_QPOS_DIM]
+    objects = obs[..., KITCHEN_ROBOT_QPOS_DIM : KITCHEN_ROBOT_QPOS_DIM + KITCHEN_OBJECT_QPOS_DIM]
+    return robot, objects
+
+
+def kitchen_from_gymnasium(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(state, environment_state) from FrankaKitchen-v1's 59-dim ``observation`` (batch dims allowed)."""
+    obs = np.asarray(obs, dtype=np.float32)
+    if obs.shape[-1] != KITCHEN_GYMNASIUM_OBS_DIM:
+        raise ValueError(
+            f"FrankaKitchen-v1 observation has {obs.shape[-1]} dims, expected {KITCHEN_GYMNASIUM_OBS_DIM}"
+        )
+    robot = obs[..., :KITCHEN_ROBOT_QPOS_DIM]
+    start = 2 * KITCHEN_ROBOT_QPOS_DIM
+    objects = obs[..., start : start + KITCHEN_OBJECT_QPOS_DIM]
+    return robot, objects
+
+
+# ----------------------------------------------------------------------------------------------
+# LeRobot feature specs
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Layout:
+    """Shapes of one suite's frames; turns into a LeRobotDataset ``features`` dict."""
+
+    state_dim: int
+    action_dim: int
+    environment_state_dim: int | None = None
+    cameras: tuple[str, ...] = ()
+    image_size: tuple[int, int] = (84, 84)  # (height, width)
+    has_success: bool = True
+
+    def features(self) -> dict[str, dict]:
+        feats: dict[str, dict] = {
+            OBS_STATE: {"dtype": "float32", "shape": (self.state_dim,), "names": None},
+        }
+        if self.environment_state_dim is not None:
+            feats[OBS_ENV_STATE] = {
+                "dtype": "float32",
+                "shape": (self.environment_state_dim,),
+                "names": None,
+            }
+        for cam in self.cameras:
+            feats[f"{OBS_IMAGES}.{cam}"] = {
+                "dtype": "video",
+                "shape": (*self.image_size, 3),
+                "names": ["height", "width", "channels"],
+            }
+        feats[ACTION] = {"dtype": "float32", "shape": (self.action_dim,), "names": None}
+        feats[REWARD] = {"dtype": "float32", "shape": (1,), "names": None}
+        feats[DONE] = {"dtype": "bool", "shape": (1,), "names": None}
+        if self.has_success:
+            feats[SUCCESS] = {"dtype": "bool", "shape": (1,), "names": None}
+        return feats
+
+
+def robosuite_layout(task: str, cameras: tuple[str, ...] = (), image_size: tuple[int, int] = (84, 84)) -> Layout:
+    if task not in ROBOSUITE_OBJECT_DIMS:
+        raise ValueError(f"unknown RoboSuite task '{task}'; supported: {sorted(ROBOSUITE_OBJECT_DIMS)}")
+    return Layout(
+        state_dim=sum(ROBOSUITE_STATE_DIMS),
+        action_dim=ROBOSUITE_ACTION_DIM,
+        environment_state_dim=ROBOSUITE_OBJECT_DIMS[task],
+        cameras=tuple(cameras),
+        image_size=image_size,
+    )
+
+
+def adroit_layout(env: str) -> Layout:
+    if env not in ADROIT_OBS_DIMS:
+        raise ValueError(f"unknown Adroit env '{env}'; supported: {sorted(ADROIT_OBS_DIMS)}")
+    return Layout(state_dim=ADROIT_OBS_DIMS[env], action_dim=ADROIT_ACTION_DIMS[env])
+
+
+def kitchen_layout() -> Layout:
+    return Layout(
+        state_dim=KITCHEN_ROBOT_QPOS_DIM,
+        action_dim=KITCHEN_ACTION_DIM,
+        environment_state_dim=KITCHEN_OBJECT_QPOS_DIM,
+    )

@@ -1,0 +1,5 @@
+"""LeRobot env configs registered by the plugin (``--env.type=robosuite|adroit|kitchen``).
+
+Each config module must stay light to import (no simulator import at module level): the gym env
+classes are imported inside ``create_envs``.
+"""
