@@ -290,4 +290,5 @@ class GralpConfig(PreTrainedConfig):
 
     @property
     def reward_delta_indices(self) -> list[int]:
-        return list(range(self.horizon))
+        # Rewards of every segment in the window: each context position is also a critic transition.
+        return list(range(-self.history_frames, self.horizon))

@@ -1,0 +1,54 @@
+"""Batched Cross-Entropy Method in latent space (Sec. 3.4, acting).
+
+Starting from the planner's Gaussian, each iteration samples a population of latents per env, scores
+them with a critic, and refits the Gaussian to the elites. The highest-scoring latent seen over all
+iterations is returned (the planner mean is always a candidate, so CEM can only improve on it under the
+critic's score).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+
+@torch.no_grad()
+def cem_refine(
+    score: Callable[[Tensor], Tensor],
+    mean: Tensor,
+    std: Tensor,
+    iterations: int,
+    population: int,
+    elite_fraction: float,
+    min_std: float,
+) -> tuple[Tensor, Tensor]:
+    """Refine latents with CEM.
+
+    Args:
+        score: maps candidates (B, N, D) to scores (B, N); higher is better.
+        mean, std: (B, D) initial Gaussian (the planner's proposal).
+        iterations: CEM rounds (the paper uses 3).
+        population: candidates sampled per round and env.
+        elite_fraction: share of the population refitted each round (at least one elite).
+        min_std: floor of the refitted standard deviation.
+
+    Returns:
+        (best latent (B, D), its score (B,)).
+    """
+    b, d = mean.shape
+    n_elites = max(1, int(round(elite_fraction * population)))
+    best_z = mean.clone()
+    best_score = score(mean.unsqueeze(1)).squeeze(1)
+    for _ in range(iterations):
+        candidates = mean.unsqueeze(1) + std.unsqueeze(1) * torch.randn(b, population, d, device=mean.device)
+        scores = score(candidates)  # (B, N)
+        top_scores, top_idx = scores.topk(n_elites, dim=1)
+        elites = candidates.gather(1, top_idx.unsqueeze(-1).expand(-1, -1, d))
+        improved = top_scores[:, 0] > best_score
+        best_z = torch.where(improved.unsqueeze(-1), elites[:, 0], best_z)
+        best_score = torch.where(improved, top_scores[:, 0], best_score)
+        mean = elites.mean(dim=1)
+        std = elites.std(dim=1, unbiased=False).clamp(min=min_std) if n_elites > 1 else std.clamp(min=min_std)
+    return best_z, best_score

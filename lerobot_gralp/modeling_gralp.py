@@ -1,0 +1,418 @@
+"""GralpPolicy: GRALP as a LeRobot policy. It wires the modules and owns no math of its own.
+
+Training runs both stages inside one ``lerobot-train`` run. LeRobot calls ``forward`` -> backward ->
+optimizer step -> ``update()`` once per step; the policy picks the stage from ``train_step``, a buffer that
+is saved in every checkpoint (so ``--resume`` continues in the right stage):
+
+* steps ``[0, stage1_steps)``: stage 1, the CDAE (:mod:`lerobot_gralp.cdae`), Eq. 5-7;
+* steps ``>= stage1_steps``: stage 2 with the CDAE frozen: latent critics (:mod:`lerobot_gralp.critics`),
+  the proposal head and the planner (:mod:`lerobot_gralp.planner`), Eq. 8-12; ``update()`` moves the
+  target critic by Polyak averaging.
+
+The dataset window (``GralpConfig.observation_delta_indices``) is a stack of L = ``planner_context``
+consecutive H-step segments ending with the current one, plus the successor state s_{t+H}:
+
+    frames  t-(L-1)H ............ t-H ........ t ........ t+H-1, t+H
+    tokens  [ segment 0 ] ... [ segment L-2 ] [ segment L-1 = now ]  s_{t+H}
+
+The same window serves every observation key (LeRobot applies one delta list to all of them). Each valid
+segment is a CDAE training example in stage 1 and a critic transition in stage 2; the L chunk-boundary
+states with the skills between them are the planner's tokens. Latents are encoded on the fly by the frozen
+posterior (its mean), because lerobot-train has no hook to precompute an encoded dataset. Segments that
+start before the episode (padding, ``*_is_pad``) are masked everywhere. The current segment may run past
+the episode's end: its padded actions are masked in the decoder loss, its padded rewards count as 0, and
+its target bootstraps from the last recorded state after a time-out but not after a terminal (see
+``GralpConfig.episode_end``; ``next.done`` has no window in LeRobot, so the terminal flag of each episode
+is read from the dataset's per-episode statistics).
+
+Acting: ``select_action`` plans at each chunk boundary (planner Gaussian -> CEM scored by min(Q1, Q2) ->
+deterministic DDIM decode of the best z), queues the H actions and pops one per call, like LeRobot's ACT
+and diffusion policies.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import logging
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD
+
+from .cdae import CDAE, diffusion_loss, kl_loss, zforce_loss
+from .cem import cem_refine
+from .configuration_gralp import GralpConfig
+from .critics import (
+    LatentCritic,
+    cql_proposals,
+    cql_q_loss,
+    expectile_value_loss,
+    h_step_return,
+    polyak_update,
+    td_target,
+)
+from .nn_utils import detached
+from .planner import CausalPlanner, ProposalHead, awr_planner_loss, awr_weights, proposal_matching_loss
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class Window:
+    """A training batch cut into L segments of H steps (see the module docstring)."""
+
+    seg_states: Tensor  # (B, L, H, S)
+    seg_actions: Tensor  # (B, L, H, A)
+    action_is_pad: Tensor  # (B, L, H)
+    boundary: Tensor  # (B, L+1, S): s at t-(L-1)H, ..., t, t+H
+    boundary_is_pad: Tensor  # (B, L+1)
+
+    @property
+    def valid(self) -> Tensor:
+        """(B, L): segment j starts inside the episode."""
+        return ~self.boundary_is_pad[:, :-1]
+
+
+class GralpPolicy(PreTrainedPolicy):
+    config_class = GralpConfig
+    name = "gralp"
+
+    def __init__(self, config: GralpConfig, dataset_stats=None, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.state_dim = sum(config.input_features[k].shape[0] for k in config.state_keys)
+        self.action_dim = config.output_features[ACTION].shape[0]
+        dz = config.latent_dim
+
+        self.cdae = CDAE(config, self.state_dim, self.action_dim)
+        self.critic = LatentCritic(self.state_dim, dz, config.critic_hidden_dim, config.critic_layers)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.planner = CausalPlanner(self.state_dim, dz, config.planner_dim, config.planner_layers,
+                                     config.planner_heads, config.planner_context, config.planner_dropout,
+                                     config.use_rtg, config.latent_min_std)
+        self.proposal = ProposalHead(self.state_dim, dz, config.critic_hidden_dim, config.latent_min_std)
+        # Number of training forward passes so far; selects the stage and is checkpointed.
+        self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
+        # Seed of the per-step random streams (drawn from the global RNG, which lerobot-train seeds).
+        self.register_buffer("rng_seed", torch.randint(0, 2**31 - 1, (), dtype=torch.long))
+        self._episode_terminal = self._episode_terminal_flags(dataset_meta)
+        self._warned_past_schedule = False
+        self.reset()
+
+    # ------------------------------------------------------------------------------------------
+    # LeRobot API
+    # ------------------------------------------------------------------------------------------
+    def get_optim_params(self) -> list[dict]:
+        c = self.config
+        return [
+            {"params": list(self.cdae.parameters()), "lr": c.cdae_lr},
+            {"params": list(self.critic.parameters()), "lr": c.critic_lr},
+            {"params": list(self.planner.parameters()) + list(self.proposal.parameters()), "lr": c.planner_lr},
+        ]
+
+    def reset(self) -> None:
+        """Clear the action queue and the planner context (call at every env reset)."""
+        self._queue: deque[Tensor] = deque(maxlen=self.config.horizon)
+        self._ctx: dict[str, Tensor] | None = None
+        self._last_z: Tensor | None = None
+
+    @property
+    def stage(self) -> int:
+        """The stage the next training step runs: 1 (CDAE) or 2 (critics + planner)."""
+        return 1 if int(self.train_step) < self.config.stage1_steps else 2
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        stage = self.stage
+        window = self._window(batch)
+        with self._step_rng():
+            if stage == 1:
+                loss, info = self._stage1_loss(window)
+            else:
+                loss, info = self._stage2_loss(window, batch)
+        if self.training:
+            self.train_step += 1
+            self._warn_past_schedule()
+        info["stage"] = stage
+        return loss, info
+
+    @contextlib.contextmanager
+    def _step_rng(self) -> Iterator[None]:
+        """Draw this step's noise from a stream seeded by (rng_seed, train_step), leaving the global RNG as is.
+
+        Training randomness (latent samples, diffusion noise and steps, state dropout, CQL proposals,
+        Transformer dropout) is then a function of the checkpointed step counter and the batch alone, and
+        lerobot-train's data order is sample-exact on resume: ``--resume`` reproduces the losses of an
+        uninterrupted run with the same seed.
+        """
+        device = self.train_step.device
+        devices = [device] if device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices, device_type=device.type if devices else "cuda"):
+            torch.manual_seed(int(self.rng_seed) * 1_000_003 + int(self.train_step))
+            yield
+
+    def update(self) -> None:
+        """Called by lerobot-train after each optimizer step: Polyak-average the target critic in stage 2."""
+        if int(self.train_step) > self.config.stage1_steps:
+            polyak_update(self.critic_target, self.critic, self.config.target_update_tau)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """One action per call (B, A); a new H-step chunk is planned when the queue is empty."""
+        if not self._queue:
+            chunk = self.predict_action_chunk(batch)
+            self._queue.extend(chunk.transpose(0, 1))
+        return self._queue.popleft()
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Plan at a chunk boundary and decode the chosen skill: (B, H, A) normalised actions.
+
+        Each call is one chunk boundary: the current state (and the skill chosen at the previous call) is
+        appended to the planner context.
+        """
+        c = self.config
+        state = self._acting_state(batch)
+        ctx = self._push_context(state)
+        plan = self.planner(ctx["states"], ctx["prev"], ctx["has_prev"], ctx["pad"],
+                            rtg=ctx["rtg"] if c.use_rtg else None)
+        mean, std = plan.mean[:, -1], plan.stddev[:, -1]
+        if c.use_cem:
+            def score(candidates: Tensor) -> Tensor:
+                s = state.unsqueeze(1).expand(-1, candidates.shape[1], -1)
+                return self.critic.q_min(s, candidates)
+
+            z, _ = cem_refine(score, mean, std, c.cem_iterations, c.cem_population, c.cem_elite_fraction,
+                              c.cem_min_std)
+        else:  # "Critic Ignore" ablation: decode the planner mean.
+            z = mean
+        self._last_z = z
+        return self.cdae.decode(state, z)
+
+    # ------------------------------------------------------------------------------------------
+    # Stage 1: CDAE (Eq. 5-7)
+    # ------------------------------------------------------------------------------------------
+    def _stage1_loss(self, w: Window) -> tuple[Tensor, dict]:
+        c = self.config
+        valid = w.valid
+        s0 = w.boundary[:, :-1][valid]  # (N, S) segment start states
+        states, actions, action_is_pad = w.seg_states[valid], w.seg_actions[valid], w.action_is_pad[valid]
+
+        posterior = self.cdae.posterior(states, actions, action_is_pad)
+        prior = self.cdae.prior(s0)
+        z = posterior.rsample()
+        keep = self.cdae.keep_state_mask(len(z), z.device, c.state_dropout if c.use_state_dropout else 0.0)
+        noise = torch.randn_like(actions)
+        k = torch.randint(0, c.num_train_timesteps, (len(z),), device=z.device)
+        noisy = self.cdae.add_noise(actions, noise, k)
+
+        l_diff = diffusion_loss(self.cdae.denoiser(noisy, k, s0, z, keep), noise, action_is_pad)
+        l_kl = kl_loss(posterior, prior)
+        loss = l_diff + c.beta_kl * l_kl
+        info = {"diffusion_loss": l_diff.item(), "kl": l_kl.item(), "posterior_std": posterior.stddev.mean().item()}
+        if c.use_zforce and c.zforce_weight > 0:
+            l_force, jac_norm = zforce_loss(self.cdae, actions, s0, z, keep, c.zforce_eps)
+            loss = loss + c.zforce_weight * l_force
+            info.update(zforce_loss=l_force.item(), zforce_jacobian_norm=jac_norm.item())
+        info["stage1_loss"] = loss.item()
+        return loss, info
+
+    # ------------------------------------------------------------------------------------------
+    # Stage 2: critics (Eq. 8-11), proposal head, planner (Eq. 11-12)
+    # ------------------------------------------------------------------------------------------
+    def _stage2_loss(self, w: Window, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        c = self.config
+        b, length = w.valid.shape
+        valid = w.valid.float()
+        s, s_next = w.boundary[:, :-1], w.boundary[:, 1:]  # (B, L, S)
+
+        with torch.no_grad():  # the CDAE is frozen; D_z is encoded on the fly
+            posterior = self.cdae.posterior(w.seg_states.flatten(0, 1), w.seg_actions.flatten(0, 1),
+                                            w.action_is_pad.flatten(0, 1))
+            z = posterior.mean.view(b, length, -1)
+            behaviour = self.cdae.prior(s)
+
+            rewards = batch[REWARD].reshape(b, length, c.horizon) * c.reward_scale
+            reward_is_pad = batch[f"{REWARD}_is_pad"].reshape(b, length, c.horizon)
+            r_h, n_valid = h_step_return(rewards, reward_is_pad, c.discount)
+            bootstrap = ~self._ends_in_terminal(w, batch)
+            y = td_target(r_h, self.critic_target.v(s_next), n_valid, bootstrap, c.discount)
+            q_target = self.critic_target.q_min(s, z)
+
+        # V: expectile regression towards min Q (Eq. 11)
+        v = self.critic.v(s)
+        l_v = expectile_value_loss(v, q_target, c.expectile, valid)
+
+        # Q1, Q2: H-step TD (Eq. 8) + latent CQL (Eq. 10)
+        q1, q2 = self.critic.q(s, z)
+        proposal = self.proposal(s)
+        if c.use_cql and c.cql_alpha > 0:
+            mu = cql_proposals(z, behaviour, detached(proposal), c.cql_num_samples, c.cql_noise_std)
+            q1_mu, q2_mu = self.critic.q(s.unsqueeze(2).expand(-1, -1, mu.shape[2], -1), mu)
+            alpha = c.cql_alpha
+        else:  # "W/O CQL" ablation: plain TD
+            q1_mu = q2_mu = q1.detach().unsqueeze(-1)
+            alpha = 0.0
+        l_q1, td1, gap1 = cql_q_loss(q1, q1_mu, y, alpha, valid)
+        l_q2, td2, gap2 = cql_q_loss(q2, q2_mu, y, alpha, valid)
+
+        # Planner: AWR with w = exp((min Q - V) / tau) (Eq. 11-12), KL to the behaviour prior
+        prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)
+        has_prev = torch.cat([torch.zeros_like(w.valid[:, :1]), w.valid[:, :-1]], dim=1)
+        plan = self.planner(s, prev, has_prev, ~w.valid, rtg=y if c.use_rtg else None)
+        advantage = q_target - v.detach()
+        weights = awr_weights(advantage, c.awr_temperature, c.awr_weight_clip)
+        l_pi, kl_pi = awr_planner_loss(plan, z, weights, behaviour, c.planner_kl_weight, valid)
+        l_prop = proposal_matching_loss(proposal, detached(plan), valid)
+
+        loss = l_v + l_q1 + l_q2 + l_pi + l_prop
+        mask = w.valid
+        info = {
+            "value_loss": l_v.item(),
+            "td_loss": 0.5 * (td1 + td2).item(),
+            "cql_gap": 0.5 * (gap1 + gap2).item(),
+            "q_mean": q1[mask].mean().item(),
+            "v_mean": v[mask].mean().item(),
+            "target_mean": y[mask].mean().item(),
+            "advantage_mean": advantage[mask].mean().item(),
+            "awr_weight_mean": weights[mask].mean().item(),
+            "planner_loss": l_pi.item(),
+            "planner_kl": kl_pi.item(),
+            "proposal_loss": l_prop.item(),
+            "stage2_loss": loss.item(),
+        }
+        return loss, info
+
+    def _ends_in_terminal(self, w: Window, batch: dict[str, Tensor]) -> Tensor:
+        """(B, L) True where a segment's episode ends inside it in a terminal state (no bootstrap).
+
+        Only the current (last) segment can reach past the end of its episode: s_{t+H} is then padding.
+        """
+        ends = torch.zeros_like(w.valid)
+        ended = w.boundary_is_pad[:, -1]
+        if self.config.episode_end == "timeout" or not ended.any():
+            return ends
+        if self.config.episode_end == "terminal":
+            terminal = ended
+        else:
+            if self._episode_terminal is None:
+                raise ValueError(
+                    "GralpConfig.episode_end='auto' needs the dataset metadata to know which episodes end in a "
+                    "terminal state; build the policy with dataset_meta=... (lerobot-train does) or set "
+                    "--policy.episode_end=terminal|timeout"
+                )
+            if "episode_index" not in batch:
+                raise KeyError("GRALP stage 2 with episode_end='auto' needs 'episode_index' in the batch")
+            flags = self._episode_terminal.to(ended.device)
+            terminal = ended & flags[batch["episode_index"].long().view(-1)]
+        ends[:, -1] = terminal
+        return ends
+
+    @staticmethod
+    def _episode_terminal_flags(dataset_meta) -> Tensor | None:
+        """Per-episode "ended in a terminal state" flags, from ``next.done`` in the episode statistics."""
+        if dataset_meta is None:
+            return None
+        if DONE not in dataset_meta.features:
+            logger.warning("dataset has no '%s' feature: every episode end is treated as a time-out", DONE)
+            return torch.zeros(dataset_meta.total_episodes, dtype=torch.bool)
+        from lerobot.datasets.io_utils import load_nested_dataset
+        from lerobot.datasets.utils import EPISODES_DIR
+
+        column = f"stats/{DONE}/max"
+        episodes = load_nested_dataset(Path(dataset_meta.root) / EPISODES_DIR).select_columns(
+            ["episode_index", column]
+        )
+        flags = torch.zeros(int(max(episodes["episode_index"])) + 1, dtype=torch.bool)
+        for ep, done_max in zip(episodes["episode_index"], episodes[column], strict=True):
+            flags[int(ep)] = bool(torch.as_tensor(done_max).max() > 0)
+        return flags
+
+    # ------------------------------------------------------------------------------------------
+    # Batch handling
+    # ------------------------------------------------------------------------------------------
+    def _window(self, batch: dict[str, Tensor]) -> Window:
+        c = self.config
+        length, horizon = c.planner_context, c.horizon
+        frames = length * horizon + 1
+        state = self._concat_state(batch, expected_ndim=3, frames=frames)  # (B, W, S)
+        b = state.shape[0]
+        actions = batch[ACTION]
+        if actions.shape[1:] != (frames - 1, self.action_dim):
+            raise ValueError(
+                f"'{ACTION}' batch has shape {tuple(actions.shape)}; GRALP expects (B, {frames - 1}, "
+                f"{self.action_dim}) from GralpConfig.action_delta_indices"
+            )
+        obs_pad = batch.get(f"{OBS_STATE}_is_pad", torch.zeros(b, frames, dtype=torch.bool, device=state.device))
+        act_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(b, frames - 1, dtype=torch.bool, device=state.device))
+        return Window(
+            seg_states=state[:, :-1].reshape(b, length, horizon, -1),
+            seg_actions=actions.reshape(b, length, horizon, -1),
+            action_is_pad=act_pad.reshape(b, length, horizon),
+            boundary=state[:, ::horizon],
+            boundary_is_pad=obs_pad[:, ::horizon],
+        )
+
+    def _concat_state(self, batch: dict[str, Tensor], expected_ndim: int, frames: int | None = None) -> Tensor:
+        parts = []
+        for key in self.config.state_keys:
+            if key not in batch:
+                raise KeyError(f"GRALP needs '{key}' in the batch; got keys {sorted(batch)}")
+            x = batch[key]
+            want = self.config.input_features[key].shape[0]
+            shape_ok = x.ndim == expected_ndim and x.shape[-1] == want
+            if shape_ok and frames is not None:
+                shape_ok = x.shape[1] == frames
+            if not shape_ok:
+                expected = f"(B, {frames}, {want})" if frames is not None else f"(B, {want})"
+                raise ValueError(f"'{key}' has shape {tuple(x.shape)}; GRALP expects {expected}")
+            parts.append(x)
+        return torch.cat(parts, dim=-1).float()
+
+    def _acting_state(self, batch: dict[str, Tensor]) -> Tensor:
+        return self._concat_state(batch, expected_ndim=2)
+
+    def _push_context(self, state: Tensor) -> dict[str, Tensor]:
+        """Append the current chunk-boundary token; returns the (B, L, ...) planner inputs."""
+        c = self.config
+        b, length = state.shape[0], c.planner_context
+        if self._ctx is None or self._ctx["states"].shape[0] != b:
+            dev = state.device
+            self._ctx = {
+                "states": torch.zeros(b, length, self.state_dim, device=dev),
+                "prev": torch.zeros(b, length, c.latent_dim, device=dev),
+                "has_prev": torch.zeros(b, length, dtype=torch.bool, device=dev),
+                "pad": torch.ones(b, length, dtype=torch.bool, device=dev),
+                "rtg": torch.zeros(b, length, device=dev),
+            }
+            self._last_z = None
+        ctx = {k: torch.roll(v, shifts=-1, dims=1) for k, v in self._ctx.items()}
+        ctx["states"][:, -1] = state
+        ctx["pad"][:, -1] = False
+        if self._last_z is not None:
+            ctx["prev"][:, -1] = self._last_z
+            ctx["has_prev"][:, -1] = True
+        else:
+            ctx["has_prev"][:, -1] = False
+        # As in training, the oldest token of the window never sees its previous skill.
+        ctx["has_prev"][:, 0] = False
+        if c.use_rtg:
+            ctx["rtg"][:, -1] = self.critic.v(state)
+        self._ctx = ctx
+        return ctx
+
+    def _warn_past_schedule(self) -> None:
+        total = self.config.stage1_steps + self.config.stage2_steps
+        if not self._warned_past_schedule and int(self.train_step) > total:
+            logger.warning(
+                "GRALP trained past stage1_steps + stage2_steps = %d; stage 2 continues. Set lerobot-train "
+                "--steps to stage1_steps + stage2_steps to follow the planned schedule.", total
+            )
+            self._warned_past_schedule = True
