@@ -1,0 +1,311 @@
+"""Unit tests of GralpConfig and GralpPolicy on in-memory batches (fast, CPU)."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+import torch
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot_gralp.cdae import zforce_loss
+from lerobot_gralp.cem import cem_refine
+from lerobot_gralp.configuration_gralp import GralpConfig
+from lerobot_gralp.modeling_gralp import GralpPolicy
+
+S, E, A = 5, 3, 2
+
+
+def small_config(**overrides) -> GralpConfig:
+    kwargs = dict(
+        device="cpu",
+        input_features={
+            "observation.state": PolicyFeature(FeatureType.STATE, (S,)),
+            "observation.environment_state": PolicyFeature(FeatureType.ENV, (E,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (A,))},
+        horizon=4, latent_dim=4, encoder_hidden_dim=32, prior_hidden_dim=32, decoder_hidden_dim=64,
+        film_embed_dim=32, critic_hidden_dim=32, planner_layers=2, planner_heads=2, planner_dim=32,
+        planner_context=3, num_train_timesteps=20, num_inference_steps=4, cem_population=16,
+        stage1_steps=2, stage2_steps=2, episode_end="terminal",
+    )
+    kwargs.update(overrides)
+    return GralpConfig(**kwargs)
+
+
+def make_batch(cfg: GralpConfig, b: int = 6, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    w = cfg.planner_context * cfg.horizon + 1
+    pad = torch.zeros(b, w, dtype=torch.bool)
+    pad[0, : cfg.horizon + 1] = True  # starts near the episode start: first segment(s) padded
+    pad[1, -2:] = True  # the episode ends inside the current segment
+    return {
+        "observation.state": torch.randn(b, w, S, generator=g),
+        "observation.environment_state": torch.randn(b, w, E, generator=g),
+        "observation.state_is_pad": pad,
+        "observation.environment_state_is_pad": pad,
+        "action": torch.rand(b, w - 1, A, generator=g) * 2 - 1,
+        "action_is_pad": pad[:, :-1],
+        "next.reward": torch.rand(b, w - 1, generator=g),
+        "next.reward_is_pad": pad[:, :-1],
+        "episode_index": torch.zeros(b, dtype=torch.long),
+    }
+
+
+def obs(b: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {"observation.state": torch.randn(b, S, generator=g), "observation.environment_state": torch.randn(b, E, generator=g)}
+
+
+def train_steps(policy: GralpPolicy, n: int, seed: int = 0) -> list[dict]:
+    opt = torch.optim.Adam(policy.get_optim_params())
+    policy.train()
+    infos = []
+    for i in range(n):
+        loss, info = policy.forward(make_batch(policy.config, seed=seed + i))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+        infos.append(info)
+    return infos
+
+
+# ---- config ------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("horizon", 0, "horizon must be an integer >= 1"),
+        ("expectile", 1.0, "expectile must be in (0, 1)"),
+        ("state_dropout", 1.5, "state_dropout must be in [0, 1)"),
+        ("planner_dim", 31, "planner_dim must be divisible by planner_heads"),
+        ("num_inference_steps", 50, "num_inference_steps must be <= num_train_timesteps"),
+        ("episode_end", "sometimes", "episode_end must be one of"),
+        ("cem_elite_fraction", 0.0, "cem_elite_fraction must be in (0, 1]"),
+        ("awr_temperature", 0.0, "awr_temperature must be > 0"),
+        ("beta_schedule", "cubic", "beta_schedule must be one of"),
+    ],
+)
+def test_config_validation_names_field_and_range(field, value, message):
+    with pytest.raises(ValueError, match=re.escape(f"GralpConfig.{message}")):
+        small_config(**{field: value})
+
+
+def test_config_delta_indices_cover_context_segment_and_successor():
+    cfg = small_config(horizon=4, planner_context=3)
+    assert cfg.observation_delta_indices == list(range(-8, 5))
+    assert cfg.action_delta_indices == list(range(-8, 4))
+    assert cfg.reward_delta_indices == list(range(-8, 4))
+
+
+@pytest.mark.parametrize(
+    ("inputs", "message"),
+    [
+        ({"observation.environment_state": PolicyFeature(FeatureType.ENV, (E,))}, "needs 'observation.state'"),
+        ({"observation.state": PolicyFeature(FeatureType.STATE, (S,)),
+          "observation.images.agentview": PolicyFeature(FeatureType.VISUAL, (3, 84, 84))}, "state-based policy"),
+        ({"observation.state": PolicyFeature(FeatureType.STATE, (S, 2))}, "flat vector"),
+    ],
+)
+def test_unusable_feature_sets_are_refused(inputs, message):
+    cfg = small_config(input_features=inputs)
+    with pytest.raises(ValueError, match=message):
+        GralpPolicy(cfg)
+
+
+def test_image_features_can_be_dropped_explicitly():
+    cfg = small_config(ignore_image_features=True, input_features={
+        "observation.state": PolicyFeature(FeatureType.STATE, (S,)),
+        "observation.environment_state": PolicyFeature(FeatureType.ENV, (E,)),
+        "observation.images.agentview": PolicyFeature(FeatureType.VISUAL, (3, 84, 84)),
+    })
+    assert GralpPolicy(cfg).state_dim == S + E
+
+
+# ---- training ----------------------------------------------------------------------------------
+def test_forward_backward_both_stages_and_stage_switch():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(stage1_steps=2))
+    infos = train_steps(policy, 4)
+    assert [i["stage"] for i in infos] == [1, 1, 2, 2]
+    assert "diffusion_loss" in infos[0] and "zforce_loss" in infos[0]
+    assert {"value_loss", "td_loss", "cql_gap", "planner_loss", "proposal_loss"} <= set(infos[2])
+    assert int(policy.train_step) == 4
+    for info in infos:
+        assert all(torch.isfinite(torch.tensor(v)) for v in info.values())
+
+
+def test_stage1_trains_only_the_cdae_and_stage2_freezes_it():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(stage1_steps=1))
+    policy.train()
+    loss, _ = policy.forward(make_batch(policy.config))
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.cdae.parameters())
+    assert all(p.grad is None for p in policy.critic.parameters())
+    assert all(p.grad is None for p in policy.planner.parameters())
+    policy.zero_grad(set_to_none=True)
+    loss, info = policy.forward(make_batch(policy.config))
+    assert info["stage"] == 2
+    loss.backward()
+    assert all(p.grad is None for p in policy.cdae.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.critic.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.planner.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.proposal.parameters())
+
+
+def test_polyak_update_moves_target_only_in_stage2():
+    torch.manual_seed(0)
+    cfg = small_config(stage1_steps=1, target_update_tau=0.5)
+    policy = GralpPolicy(cfg)
+    before = [p.clone() for p in policy.critic_target.parameters()]
+    train_steps(policy, 1)  # stage 1: target untouched
+    assert all(torch.equal(a, b) for a, b in zip(before, policy.critic_target.parameters(), strict=True))
+    online_before = [p.clone() for p in policy.critic.parameters()]
+    opt = torch.optim.Adam(policy.get_optim_params())
+    loss, _ = policy.forward(make_batch(cfg))
+    loss.backward()
+    opt.step()
+    target_before = [p.clone() for p in policy.critic_target.parameters()]
+    policy.update()
+    for t_new, t_old, online in zip(policy.critic_target.parameters(), target_before, policy.critic.parameters(),
+                                    strict=True):
+        torch.testing.assert_close(t_new, 0.5 * t_old + 0.5 * online)
+    assert any(not torch.equal(a, b) for a, b in zip(online_before, policy.critic.parameters(), strict=True))
+
+
+def test_zforce_has_gradient_wrt_decoder_and_ablation_switches_it_off():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config())
+    # Break the zero-initialised FiLM layers so z reaches the output.
+    train_steps(policy, 1)
+    cdae = policy.cdae
+    n, h = 8, policy.config.horizon
+    actions = torch.rand(n, h, A) * 2 - 1
+    state, z = torch.randn(n, S + E), torch.randn(n, policy.config.latent_dim)
+    cdae.zero_grad(set_to_none=True)
+    loss, jac_norm = zforce_loss(cdae, actions, state, z, torch.ones(n, 1), 1e-3)
+    loss.backward()
+    grads = [p.grad.abs().sum() for p in cdae.denoiser.parameters() if p.grad is not None]
+    assert grads and sum(grads) > 0 and jac_norm > 0
+    assert all(p.grad is None for p in cdae.posterior.parameters())  # z is detached
+
+    ablated = GralpPolicy(small_config(use_zforce=False))
+    ablated.train()
+    _, info = ablated.forward(make_batch(ablated.config))
+    assert "zforce_loss" not in info and info["stage1_loss"] == pytest.approx(
+        info["diffusion_loss"] + ablated.config.beta_kl * info["kl"], rel=1e-5)
+
+
+def test_terminal_segments_are_not_bootstrapped():
+    torch.manual_seed(0)
+    batch = make_batch(small_config())
+    for episode_end, expect_terminal in (("terminal", True), ("timeout", False)):
+        policy = GralpPolicy(small_config(episode_end=episode_end))
+        ends = policy._ends_in_terminal(policy._window(batch), batch)
+        assert bool(ends[1, -1]) is expect_terminal  # sample 1's episode ends inside the current segment
+        assert not ends[0].any() and not ends[:, :-1].any()
+    auto = GralpPolicy(small_config(episode_end="auto"))
+    with pytest.raises(ValueError, match="needs the dataset metadata"):
+        auto._ends_in_terminal(auto._window(batch), batch)
+
+
+def test_bad_training_batch_shapes_are_clear_errors():
+    policy = GralpPolicy(small_config())
+    batch = make_batch(policy.config)
+    batch["observation.state"] = batch["observation.state"][:, :-1]
+    with pytest.raises(ValueError, match=r"'observation.state' has shape .* expects \(B, 13, 5\)"):
+        policy.forward(batch)
+    batch = make_batch(policy.config)
+    del batch["observation.environment_state"]
+    with pytest.raises(KeyError, match="needs 'observation.environment_state'"):
+        policy.forward(batch)
+
+
+# ---- acting ------------------------------------------------------------------------------------
+def test_select_action_plans_once_per_chunk_and_reset_clears(monkeypatch):
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config()).eval()
+    calls = []
+    original = policy.predict_action_chunk
+
+    def counting(batch, **kw):
+        calls.append(1)
+        return original(batch, **kw)
+
+    monkeypatch.setattr(policy, "predict_action_chunk", counting)
+    h = policy.config.horizon
+    actions = [policy.select_action(obs(b=3)) for _ in range(2 * h + 1)]
+    assert len(calls) == 3 and all(a.shape == (3, A) for a in actions)
+    assert int((~policy._ctx["pad"]).sum(dim=1)[0]) == 3  # three chunk boundaries in the context
+    policy.reset()
+    assert policy._ctx is None and not policy._queue
+    policy.select_action(obs(b=3))
+    assert len(calls) == 4 and int((~policy._ctx["pad"]).sum(dim=1)[0]) == 1
+
+
+def test_predict_action_chunk_shape_and_bounds():
+    policy = GralpPolicy(small_config()).eval()
+    chunk = policy.predict_action_chunk(obs(b=4))
+    assert chunk.shape == (4, policy.config.horizon, A)
+    assert chunk.abs().max() <= 1.0 + 1e-5  # DDIM samples are clipped to the normalised range
+
+
+@pytest.mark.parametrize("use_cem", [True, False])
+def test_fixed_seed_gives_identical_actions(use_cem):
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(use_cem=use_cem)).eval()
+
+    def rollout(seed):
+        torch.manual_seed(seed)
+        policy.reset()
+        return torch.stack([policy.select_action(obs(b=2, seed=t)) for t in range(10)])
+
+    torch.testing.assert_close(rollout(1), rollout(1), rtol=0, atol=0)
+
+
+def test_decode_is_deterministic():
+    policy = GralpPolicy(small_config()).eval()
+    s, z = torch.randn(3, S + E), torch.randn(3, policy.config.latent_dim)
+    torch.testing.assert_close(policy.cdae.decode(s, z), policy.cdae.decode(s, z), rtol=0, atol=0)
+
+
+def test_bad_observation_shapes_are_clear_errors():
+    policy = GralpPolicy(small_config()).eval()
+    with pytest.raises(ValueError, match=r"'observation.state' has shape \(2, 7\); GRALP expects \(B, 5\)"):
+        policy.select_action({"observation.state": torch.zeros(2, 7), "observation.environment_state": torch.zeros(2, E)})
+    with pytest.raises(KeyError, match="needs 'observation.environment_state'"):
+        policy.select_action({"observation.state": torch.zeros(2, S)})
+
+
+def test_cem_improves_on_the_proposal_and_never_returns_worse():
+    torch.manual_seed(0)
+    target = torch.tensor([[2.0, -1.0], [0.5, 0.5]])
+
+    def score(c):
+        return -((c - target.unsqueeze(1)) ** 2).sum(-1)
+
+    mean, std = torch.zeros(2, 2), torch.ones(2, 2)
+    best, best_score = cem_refine(score, mean, std, iterations=3, population=64, elite_fraction=0.1, min_std=0.05)
+    assert (best_score >= score(mean.unsqueeze(1)).squeeze(1)).all()
+    assert ((best - target) ** 2).sum(-1).max() < 0.3
+
+
+# ---- checkpoints -------------------------------------------------------------------------------
+def test_save_load_round_trip_gives_identical_actions(tmp_path):
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(stage1_steps=1))
+    train_steps(policy, 2)
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = GralpPolicy.from_pretrained(tmp_path / "ckpt")
+    assert int(loaded.train_step) == 2 and int(loaded.rng_seed) == int(policy.rng_seed)
+    for (name, a), (_, b) in zip(policy.state_dict().items(), loaded.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+    policy.eval()
+
+    def act(p):
+        torch.manual_seed(3)
+        p.reset()
+        return torch.stack([p.select_action(obs(b=2, seed=t)) for t in range(6)])
+
+    torch.testing.assert_close(act(policy), act(loaded), rtol=0, atol=0)

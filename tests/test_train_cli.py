@@ -1,0 +1,118 @@
+"""End-to-end: the real ``lerobot-train`` console script trains GRALP (found by plugin discovery alone)
+across the stage switch, resumes mid-stage-2 exactly, pushes through LeRobot's Hub path, and the
+checkpoint loads back with ``from_pretrained``."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from conftest import REPO_ROOT, subprocess_env
+from synthetic import write_synthetic_dataset
+
+BIN = Path(sys.executable).parent
+SMALL_POLICY = [
+    "--policy.horizon=4", "--policy.planner_context=2", "--policy.latent_dim=4",
+    "--policy.encoder_hidden_dim=32", "--policy.prior_hidden_dim=32", "--policy.decoder_hidden_dim=64",
+    "--policy.film_embed_dim=32", "--policy.critic_hidden_dim=32", "--policy.planner_layers=2",
+    "--policy.planner_heads=2", "--policy.planner_dim=32", "--policy.num_train_timesteps=20",
+    "--policy.num_inference_steps=4", "--policy.cem_population=16",
+]
+
+
+def train_args(data: Path, out: Path, steps: int = 6, stage1: int = 3, save_freq: int = 2) -> list[str]:
+    return [
+        f"--dataset.repo_id=local/synthetic", f"--dataset.root={data}", "--policy.type=gralp",
+        "--policy.device=cpu", "--wandb.enable=false", f"--steps={steps}", "--batch_size=8",
+        "--num_workers=0", f"--save_freq={save_freq}", f"--output_dir={out}", "--log_freq=1", "--seed=7",
+        f"--policy.stage1_steps={stage1}", f"--policy.stage2_steps={steps - stage1}", *SMALL_POLICY,
+    ]
+
+
+def run(cmd: list[str], timeout: int = 600) -> str:
+    proc = subprocess.run(cmd, env=subprocess_env(), capture_output=True, text=True, timeout=timeout,
+                          cwd=REPO_ROOT)
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, f"{cmd[0]} failed ({proc.returncode}):\n{log[-4000:]}"
+    return log
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data") / "synthetic"
+    write_synthetic_dataset(root, n_episodes=8)
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(dataset, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs") / "full"
+    log = run([str(BIN / "lerobot-train"), *train_args(dataset, out), "--policy.push_to_hub=false"])
+    assert "stage:1.000" in log and "stage:2.000" in log, log[-3000:]
+    return out
+
+
+def test_lerobot_train_discovers_gralp_and_crosses_the_stage_switch(trained):
+    ckpt = trained / "checkpoints" / "last" / "pretrained_model"
+    assert {"config.json", "model.safetensors", "train_config.json", "policy_preprocessor.json",
+            "policy_postprocessor.json"} <= {p.name for p in ckpt.iterdir()}
+    weights = load_file(ckpt / "model.safetensors")
+    assert int(weights["train_step"]) == 6
+    # The target critic moved away from its initial copy (Polyak updates in stage 2).
+    assert not torch.equal(weights["critic.q1.0.weight"], weights["critic_target.q1.0.weight"])
+
+
+def test_resume_mid_stage2_reproduces_the_uninterrupted_run(trained, dataset, tmp_path):
+    resumed = tmp_path / "resumed"
+    (resumed / "checkpoints").mkdir(parents=True)
+    shutil.copytree(trained / "checkpoints" / "000004", resumed / "checkpoints" / "000004")
+    (resumed / "checkpoints" / "last").symlink_to("000004")
+    config = resumed / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    log = run([str(BIN / "lerobot-train"), "--resume=true", f"--config_path={config}", f"--output_dir={resumed}"])
+    assert "step:5 " in log and "step:4 " not in log and "stage:2.000" in log
+    a = load_file(trained / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors")
+    b = load_file(resumed / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors")
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+
+
+def _load_and_act(path: Path) -> torch.Tensor:
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot_gralp.modeling_gralp import GralpPolicy
+
+    policy = GralpPolicy.from_pretrained(path)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
+    g = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    actions = []
+    for _ in range(6):
+        obs = {"observation.state": torch.randn(4, generator=g), "observation.environment_state": torch.randn(2, generator=g)}
+        actions.append(post(policy.select_action(pre(obs))))
+    return torch.stack(actions)
+
+
+def test_checkpoint_loads_with_from_pretrained_and_acts(trained):
+    actions = _load_and_act(trained / "checkpoints" / "last" / "pretrained_model")
+    assert actions.shape == (6, 1, 2) and torch.isfinite(actions).all()
+
+
+def test_push_to_hub_uses_lerobots_upload_path(dataset, tmp_path):
+    hub = tmp_path / "hub"
+    out = tmp_path / "run"
+    run([sys.executable, str(REPO_ROOT / "tests" / "offline_hub_train.py"), str(hub),
+         *train_args(dataset, out, steps=4, stage1=2, save_freq=4),
+         "--policy.push_to_hub=true", "--policy.repo_id=someone/gralp-synthetic"])
+    pushed = hub / "someone" / "gralp-synthetic"
+    names = {p.name for p in pushed.iterdir()}
+    assert {"config.json", "model.safetensors", "train_config.json", "README.md",
+            "policy_preprocessor.json", "policy_postprocessor.json"} <= names, names
+    torch.testing.assert_close(
+        _load_and_act(pushed), _load_and_act(out / "checkpoints" / "last" / "pretrained_model"), rtol=0, atol=0
+    )
