@@ -1,0 +1,361 @@
+"""``gralp-convert minari DATASET_DIR``: a local Minari dataset (Adroit or Kitchen) -> LeRobotDataset v3.
+
+Input: a Minari dataset already on disk, read with the ``minari`` package and never downloaded:
+``DATASET_DIR`` is ``<root>/<namespace>/<env>/<name>-vN`` (the folder holding ``data/metadata.json`` and
+``data/main_data.hdf5``) or that ``data/`` folder itself. No ``MINARI_DATASETS_PATH`` is needed: the
+folder is opened directly with ``minari.MinariDataset``.
+
+Env: inferred from the dataset's ``env_spec`` id (``AdroitHand{Pen,Door,Hammer,Relocate}-v1|v2`` ->
+pen / door / hammer / relocate, ``FrankaKitchen-v1`` -> kitchen), else from the dataset id
+(``D4RL/pen/human-v2``, ``pen-human-v1``); ``--env`` overrides. Anything else is a clear error.
+
+Mapping (:mod:`lerobot_gralp.data.layout`), episodes in the dataset's order, one LeRobot frame per step
+``t`` = (observation ``t``, action ``t``, reward ``t``): Minari stores T+1 observations per episode; the
+last (after the final step) has no action and is not a frame.
+
+* Adroit (flat observations): ``observation.state`` = the observation vector.
+* Kitchen (dict observations): ``observation["observation"]`` is FrankaKitchen-v1's 59-dim vector (robot
+  qpos 9, robot qvel 9, object qpos 21, object qvel 20), split by ``kitchen_from_gymnasium`` into
+  ``observation.state`` (robot qpos) and ``observation.environment_state`` (object qpos). The subtasks
+  (``desired_goal`` keys) name the task string and are recorded in ``meta/gralp.json``.
+* ``next.done``: True on the last frame when the episode *terminated* (not truncated).
+* ``next.success``: ``infos["success"]`` (gymnasium-robotics' Adroit step info) when the dataset recorded
+  it, else the feature is omitted.
+* ``next.reward``: converted to **D4RL's reward convention**, the one the ``adroit`` eval env and D4RL's
+  reference scores use. gymnasium-robotics' ``AdroitHand{Door,Hammer,Relocate}-v1`` in releases 1.2.1 -
+  1.4.2 add ``+0.1 * |palm - object|`` where D4RL (and gymnasium-robotics 1.2.0) subtract it
+  (gymnasium-robotics PR #220, fixed in the ``-v2`` envs). Minari's D4RL Adroit datasets use the ``-v1`` ids
+  and were recreated by replaying D4RL's states through ``reset(options={"initial_state_dict": ...})``
+  (Farama's minari-dataset-generation-scripts), which first shipped in 1.2.1 together with the flipped
+  sign, so ``-v1`` rewards are taken as 1.2.1 - 1.4.2's. The distance is part of the next
+  observation (door: ``palm - handle`` = obs[-4:-1]; relocate: ``palm - ball`` = obs[-9:-6]; hammer:
+  ``palm`` = obs[33:36], ``hammer`` = obs[36:39]), so the D4RL reward is ``r - 0.2 * |d(obs[t+1])|``
+  exactly. Pen and ``-v2`` envs already match D4RL; ``--source-reward`` overrides the detection.
+  Kitchen rewards are kept (Minari's kitchen datasets use the same Markovian subtask count as D4RL's).
+
+Errors (:class:`~lerobot_gralp.data.writer.DataError`, naming file, key and episode): not a Minari
+folder, unreadable metadata or hdf5, unknown env, ragged episode arrays, NaN / inf, empty episodes, wrong
+observation or action dimension, a sparse-reward dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from ..envs.d4rl_specs import (
+    ADROIT_TASKS,
+    CONTROL_DT,
+    D4RL_ENVS,
+    KITCHEN,
+    KITCHEN_TASK_ORDER,
+    adroit_task_text,
+    d4rl_task,
+    kitchen_task_text,
+    order_kitchen_tasks,
+)
+from .layout import (
+    ACTION,
+    ADROIT_ACTION_DIMS,
+    ADROIT_OBS_DIMS,
+    KITCHEN_ACTION_DIM,
+    KITCHEN_GYMNASIUM_OBS_DIM,
+    OBS_ENV_STATE,
+    OBS_STATE,
+    Layout,
+    adroit_layout,
+    adroit_state,
+    kitchen_from_gymnasium,
+    kitchen_layout,
+)
+from .writer import DataError, DatasetSummary, Episode, reward_done_success, write_lerobot_dataset
+
+log = logging.getLogger(__name__)
+
+_ADROIT_ID = re.compile(r"^AdroitHand(Pen|Door|Hammer|Relocate)(Sparse)?-v(\d+)$")
+_KITCHEN_ID = re.compile(r"^FrankaKitchen-v(\d+)$")
+SUCCESS_INFO = "success"
+#: source reward conventions --source-reward accepts
+REWARD_CONVENTIONS = ("auto", "d4rl", "gymnasium-robotics-v1")
+
+
+def resolve_data_dir(dataset_dir: str | Path) -> Path:
+    """The ``data/`` folder of a Minari dataset given the dataset folder or the data folder."""
+    d = Path(dataset_dir)
+    if not d.exists():
+        raise DataError("no such folder", file=d)
+    for candidate in (d / "data", d):
+        if (candidate / "metadata.json").is_file():
+            return candidate
+    raise DataError("not a Minari dataset folder (expected data/metadata.json and data/main_data.hdf5)", file=d)
+
+
+def load_dataset(data_dir: Path):
+    """``minari.MinariDataset`` of a local ``data/`` folder; unreadable files become a DataError."""
+    import minari
+
+    try:
+        return minari.MinariDataset(data_dir)
+    except Exception as e:  # minari raises KeyError / ValueError / OSError / JSONDecodeError
+        raise DataError(f"cannot read the Minari dataset: {type(e).__name__}: {e}", file=data_dir) from e
+
+
+def infer_env(env_spec_id: str | None, dataset_id: str | None, *, file=None) -> tuple[str, int | None]:
+    """(env, gymnasium env version or None) from a Minari env_spec id, else from the dataset id."""
+    if env_spec_id:
+        m = _ADROIT_ID.match(env_spec_id)
+        if m:
+            if m.group(2):
+                raise DataError(
+                    f"'{env_spec_id}' is the sparse-reward Adroit env: its rewards cannot be mapped to D4RL's "
+                    "dense reward, so the D4RL scores would not apply", file=file, key="env_spec",
+                )
+            return m.group(1).lower(), int(m.group(3))
+        m = _KITCHEN_ID.match(env_spec_id)
+        if m:
+            return KITCHEN, int(m.group(1))
+    if dataset_id:
+        for token in re.split(r"[/\-]", dataset_id):
+            if token in D4RL_ENVS:
+                return token, None
+    raise DataError(
+        f"cannot tell which env this dataset is for (env_spec id {env_spec_id!r}, dataset id {dataset_id!r}); "
+        f"supported: {', '.join(D4RL_ENVS)} (pass --env to set it)",
+        file=file, key="env_spec",
+    )
+
+
+def source_reward_convention(env: str, env_version: int | None, requested: str) -> str:
+    """The reward convention of the dataset's rewards: ``d4rl`` or ``gymnasium-robotics-v1``."""
+    if requested not in REWARD_CONVENTIONS:
+        raise ValueError(f"--source-reward must be one of {REWARD_CONVENTIONS}, got {requested!r}")
+    if env not in ("door", "hammer", "relocate"):
+        return "d4rl"  # pen and kitchen: gymnasium-robotics equals D4RL
+    if requested != "auto":
+        return requested
+    return "gymnasium-robotics-v1" if env_version in (None, 1) else "d4rl"
+
+
+def hand_to_object_distance(env: str, observations: np.ndarray) -> np.ndarray:
+    """|palm - handle/hammer/ball| read from Adroit observations (N, obs_dim) of door / hammer / relocate."""
+    obs = np.asarray(observations, dtype=np.float64)
+    if env == "door":
+        d = obs[:, -4:-1]  # palm_pos - handle_pos
+    elif env == "relocate":
+        d = obs[:, -9:-6]  # palm_pos - obj_pos
+    elif env == "hammer":
+        d = obs[:, 33:36] - obs[:, 36:39]  # palm_pos - obj_pos
+    else:
+        raise ValueError(f"no hand-to-object term for '{env}'")
+    return np.linalg.norm(d, axis=-1)
+
+
+def to_d4rl_reward(env: str, rewards: np.ndarray, next_observations: np.ndarray, convention: str) -> np.ndarray:
+    """Rewards in D4RL's convention: gymnasium-robotics-v1 door / hammer / relocate rewards minus 0.2 |d|."""
+    rewards = np.asarray(rewards, dtype=np.float64)
+    if convention == "d4rl":
+        return rewards
+    if convention != "gymnasium-robotics-v1":
+        raise ValueError(f"unknown reward convention {convention!r}")
+    return rewards - 0.2 * hand_to_object_distance(env, next_observations)
+
+
+def _kitchen_tasks(dataset) -> tuple[str, ...]:
+    """The subtasks of a kitchen dataset: its ``desired_goal`` keys, else env_spec ``tasks_to_complete``."""
+    space = dataset.observation_space
+    try:
+        return order_kitchen_tasks(space["desired_goal"].spaces.keys())
+    except (KeyError, TypeError, AttributeError):
+        pass
+    spec = dataset.env_spec
+    tasks = (spec.kwargs or {}).get("tasks_to_complete") if spec is not None else None
+    return order_kitchen_tasks(tasks if tasks else KITCHEN_TASK_ORDER)  # FrankaKitchen-v1's default: all 7
+
+
+class _EpisodeReader:
+    """Validates one Minari episode and maps it to a LeRobot :class:`Episode`."""
+
+    def __init__(self, env: str, data_file: Path, convention: str, has_success: bool, task: str):
+        self.env, self.file, self.convention, self.has_success, self.task = (
+            env, data_file, convention, has_success, task,
+        )
+        if env == KITCHEN:
+            self.obs_dim, self.act_dim = KITCHEN_GYMNASIUM_OBS_DIM, KITCHEN_ACTION_DIM
+        else:
+            self.obs_dim, self.act_dim = ADROIT_OBS_DIMS[env], ADROIT_ACTION_DIMS[env]
+
+    def _err(self, message: str, key: str, ep) -> DataError:
+        return DataError(message, file=self.file, key=key, episode=ep)
+
+    def observations(self, ep) -> np.ndarray:
+        obs = ep.observations
+        key = "observations"
+        if self.env == KITCHEN:
+            if not isinstance(obs, dict) or "observation" not in obs:
+                raise self._err("kitchen observations must be a dict with an 'observation' entry", key, ep.id)
+            obs, key = obs["observation"], "observations/observation"
+        obs = np.asarray(obs)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise self._err(f"'{self.env}' observations must have shape (T+1, {self.obs_dim}), got {obs.shape}",
+                            key, ep.id)
+        return obs
+
+    def success(self, ep, n: int) -> np.ndarray | None:
+        if not self.has_success:
+            return None
+        infos = ep.infos or {}
+        if SUCCESS_INFO not in infos:
+            raise self._err("infos/success is missing here but present in the first episode", "infos/success", ep.id)
+        s = np.asarray(infos[SUCCESS_INFO]).reshape(-1)
+        if len(s) == n + 1:  # Minari records the reset info too
+            s = s[1:]
+        if len(s) != n:
+            raise self._err(f"ragged episode: {len(s)} success flags for {n} steps", "infos/success", ep.id)
+        return s != 0
+
+    def episode(self, ep) -> Episode:
+        rewards = np.asarray(ep.rewards, dtype=np.float64).reshape(-1)
+        n = len(rewards)
+        if n == 0:
+            raise self._err("empty episode (0 steps)", "rewards", ep.id)
+        obs = self.observations(ep)
+        actions = np.asarray(ep.actions)
+        terminations = np.asarray(ep.terminations).reshape(-1)
+        truncations = np.asarray(ep.truncations).reshape(-1)
+        obs_key = "observations/observation" if self.env == KITCHEN else "observations"
+        lengths = {obs_key: (len(obs), n + 1), "actions": (len(actions), n),
+                   "terminations": (len(terminations), n), "truncations": (len(truncations), n)}
+        for key, (got, want) in lengths.items():
+            if got != want:
+                raise self._err(f"ragged episode: {got} rows, expected {want} for {n} steps", key, ep.id)
+        if actions.ndim != 2 or actions.shape[1] != self.act_dim:
+            raise self._err(f"wrong action dimension: '{self.env}' actions have {self.act_dim} dims, got shape "
+                            f"{actions.shape}", "actions", ep.id)
+        for key, arr in ((obs_key, obs), ("actions", actions), ("rewards", rewards)):
+            flat = np.asarray(arr, dtype=np.float64).reshape(len(arr), -1)
+            bad = np.flatnonzero(~np.isfinite(flat).all(axis=1))
+            if bad.size:
+                raise self._err(f"non-finite value (NaN/inf) at step {int(bad[0])}", key, ep.id)
+        if self.env == KITCHEN:
+            state, env_state = kitchen_from_gymnasium(obs[:-1])
+            frames = {OBS_STATE: state, OBS_ENV_STATE: env_state}
+        else:
+            frames = {OBS_STATE: adroit_state(obs[:-1], self.env)}
+            rewards = to_d4rl_reward(self.env, rewards, obs[1:], self.convention) if self.env in (
+                "door", "hammer", "relocate") else rewards
+        frames[ACTION] = actions.astype(np.float32)
+        frames.update(reward_done_success(rewards, bool(terminations[-1]), self.success(ep, n)))
+        return Episode(frames=frames, task=self.task, source_id=ep.id)
+
+
+def minari_layout(env: str, has_success: bool) -> Layout:
+    base = kitchen_layout() if env == KITCHEN else adroit_layout(env)
+    return dataclasses.replace(base, has_success=has_success)
+
+
+def convert(
+    dataset_dir: str | Path,
+    *,
+    repo_id: str,
+    root: str | Path,
+    env: str | None = None,
+    source_reward: str = "auto",
+    overwrite: bool = False,
+) -> DatasetSummary:
+    """Convert a local Minari dataset to a LeRobotDataset at ``root`` (atomically)."""
+    data_dir = resolve_data_dir(dataset_dir)
+    data_file = data_dir / "main_data.hdf5"
+    dataset = load_dataset(data_dir)
+    spec_id = dataset.env_spec.id if dataset.env_spec is not None else None
+    inferred, version = infer_env(spec_id, dataset.id, file=data_dir / "metadata.json")
+    if env is None:
+        env = inferred
+    elif env not in D4RL_ENVS:
+        raise DataError(f"unknown env '{env}'; supported: {', '.join(D4RL_ENVS)}", file=data_dir)
+    n_episodes = dataset.total_episodes
+    if n_episodes == 0:
+        raise DataError("the dataset holds no episodes", file=data_file)
+    try:
+        first = next(dataset.iterate_episodes([dataset.episode_indices[0]]))
+    except Exception as e:
+        raise DataError(f"cannot read episodes (truncated or corrupt file?): {type(e).__name__}: {e}",
+                        file=data_file) from e
+    has_success = env in ADROIT_TASKS and SUCCESS_INFO in (first.infos or {})
+    convention = source_reward_convention(env, version, source_reward)
+    tasks = _kitchen_tasks(dataset) if env == KITCHEN else ()
+    task = kitchen_task_text(tasks) if env == KITCHEN else adroit_task_text(env)
+    reader = _EpisodeReader(env, data_file, convention, has_success, task)
+
+    def episodes() -> Iterator[Episode]:
+        it = dataset.iterate_episodes()
+        while True:
+            try:
+                ep = next(it)
+            except StopIteration:
+                return
+            except Exception as e:
+                raise DataError(f"cannot read an episode (truncated or corrupt file?): {type(e).__name__}: {e}",
+                                file=data_file) from e
+            yield reader.episode(ep)
+
+    spec = d4rl_task(env)
+    meta = {
+        "source_format": "minari",
+        "source_dir": str(data_dir.parent.resolve()),
+        "dataset_id": dataset.id,
+        "env_spec_id": spec_id,
+        "minari_version": dataset.minari_version,
+        "env": env,
+        "suite": spec.suite,
+        "gym_id": spec.gym_id,
+        "ref_min_score": spec.ref_min_score,
+        "ref_max_score": spec.ref_max_score,
+        "max_episode_steps": spec.max_episode_steps,
+        "fps": spec.fps,
+        "control_dt": CONTROL_DT[spec.suite],
+        "reward_convention": "d4rl",
+        "source_reward_convention": convention,
+        "has_success": has_success,
+        "minari_ref_scores": {
+            k: dataset.storage.metadata[k] for k in ("ref_min_score", "ref_max_score")
+            if k in dataset.storage.metadata
+        },
+    }
+    if env == KITCHEN:
+        meta["kitchen_tasks"] = list(tasks)
+    if convention != "d4rl":
+        log.warning("%s: rewards of %s are gymnasium-robotics v1's; converted to D4RL's convention",
+                    data_dir, spec_id or env)
+    return write_lerobot_dataset(
+        episodes(),
+        repo_id=repo_id,
+        root=root,
+        fps=spec.fps,
+        layout=minari_layout(env, has_success),
+        overwrite=overwrite,
+        robot_type="adroit_hand" if spec.suite == "adroit" else "franka_panda",
+        gralp_meta=meta,
+        source=data_file,
+        total=n_episodes,
+        desc=f"minari {env}",
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataset_dir", help="local Minari dataset folder (<name>-vN holding data/) or its data/")
+    parser.add_argument("--env", default=None,
+                        help=f"override the env inferred from the dataset ({'|'.join(D4RL_ENVS)})")
+    parser.add_argument("--source-reward", default="auto", choices=REWARD_CONVENTIONS,
+                        help="reward convention of the dataset's Adroit door/hammer/relocate rewards "
+                             "(auto: *-v1 env ids are gymnasium-robotics v1's, *-v2 are D4RL's)")
+
+
+def run(args: argparse.Namespace) -> DatasetSummary:
+    return convert(args.dataset_dir, repo_id=args.repo_id, root=args.root, env=args.env,
+                   source_reward=args.source_reward, overwrite=args.overwrite)

@@ -1,0 +1,474 @@
+"""D4RL hdf5 and Minari converters: round trips against fixtures from real gymnasium-robotics rollouts,
+episode boundaries, metadata, every bad-input class, the kill-mid-write case, and GRALP-style batches."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from conftest import REPO_ROOT, subprocess_env
+from lerobot_gralp.data import d4rl as d4rl_conv
+from lerobot_gralp.data import minari as minari_conv
+from lerobot_gralp.data.layout import KITCHEN_TASK_TEXT
+from lerobot_gralp.data.writer import DataError, read_gralp_meta
+from lerobot_gralp.envs.d4rl_specs import TASKS
+
+BIN = Path(sys.executable).parent
+
+
+def _load_maker():
+    path = REPO_ROOT / "tests" / "fixtures" / "make_d4rl_fixtures.py"
+    spec = importlib.util.spec_from_file_location("make_d4rl_fixtures", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def fx(generated_dir) -> Path:
+    return _load_maker().ensure_fixtures(generated_dir / "d4rl")
+
+
+@pytest.fixture(scope="session")
+def manifest(fx) -> dict:
+    return json.loads((fx / "manifest.json").read_text())
+
+
+def minari_dir(fx: Path, env: str) -> Path:
+    return fx / "minari" / "gralp-test" / env / "random-v0"
+
+
+def load(root: Path, repo_id: str = "local/test", **kwargs):
+    from lerobot.datasets import LeRobotDataset
+
+    return LeRobotDataset(repo_id, root=root, **kwargs)
+
+
+def column(ds, key: str) -> np.ndarray:
+    return np.asarray(ds.hf_dataset.with_format("numpy")[key])
+
+
+def episode_lengths(ds) -> list[int]:
+    return [int(x) for x in ds.meta.episodes["length"]]
+
+
+def h5_arrays(path: Path) -> dict[str, np.ndarray]:
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda k, v: out.__setitem__(k, v[()]) if isinstance(v, h5py.Dataset) else None)
+    return out
+
+
+def rewrite(src: Path, dst: Path, **changes) -> Path:
+    """Copy a D4RL file, replacing (array) or deleting (None) top-level datasets."""
+    arrays = h5_arrays(src)
+    with h5py.File(dst, "w") as f:
+        for k, v in arrays.items():
+            if k in changes:
+                continue
+            f.create_dataset(k, data=v)
+        for k, v in changes.items():
+            if v is not None:
+                f.create_dataset(k, data=v)
+    return dst
+
+
+# ----------------------------------------------------------------------------------------------
+# D4RL hdf5 round trips
+# ----------------------------------------------------------------------------------------------
+def test_pen_round_trip(fx, manifest, tmp_path):
+    src = h5_arrays(fx / "d4rl" / "pen.hdf5")
+    summary = d4rl_conv.convert(fx / "d4rl" / "pen.hdf5", "pen", repo_id="local/pen", root=tmp_path / "pen")
+    assert (summary.episodes, summary.frames, summary.fps) == (3, len(src["observations"]), 100)
+    ds = load(tmp_path / "pen", "local/pen")
+    assert ds.fps == TASKS["pen"].fps == 100
+    assert set(ds.meta.features) >= {"observation.state", "action", "next.reward", "next.done"}
+    assert "next.success" not in ds.meta.features  # D4RL's Adroit files do not record goal_achieved
+    assert tuple(ds.meta.features["observation.state"]["shape"]) == (45,)
+    np.testing.assert_array_equal(column(ds, "observation.state"), src["observations"].astype(np.float32))
+    np.testing.assert_array_equal(column(ds, "action"), src["actions"])
+    np.testing.assert_array_equal(column(ds, "next.reward").reshape(-1), src["rewards"])
+    # episode boundaries on terminals / timeouts: 20-step time-out, the pen drop, 15-step time-out
+    assert episode_lengths(ds) == manifest["d4rl"]["pen"]["lengths"]
+    ends = np.flatnonzero(src["terminals"] | src["timeouts"])
+    assert episode_lengths(ds) == list(np.diff(np.concatenate([[-1], ends])))
+    done = column(ds, "next.done").reshape(-1)
+    assert np.flatnonzero(done).tolist() == np.flatnonzero(src["terminals"]).tolist()
+    assert manifest["d4rl"]["pen"]["terminated"] == [False, True, False]
+    assert set(column(ds, "task_index").tolist()) == {0}
+    meta = read_gralp_meta(tmp_path / "pen")
+    assert (meta["env"], meta["gym_id"], meta["fps"]) == ("pen", "AdroitHandPen-v1", 100)
+    assert (meta["ref_min_score"], meta["ref_max_score"]) == (96.262799, 3076.8331017826877)
+    assert meta["episode_ends"] == {"terminal": 1, "timeout": 2, "unfinished_kept_as_timeout": 0}
+    assert meta["source_metadata"] == {"algorithm": "random", "policy/nonlinearity": "none"}
+
+
+def test_door_goal_achieved_becomes_next_success(fx, tmp_path):
+    src = h5_arrays(fx / "d4rl" / "door.hdf5")
+    d4rl_conv.convert(fx / "d4rl" / "door.hdf5", "door", repo_id="local/door", root=tmp_path / "door")
+    ds = load(tmp_path / "door", "local/door")
+    assert "next.success" in ds.meta.features
+    success = column(ds, "next.success").reshape(-1)
+    np.testing.assert_array_equal(success, src["infos/goal_achieved"])
+    assert success.any() and not success.all()  # the second episode starts with the door open
+    assert read_gralp_meta(tmp_path / "door")["has_success"] is True
+
+
+def test_kitchen_60_dim_round_trip(fx, manifest, tmp_path):
+    src = h5_arrays(fx / "d4rl" / "kitchen.hdf5")
+    assert src["observations"].shape[1] == 60 and "timeouts" not in src and src["terminals"].dtype == np.float32
+    d4rl_conv.convert(fx / "d4rl" / "kitchen.hdf5", "kitchen", repo_id="local/k", root=tmp_path / "k")
+    ds = load(tmp_path / "k", "local/k")
+    assert ds.fps == 12
+    np.testing.assert_array_equal(column(ds, "observation.state"), src["observations"][:, :9])
+    np.testing.assert_array_equal(column(ds, "observation.environment_state"), src["observations"][:, 9:30])
+    np.testing.assert_array_equal(column(ds, "next.reward").reshape(-1), src["rewards"])
+    assert src["rewards"].max() == 1.0  # the microwave-open episode
+    assert episode_lengths(ds) == manifest["d4rl"]["kitchen"]["lengths"]
+    done = column(ds, "next.done").reshape(-1)
+    assert np.flatnonzero(done).tolist() == np.flatnonzero(src["terminals"]).tolist()
+    assert ds.meta.tasks.index.tolist() == [KITCHEN_TASK_TEXT]
+    meta = read_gralp_meta(tmp_path / "k")
+    assert meta["kitchen_tasks"] == ["microwave", "kettle", "light switch", "slide cabinet"]
+    assert (meta["ref_min_score"], meta["ref_max_score"], meta["file_has_timeouts"]) == (0.0, 4.0, False)
+
+
+def test_trailing_frames_are_kept_as_a_timeout_episode(fx, tmp_path):
+    src = h5_arrays(fx / "d4rl" / "pen.hdf5")
+    timeouts = src["timeouts"].copy()
+    timeouts[-1] = False  # the file now ends mid-episode, as D4RL's *-cloned files do
+    path = rewrite(fx / "d4rl" / "pen.hdf5", tmp_path / "cut.hdf5", timeouts=timeouts)
+    d4rl_conv.convert(path, "pen", repo_id="local/cut", root=tmp_path / "cut")
+    ds = load(tmp_path / "cut", "local/cut")
+    assert episode_lengths(ds) == [20, 41, 15]
+    assert not column(ds, "next.done").reshape(-1)[-1]
+    assert read_gralp_meta(tmp_path / "cut")["episode_ends"]["unfinished_kept_as_timeout"] == 1
+
+
+def test_split_episodes_terminal_wins_and_trailing():
+    term = np.array([0, 1, 0, 0, 1, 0, 0], bool)
+    tout = np.array([0, 1, 0, 1, 0, 0, 0], bool)
+    spans = d4rl_conv.split_episodes(term, tout)
+    assert [(s.start, s.stop, s.terminal, s.unfinished) for s in spans] == [
+        (0, 2, True, False), (2, 4, False, False), (4, 5, True, False), (5, 7, False, True)]
+
+
+def test_gralp_training_batch_with_horizon_deltas(fx, tmp_path):
+    """A GRALP-style batch: observation window -24..8, actions -24..7, rewards 0..7 (H = 8)."""
+    d4rl_conv.convert(fx / "d4rl" / "kitchen.hdf5", "kitchen", repo_id="local/k", root=tmp_path / "k")
+    fps = 12
+    delta = {
+        "observation.state": [i / fps for i in range(-24, 9)],
+        "observation.environment_state": [i / fps for i in range(-24, 9)],
+        "action": [i / fps for i in range(-24, 8)],
+        "next.reward": [i / fps for i in range(0, 8)],
+    }
+    ds = load(tmp_path / "k", "local/k", delta_timestamps=delta)
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4, shuffle=True)))
+    assert batch["observation.state"].shape == (4, 33, 9)
+    assert batch["observation.environment_state"].shape == (4, 33, 21)
+    assert batch["action"].shape == (4, 32, 9)
+    assert batch["next.reward"].shape[:2] == (4, 8)
+    for key in delta:
+        assert batch[f"{key}_is_pad"].shape == batch[key].shape[:2]
+        assert batch[f"{key}_is_pad"].any()  # 10- and 12-frame episodes: the windows are padded
+
+
+def test_pen_batch_loads(fx, tmp_path):
+    d4rl_conv.convert(fx / "d4rl" / "pen.hdf5", "pen", repo_id="local/pen", root=tmp_path / "pen")
+    delta = {"observation.state": [i / 100 for i in range(-24, 9)], "action": [i / 100 for i in range(-24, 8)],
+             "next.reward": [i / 100 for i in range(0, 8)]}
+    ds = load(tmp_path / "pen", "local/pen", delta_timestamps=delta)
+    item = ds[30]  # inside the 41-step episode
+    assert item["observation.state"].shape == (33, 45) and item["action"].shape == (32, 24)
+    assert not item["observation.state_is_pad"][24:].any()
+
+
+# ----------------------------------------------------------------------------------------------
+# Minari round trips
+# ----------------------------------------------------------------------------------------------
+def _minari_episodes(path: Path):
+    import minari
+
+    return list(minari.MinariDataset(path / "data").iterate_episodes())
+
+
+def test_minari_pen_round_trip(fx, manifest, tmp_path):
+    eps = _minari_episodes(minari_dir(fx, "pen"))
+    minari_conv.convert(minari_dir(fx, "pen"), repo_id="local/mp", root=tmp_path / "mp")
+    ds = load(tmp_path / "mp", "local/mp")
+    assert ds.fps == 100 and episode_lengths(ds) == manifest["minari"]["lengths"]["pen"]
+    np.testing.assert_array_equal(column(ds, "observation.state"),
+                                  np.concatenate([e.observations[:-1] for e in eps]).astype(np.float32))
+    np.testing.assert_array_equal(column(ds, "action"), np.concatenate([e.actions for e in eps]))
+    np.testing.assert_allclose(column(ds, "next.reward").reshape(-1),
+                               np.concatenate([e.rewards for e in eps]).astype(np.float32))
+    np.testing.assert_array_equal(column(ds, "next.success").reshape(-1),
+                                  np.concatenate([e.infos["success"][1:] for e in eps]))
+    assert not column(ds, "next.done").any()  # both episodes were truncated, not terminated
+    meta = read_gralp_meta(tmp_path / "mp")
+    assert (meta["env"], meta["env_spec_id"], meta["source_reward_convention"]) == ("pen", "AdroitHandPen-v1", "d4rl")
+    assert meta["minari_ref_scores"] == {"ref_min_score": 96.262799, "ref_max_score": 3076.8331017826877}
+
+
+def test_minari_door_rewards_become_d4rl_rewards(fx, tmp_path):
+    """gymnasium-robotics v1 door rewards, corrected from the next observation, equal D4RL's reward
+    recomputed from the simulator when the same seeds and actions are replayed in the D4RL env."""
+    from lerobot_gralp.envs.d4rl_envs import AdroitD4RLEnv
+
+    eps = _minari_episodes(minari_dir(fx, "door"))
+    minari_conv.convert(minari_dir(fx, "door"), repo_id="local/md", root=tmp_path / "md")
+    ds = load(tmp_path / "md", "local/md")
+    converted = column(ds, "next.reward").reshape(-1)
+    env = AdroitD4RLEnv("door", render_mode=None)
+    replayed = []
+    seeds = [20, 21]  # the fixture's episode seeds
+    for ep, seed in zip(eps, seeds, strict=True):
+        obs, _ = env.reset(seed=seed)
+        np.testing.assert_allclose(obs["agent_pos"], ep.observations[0].astype(np.float32))
+        for a in ep.actions:
+            replayed.append(env.step(a)[1])
+    env.close()
+    np.testing.assert_allclose(converted, np.asarray(replayed, np.float32), rtol=1e-5, atol=1e-5)
+    raw = np.concatenate([e.rewards for e in eps])
+    assert np.all(converted < raw - 1e-3)  # v1 added +0.1|palm - handle| where D4RL subtracts it
+    assert read_gralp_meta(tmp_path / "md")["source_reward_convention"] == "gymnasium-robotics-v1"
+
+
+def test_minari_kitchen_dict_observations(fx, manifest, tmp_path):
+    eps = _minari_episodes(minari_dir(fx, "kitchen"))
+    minari_conv.convert(minari_dir(fx, "kitchen") / "data", repo_id="local/mk", root=tmp_path / "mk")
+    ds = load(tmp_path / "mk", "local/mk")
+    obs59 = np.concatenate([e.observations["observation"][:-1] for e in eps])
+    assert obs59.shape[1] == 59
+    np.testing.assert_array_equal(column(ds, "observation.state"), obs59[:, :9].astype(np.float32))
+    np.testing.assert_array_equal(column(ds, "observation.environment_state"), obs59[:, 18:39].astype(np.float32))
+    assert episode_lengths(ds) == manifest["minari"]["lengths"]["kitchen"]
+    assert ds.fps == 12 and "next.success" not in ds.meta.features
+    assert ds.meta.tasks.index.tolist() == [KITCHEN_TASK_TEXT]
+    assert read_gralp_meta(tmp_path / "mk")["kitchen_tasks"] == ["microwave", "kettle", "light switch", "slide cabinet"]
+
+
+def test_minari_env_inference():
+    assert minari_conv.infer_env("AdroitHandRelocate-v1", "x")[0] == "relocate"
+    assert minari_conv.infer_env("AdroitHandHammer-v2", None) == ("hammer", 2)
+    assert minari_conv.infer_env("FrankaKitchen-v1", "D4RL/kitchen/mixed-v2") == ("kitchen", 1)
+    assert minari_conv.infer_env(None, "D4RL/door/expert-v2") == ("door", None)
+    assert minari_conv.infer_env(None, "pen-human-v1") == ("pen", None)
+    with pytest.raises(DataError, match="cannot tell which env"):
+        minari_conv.infer_env("HalfCheetah-v5", "mujoco/halfcheetah/expert-v0")
+    with pytest.raises(DataError, match="sparse-reward"):
+        minari_conv.infer_env("AdroitHandPenSparse-v1", None)
+    assert minari_conv.source_reward_convention("door", 1, "auto") == "gymnasium-robotics-v1"
+    assert minari_conv.source_reward_convention("door", 2, "auto") == "d4rl"
+    assert minari_conv.source_reward_convention("pen", 1, "gymnasium-robotics-v1") == "d4rl"
+
+
+# ----------------------------------------------------------------------------------------------
+# Bad inputs: each its own DataError naming file, key and episode
+# ----------------------------------------------------------------------------------------------
+def _bad_pen(fx, tmp_path, **changes) -> Path:
+    return rewrite(fx / "d4rl" / "pen.hdf5", tmp_path / "bad.hdf5", **changes)
+
+
+def _convert_err(path, env, tmp_path) -> str:
+    with pytest.raises(DataError) as info:
+        d4rl_conv.convert(path, env, repo_id="local/bad", root=tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    return str(info.value)
+
+
+def test_missing_key(fx, tmp_path):
+    msg = _convert_err(_bad_pen(fx, tmp_path, rewards=None), "pen", tmp_path)
+    assert "bad.hdf5" in msg and "key 'rewards'" in msg and "missing" in msg
+
+
+def test_ragged_lengths(fx, tmp_path):
+    src = h5_arrays(fx / "d4rl" / "pen.hdf5")
+    msg = _convert_err(_bad_pen(fx, tmp_path, actions=src["actions"][:-3]), "pen", tmp_path)
+    assert "key 'actions'" in msg and "ragged" in msg
+
+
+@pytest.mark.parametrize("key,value", [("observations", np.nan), ("rewards", np.inf)])
+def test_non_finite_values(fx, tmp_path, key, value):
+    src = h5_arrays(fx / "d4rl" / "pen.hdf5")
+    arr = src[key].copy()
+    arr[25] = value  # row 25: frame 5 of episode 1
+    msg = _convert_err(_bad_pen(fx, tmp_path, **{key: arr}), "pen", tmp_path)
+    assert f"key '{key}'" in msg and "episode 1" in msg and "NaN/inf" in msg and "frame 5" in msg
+
+
+def test_empty_file(fx, tmp_path):
+    src = h5_arrays(fx / "d4rl" / "pen.hdf5")
+    empty = {k: src[k][:0] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    msg = _convert_err(_bad_pen(fx, tmp_path, **empty), "pen", tmp_path)
+    assert "no frames" in msg and "key 'observations'" in msg
+
+
+def test_wrong_action_dimension(fx, tmp_path):
+    src = h5_arrays(fx / "d4rl" / "pen.hdf5")
+    msg = _convert_err(_bad_pen(fx, tmp_path, actions=src["actions"][:, :20]), "pen", tmp_path)
+    assert "wrong action dimension" in msg and "key 'actions'" in msg
+
+
+def test_wrong_observation_dimension(fx, tmp_path):
+    msg = _convert_err(fx / "d4rl" / "pen.hdf5", "hammer", tmp_path)  # a pen file declared as hammer
+    assert "key 'observations'" in msg and "(N, 46)" in msg
+
+
+def test_unknown_env_name(fx, tmp_path):
+    msg = _convert_err(fx / "d4rl" / "pen.hdf5", "walker2d", tmp_path)
+    assert "unknown env 'walker2d'" in msg and "pen.hdf5" in msg
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage"])
+def test_truncated_or_corrupt_hdf5(fx, tmp_path, damage):
+    data = (fx / "d4rl" / "pen.hdf5").read_bytes()
+    bad = tmp_path / "bad.hdf5"
+    bad.write_bytes(data[: len(data) // 2] if damage == "truncate" else os.urandom(4096))
+    msg = _convert_err(bad, "pen", tmp_path)
+    assert "bad.hdf5" in msg and ("truncated or corrupt" in msg)
+
+
+def test_minari_not_a_dataset_folder(tmp_path):
+    with pytest.raises(DataError, match="not a Minari dataset folder"):
+        minari_conv.convert(tmp_path, repo_id="local/x", root=tmp_path / "out")
+
+
+def _copy_minari(fx, tmp_path, env) -> Path:
+    dst = tmp_path / env
+    shutil.copytree(minari_dir(fx, env), dst)
+    return dst
+
+
+def test_minari_unknown_env(fx, tmp_path):
+    d = _copy_minari(fx, tmp_path, "pen")
+    meta_path = d / "data" / "metadata.json"
+    meta = json.loads(meta_path.read_text())
+    meta["env_spec"] = meta["env_spec"].replace("AdroitHandPen-v1", "HalfCheetah-v5")
+    meta["dataset_id"] = "mujoco/halfcheetah/random-v0"
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(DataError, match="cannot tell which env") as info:
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out")
+    assert "metadata.json" in str(info.value)
+
+
+def _edit_minari_episode(d: Path, episode: int, key: str, fn) -> None:
+    with h5py.File(d / "data" / "main_data.hdf5", "a") as f:
+        grp = f[f"episode_{episode}"]
+        value = fn(grp[key][()])
+        del grp[key]
+        grp.create_dataset(key, data=value)
+
+
+def test_minari_ragged_episode(fx, tmp_path):
+    d = _copy_minari(fx, tmp_path, "pen")
+    _edit_minari_episode(d, 1, "actions", lambda a: a[:-2])
+    with pytest.raises(DataError) as info:
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out")
+    msg = str(info.value)
+    assert "main_data.hdf5" in msg and "key 'actions'" in msg and "episode 1" in msg and "ragged" in msg
+    assert not (tmp_path / "out").exists()
+
+
+def test_minari_nan_observation(fx, tmp_path):
+    d = _copy_minari(fx, tmp_path, "pen")
+
+    def poison(obs):
+        obs = obs.copy()
+        obs[3, 0] = np.nan
+        return obs
+
+    _edit_minari_episode(d, 1, "observations", poison)
+    with pytest.raises(DataError) as info:
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out")
+    msg = str(info.value)
+    assert "key 'observations'" in msg and "episode 1" in msg and "NaN/inf" in msg and "step 3" in msg
+
+
+def test_minari_empty_episode(fx, tmp_path):
+    d = _copy_minari(fx, tmp_path, "pen")
+    for key, keep in (("observations", 1), ("actions", 0), ("rewards", 0), ("terminations", 0), ("truncations", 0)):
+        _edit_minari_episode(d, 1, key, lambda a, keep=keep: a[:keep])
+    with pytest.raises(DataError, match="empty episode") as info:
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out")
+    assert "episode 1" in str(info.value) and not (tmp_path / "out").exists()
+
+
+def test_minari_wrong_action_dimension(fx, tmp_path):
+    d = _copy_minari(fx, tmp_path, "pen")
+    _edit_minari_episode(d, 0, "actions", lambda a: a[:, :20])
+    with pytest.raises(DataError, match="wrong action dimension") as info:
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out")
+    assert "key 'actions'" in str(info.value) and "episode 0" in str(info.value)
+
+
+def test_minari_truncated_hdf5(fx, tmp_path):
+    d = _copy_minari(fx, tmp_path, "pen")
+    data_file = d / "data" / "main_data.hdf5"
+    data = data_file.read_bytes()
+    data_file.write_bytes(data[: len(data) // 3])
+    with pytest.raises(DataError, match="truncated or corrupt") as info:
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out")
+    assert "data" in str(info.value)
+
+
+# ----------------------------------------------------------------------------------------------
+# The console script
+# ----------------------------------------------------------------------------------------------
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / "gralp-convert"), *args], env=subprocess_env(), capture_output=True,
+                          text=True, timeout=300, cwd=REPO_ROOT)
+
+
+def test_cli_convert_summary_errors_and_overwrite(fx, tmp_path):
+    out = tmp_path / "pen"
+    ok = _cli("d4rl", str(fx / "d4rl" / "pen.hdf5"), "--env", "pen", "--repo-id", "local/pen", "--root", str(out))
+    assert ok.returncode == 0, ok.stderr
+    assert "wrote 3 episodes, 76 frames at 100 fps" in ok.stdout
+    again = _cli("d4rl", str(fx / "d4rl" / "pen.hdf5"), "--env", "pen", "--repo-id", "local/pen", "--root", str(out))
+    assert again.returncode == 2 and "already exists" in again.stderr
+    bad = _cli("d4rl", str(fx / "d4rl" / "pen.hdf5"), "--env", "antmaze", "--repo-id", "local/x",
+               "--root", str(tmp_path / "x"))
+    assert bad.returncode == 2 and "unknown env 'antmaze'" in bad.stderr and not (tmp_path / "x").exists()
+    m = _cli("minari", str(minari_dir(fx, "kitchen")), "--repo-id", "local/mk", "--root", str(tmp_path / "mk"))
+    assert m.returncode == 0, m.stderr
+    assert "at 12 fps" in m.stdout and "observation.environment_state" in m.stdout
+
+
+def test_kill_mid_write_leaves_nothing_at_root(fx, tmp_path):
+    src = h5_arrays(fx / "d4rl" / "pen.hdf5")
+    big = tmp_path / "big.hdf5"
+    with h5py.File(big, "w") as f:  # 40 copies of the fixture's episodes: about 10 s of writing
+        for k in ("observations", "actions", "rewards", "terminals", "timeouts"):
+            f.create_dataset(k, data=np.concatenate([src[k]] * 40))
+    root = tmp_path / "out" / "big"
+    proc = subprocess.Popen([str(BIN / "gralp-convert"), "d4rl", str(big), "--env", "pen", "--repo-id", "local/big",
+                             "--root", str(root)], env=subprocess_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, cwd=REPO_ROOT)
+    partial = None
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        found = list((tmp_path / "out").glob(".big.partial-*")) if (tmp_path / "out").exists() else []
+        if found and any(p.is_file() for p in found[0].rglob("*.parquet")):
+            partial = found[0]
+            break
+        time.sleep(0.1)
+    assert partial is not None, "the converter never started writing"
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    assert not root.exists()
