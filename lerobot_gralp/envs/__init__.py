@@ -3,3 +3,7 @@
 Each config module must stay light to import (no simulator import at module level): the gym env
 classes are imported inside ``create_envs``.
 """
+
+from .adroit import AdroitEnvConfig  # noqa: F401
+from .kitchen import KitchenEnvConfig  # noqa: F401
+from .robosuite import RobosuiteEnvConfig  # noqa: F401

@@ -1,0 +1,191 @@
+"""``gralp-convert robomimic LOW_DIM.hdf5``: a robomimic (0.3) low-dim dataset -> LeRobotDataset.
+
+    gralp-convert robomimic low_dim.hdf5 --repo-id local/can --root OUT [--filter-key train] [--task TEXT]
+        [--keep-after-success]
+
+Input layout (robomimic ``dataset_states_to_obs.py`` / ``EnvRobosuite``): ``data`` attrs ``total`` and
+``env_args`` (JSON: ``env_name``, ``type`` (1 = RoboSuite), ``env_kwargs`` with ``control_freq``, default
+20, and ``reward_scale``, default 1); groups ``data/demo_<i>`` with datasets ``actions`` (T x 7), ``rewards``
+(T,), ``dones`` (T,), ``states`` and ``obs/<key>``; filter keys ``mask/<name>`` = byte strings of demo names.
+Demos are sorted by ``int(name[5:])``, as robomimic does.
+
+Mapping (the shared layout, :mod:`lerobot_gralp.data.layout`): ``observation.state`` = ``obs/robot0_eef_pos``
++ ``obs/robot0_eef_quat`` + ``obs/robot0_gripper_qpos``; ``observation.environment_state`` = ``obs/object``
+(RoboSuite's ``object-state``); ``action`` = ``actions``; ``next.reward`` = ``rewards`` (the file's own
+reward). ``next.success`` is the RoboSuite task reward's success level: ``rewards >= reward_scale`` (RoboSuite
+gives exactly ``reward_scale`` on success, sparse or shaped, and less otherwise). Episodes end at the first
+success (``next.done`` True), as the eval env terminates there; ``--keep-after-success`` keeps every frame
+(then ``next.done`` is True on the last frame when it is a success frame).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import robosuite_common as rc
+from .layout import (
+    ACTION,
+    OBS_ENV_STATE,
+    OBS_STATE,
+    ROBOMIMIC_OBJECT_KEY,
+    ROBOSUITE_ACTION_DIM,
+    ROBOSUITE_OBJECT_DIMS,
+    ROBOSUITE_STATE_DIMS,
+    ROBOSUITE_STATE_KEYS,
+    robosuite_environment_state,
+    robosuite_layout,
+    robosuite_state,
+)
+from .writer import DataError, DatasetSummary, Episode, reward_done_success, write_lerobot_dataset
+
+ROBOSUITE_ENV_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", metavar="LOW_DIM.hdf5", help="robomimic low-dim hdf5")
+    parser.add_argument("--filter-key", default=None, help="convert only the demos of mask/<KEY> (e.g. train)")
+    parser.add_argument("--task", default=None, help="task string stored with every frame (default per env)")
+    parser.add_argument("--keep-after-success", action="store_true",
+                        help="keep the frames after the first success (default: the episode ends there)")
+
+
+@dataclass
+class RobomimicFile:
+    path: Path
+    task: str
+    control_freq: int
+    reward_scale: float
+    robot: str
+    demos: list[str]
+    env_args: dict
+
+
+def read_robomimic_file(path: str | Path, filter_key: str | None = None) -> RobomimicFile:
+    """Open ``path``, read ``env_args`` and the (filtered) demo list; raises :class:`DataError`."""
+    path = Path(path)
+    with rc.open_hdf5(path) as f:
+        data = rc.hdf5_group(f, "data", file=path)
+        env_args = rc.read_attr(data, "env_args", file=path, json_value=True)
+        if not isinstance(env_args, dict) or "env_name" not in env_args:
+            raise DataError("expected a JSON object with 'env_name'", file=path, key="data.attrs['env_args']")
+        env_name = env_args["env_name"]
+        if env_args.get("type", ROBOSUITE_ENV_TYPE) != ROBOSUITE_ENV_TYPE:
+            raise DataError(f"env type {env_args.get('type')} is not RoboSuite ({ROBOSUITE_ENV_TYPE})", file=path,
+                            key="data.attrs['env_args']")
+        if env_name not in rc.TASKS:
+            raise DataError(f"unknown env '{env_name}'; supported: {list(rc.TASKS)}", file=path,
+                            key="data.attrs['env_args']")
+        kwargs = env_args.get("env_kwargs", {}) or {}
+        if filter_key is not None:
+            masks = f.get("mask")
+            if masks is None or filter_key not in masks:
+                available = sorted(masks.keys()) if masks is not None else []
+                raise DataError(f"no filter key '{filter_key}' (available: {available})", file=path,
+                                key=f"mask/{filter_key}")
+            names = rc.read_array(masks, filter_key, file=path, finite=False).tolist()
+            demos = rc.demo_names(names, file=path, key=f"mask/{filter_key}")
+            missing = [d for d in demos if d not in data]
+            if missing:
+                raise DataError(f"filter key lists demos that are not in data/: {missing[:5]}", file=path,
+                                key=f"mask/{filter_key}")
+        else:
+            demos = rc.demo_names(list(data.keys()), file=path)
+    return RobomimicFile(
+        path=path,
+        task=env_name,
+        control_freq=int(kwargs.get("control_freq", rc.DEFAULT_CONTROL_FREQ)),
+        reward_scale=float(kwargs.get("reward_scale", 1.0) or 1.0),
+        robot=str(np.atleast_1d(kwargs.get("robots", rc.DEFAULT_ROBOT))[0]),
+        demos=demos,
+        env_args=env_args,
+    )
+
+
+def read_demo(f, rf: RobomimicFile, demo: str) -> dict[str, np.ndarray]:
+    """The checked arrays of one demo: ``state``, ``environment_state``, ``actions``, ``rewards``, ``dones``."""
+    path = rf.path
+    grp = rc.hdf5_group(f["data"], demo, file=path, episode=demo)
+    obs = rc.hdf5_group(grp, "obs", file=path, episode=demo)
+    arrays: dict[str, np.ndarray] = {}
+    for key, dim in zip(ROBOSUITE_STATE_KEYS, ROBOSUITE_STATE_DIMS, strict=True):
+        arrays[key] = rc.read_array(obs, key, file=path, episode=demo, ndim=2, width=dim)
+    object_dim = ROBOSUITE_OBJECT_DIMS[rf.task]
+    arrays[ROBOMIMIC_OBJECT_KEY] = rc.read_array(obs, ROBOMIMIC_OBJECT_KEY, file=path, episode=demo, ndim=2,
+                                                 width=object_dim)
+    actions = rc.read_array(grp, "actions", file=path, episode=demo, ndim=2, width=ROBOSUITE_ACTION_DIM)
+    rewards = rc.read_array(grp, "rewards", file=path, episode=demo, ndim=1)
+    dones = rc.read_array(grp, "dones", file=path, episode=demo, ndim=1)
+    lengths = {f"obs/{k}": len(v) for k, v in arrays.items()}
+    lengths.update(actions=len(actions), rewards=len(rewards), dones=len(dones))
+    if len(set(lengths.values())) > 1:
+        raise DataError(f"ragged demo: per-key lengths {lengths}", file=path, key=f"data/{demo}", episode=demo)
+    if len(actions) == 0:
+        raise DataError("empty demo (0 frames)", file=path, key=f"data/{demo}/actions", episode=demo)
+    return {
+        "state": robosuite_state(arrays),
+        "environment_state": robosuite_environment_state(arrays),
+        "actions": actions.astype(np.float32),
+        "rewards": rewards.astype(np.float32),
+        "dones": dones,
+    }
+
+
+def episode_from_demo(arrays: dict[str, np.ndarray], *, reward_scale: float, keep_after_success: bool,
+                      task_text: str, demo: str) -> Episode:
+    success = arrays["rewards"] >= reward_scale - 1e-6
+    end = len(success)
+    first = rc.first_success(success)
+    if first is not None and not keep_after_success:
+        end = first + 1
+    frames = {
+        OBS_STATE: arrays["state"][:end],
+        OBS_ENV_STATE: arrays["environment_state"][:end],
+        ACTION: arrays["actions"][:end],
+    }
+    frames.update(reward_done_success(arrays["rewards"][:end], terminal_at_end=bool(success[end - 1]),
+                                      success=success[:end]))
+    return Episode(frames=frames, task=task_text, source_id=demo)
+
+
+def convert(path: str | Path, *, repo_id: str, root: str | Path, filter_key: str | None = None,
+            task_text: str | None = None, keep_after_success: bool = False, overwrite: bool = False) -> DatasetSummary:
+    """Convert a robomimic low-dim hdf5 (see the module docstring); returns the writer's summary."""
+    if Path(root).exists() and not overwrite:
+        raise FileExistsError(f"target '{Path(root).resolve()}' already exists; pass --overwrite to replace it")
+    rf = read_robomimic_file(path, filter_key)
+    text = task_text or rc.task_text(rf.task)
+    # validate every demo before anything is written (cheap: low-dim arrays)
+    with rc.open_hdf5(rf.path) as f:
+        for demo in rf.demos:
+            read_demo(f, rf, demo)
+
+    def episodes() -> Iterator[Episode]:
+        with rc.open_hdf5(rf.path) as f:
+            for demo in rf.demos:
+                yield episode_from_demo(read_demo(f, rf, demo), reward_scale=rf.reward_scale,
+                                        keep_after_success=keep_after_success, task_text=text, demo=demo)
+
+    meta = {
+        "source": "gralp-convert robomimic",
+        "file": str(rf.path.resolve()),
+        "task": rf.task,
+        "filter_key": filter_key,
+        "demos": rf.demos,
+        "env_args": rf.env_args,
+        "ends_at_first_success": not keep_after_success,
+    }
+    return write_lerobot_dataset(
+        episodes(), repo_id=repo_id, root=root, fps=rf.control_freq, layout=robosuite_layout(rf.task),
+        overwrite=overwrite, robot_type=rf.robot.lower(), gralp_meta=meta, source=rf.path, total=len(rf.demos),
+        desc=f"robomimic {rf.task}",
+    )
+
+
+def run(args: argparse.Namespace) -> DatasetSummary:
+    return convert(args.path, repo_id=args.repo_id, root=args.root, filter_key=args.filter_key,
+                   task_text=args.task, keep_after_success=args.keep_after_success, overwrite=args.overwrite)

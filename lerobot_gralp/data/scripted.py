@@ -1,0 +1,247 @@
+"""Scripted experts for RoboSuite Lift and PickPlaceCan (Panda, OSC_POSE delta actions).
+
+Each expert is a phase state machine over privileged simulator state (object pose from the RoboSuite
+observation dict, bin geometry from the env) with proportional control of the end effector:
+
+* position: ``action[:3] = clip(POS_GAIN * (target - eef_pos))``, where an action of 1 asks OSC_POSE for a
+  5 cm step;
+* orientation: a small axis-angle term that keeps the gripper pointing down at the yaw it started with;
+* gripper: -1 open, +1 close.
+
+Lift: above the cube -> descend -> close -> lift. PickPlaceCan: above the can -> descend -> close -> lift
+to a carrying height -> carry over the target bin quadrant -> lower -> open -> retreat upwards (success
+needs the gripper away from the can).
+
+Experts read the *raw* RoboSuite observation of the gym env (``RobosuiteGymEnv.raw_observation``), which is
+computed from the same state as the policy observation, and act through the same env wrapper as the
+policies they teach. ``noise`` adds Gaussian noise to the 6 arm dimensions (the "mixed quality" data).
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable, Mapping
+
+import numpy as np
+
+POS_GAIN = 10.0  # action per metre of position error (1.0 = a 5 cm OSC step)
+ROT_GAIN = 2.0  # action per radian of orientation error (1.0 = a 0.5 rad OSC step)
+OPEN, CLOSE = -1.0, 1.0
+ALIGN_XY = 0.015  # horizontal gripper-object offset good enough to start descending
+REALIGN_XY = 0.04  # offset during the descent that sends the gripper back up to realign
+
+
+def _quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _rotvec(rot: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix."""
+    cos = np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-8:
+        return np.zeros(3)
+    axis = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    norm = np.linalg.norm(axis)
+    if norm < 1e-8:  # angle ~ pi: any axis from the symmetric part
+        axis = np.sqrt(np.clip((np.diag(rot) + 1.0) / 2.0, 0.0, None))
+        norm = np.linalg.norm(axis)
+    return axis / norm * angle
+
+
+def _down_at_yaw(yaw: float) -> np.ndarray:
+    """Gripper pointing straight down (z axis = -world z) with heading ``yaw`` of its x axis."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+
+
+class ScriptedExpert(abc.ABC):
+    """A phase state machine; :meth:`act` maps (raw RoboSuite obs, RoboSuite env) to a 7-dim action."""
+
+    #: phases in order; the expert moves through them monotonically
+    phases: tuple[str, ...] = ()
+
+    def __init__(self, noise: float = 0.0, rng: np.random.Generator | None = None):
+        self.noise = float(noise)
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.reset()
+
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        if rng is not None:
+            self.rng = rng
+        self.phase = self.phases[0]
+        self._phase_steps = 0
+        self._target_rot: np.ndarray | None = None
+
+    def _advance(self, phase: str) -> None:
+        self.phase, self._phase_steps = phase, 0
+
+    def _move(self, obs: Mapping[str, np.ndarray], target: np.ndarray, gripper: float) -> np.ndarray:
+        eef_pos = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        rot = _quat_xyzw_to_matrix(obs["robot0_eef_quat"])
+        if self._target_rot is None:  # keep the starting heading, pointing straight down
+            self._target_rot = _down_at_yaw(np.arctan2(rot[1, 0], rot[0, 0]))
+        action = np.zeros(7)
+        action[:3] = POS_GAIN * (np.asarray(target, dtype=np.float64) - eef_pos)
+        action[3:6] = ROT_GAIN * _rotvec(self._target_rot @ rot.T)
+        action[6] = gripper
+        return action
+
+    def act(self, obs: Mapping[str, np.ndarray], env) -> np.ndarray:
+        """The next action (float32, clipped to [-1, 1]); ``env`` is the raw RoboSuite env."""
+        action = self._policy(obs, env)
+        self._phase_steps += 1
+        if self.noise > 0:
+            action[:6] += self.rng.normal(0.0, self.noise, size=6)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    @abc.abstractmethod
+    def _policy(self, obs: Mapping[str, np.ndarray], env) -> np.ndarray: ...
+
+
+class LiftExpert(ScriptedExpert):
+    """Lift the cube: above (8 cm) -> descend -> close -> lift 15 cm; back to "above" if the cube is lost."""
+
+    phases = ("above", "descend", "grasp", "lift")
+    HOVER = 0.08
+    GRASP_DEPTH = -0.005  # eef target below the cube centre: fingers around the cube's middle
+    LIFT = 0.15
+    LOST = 0.04  # eef-cube distance beyond which a grasp has failed
+
+    def _policy(self, obs, env) -> np.ndarray:
+        cube = np.asarray(obs["cube_pos"], dtype=np.float64)
+        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        xy_err = np.linalg.norm(cube[:2] - eef[:2])
+        if self.phase == "above":
+            target = cube + [0.0, 0.0, self.HOVER]
+            if (xy_err < ALIGN_XY and abs(target[2] - eef[2]) < 0.02) or self._phase_steps > 60:
+                self._advance("descend")
+            return self._move(obs, target, OPEN)
+        if self.phase == "descend":
+            target = cube + [0.0, 0.0, self.GRASP_DEPTH]
+            if xy_err > REALIGN_XY:  # pushed the cube away: realign
+                self._advance("above")
+            elif np.linalg.norm(target - eef) < 0.012 or self._phase_steps > 25:
+                self._advance("grasp")
+            return self._move(obs, target, OPEN)
+        if self.phase == "grasp":
+            if self._phase_steps >= 6:
+                self._advance("lift")
+            return self._move(obs, cube + [0.0, 0.0, self.GRASP_DEPTH], CLOSE)
+        if np.linalg.norm(cube - eef) > self.LOST:  # missed or dropped: try again
+            self._advance("above")
+            return self._move(obs, cube + [0.0, 0.0, self.HOVER], OPEN)
+        target = np.array([cube[0], cube[1], env.model.mujoco_arena.table_offset[2] + self.LIFT])
+        return self._move(obs, target, CLOSE)
+
+
+class PickPlaceCanExpert(ScriptedExpert):
+    """Pick the can from bin 1 and place it in its quadrant of bin 2, then move the gripper away.
+
+    A can lost on the way (missed grasp, dropped) is picked up again from wherever it lies.
+    """
+
+    phases = ("above", "descend", "grasp", "lift", "carry", "lower", "release", "retreat")
+    HOVER = 0.10
+    GRASP_DEPTH = 0.0
+    CARRY = 0.20  # carrying height above bin 2's base
+    PLACE = 0.10  # release height above bin 2's base
+    TOWARDS_ROBOT = 0.045  # aim this much closer to the robot (-x) than the quadrant centre (reach limit)
+    LOST = 0.05  # eef-can distance beyond which the can is not in the gripper
+
+    def _target_xy(self, env) -> np.ndarray:
+        xy = np.array(env.target_bin_placements[env.object_id][:2], dtype=np.float64)
+        xy[0] -= self.TOWARDS_ROBOT
+        return xy
+
+    def _policy(self, obs, env) -> np.ndarray:
+        can = np.asarray(obs["Can_pos"], dtype=np.float64)
+        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        bin_z = float(env.bin2_pos[2])
+        place_xy = self._target_xy(env)
+        xy_err = np.linalg.norm(can[:2] - eef[:2])
+        holding = np.linalg.norm(can - eef) < self.LOST
+        if self.phase in ("lift", "carry", "lower") and not holding:
+            self._advance("above")
+        if self.phase == "above":
+            target = can + [0.0, 0.0, self.HOVER]
+            if (xy_err < ALIGN_XY and abs(target[2] - eef[2]) < 0.02) or self._phase_steps > 60:
+                self._advance("descend")
+            return self._move(obs, target, OPEN)
+        if self.phase == "descend":
+            target = can + [0.0, 0.0, self.GRASP_DEPTH]
+            if xy_err > REALIGN_XY:
+                self._advance("above")
+            elif np.linalg.norm(target - eef) < 0.012 or self._phase_steps > 25:
+                self._advance("grasp")
+            return self._move(obs, target, OPEN)
+        if self.phase == "grasp":
+            if self._phase_steps >= 6:
+                self._advance("lift")
+            return self._move(obs, can + [0.0, 0.0, self.GRASP_DEPTH], CLOSE)
+        if self.phase == "lift":
+            if eef[2] > bin_z + self.CARRY - 0.03 or self._phase_steps > 30:
+                self._advance("carry")
+            return self._move(obs, np.array([eef[0], eef[1], bin_z + self.CARRY]), CLOSE)
+        if self.phase == "carry":
+            target = np.array([place_xy[0], place_xy[1], bin_z + self.CARRY])
+            if np.linalg.norm(target[:2] - eef[:2]) < 0.02 or self._phase_steps > 60:
+                self._advance("lower")
+            return self._move(obs, target, CLOSE)
+        if self.phase == "lower":
+            target = np.array([place_xy[0], place_xy[1], bin_z + self.PLACE])
+            if abs(target[2] - eef[2]) < 0.015 or self._phase_steps > 20:
+                self._advance("release")
+            return self._move(obs, target, CLOSE)
+        if self.phase == "release":
+            if self._phase_steps >= 5:
+                self._advance("retreat")
+            return self._move(obs, np.array([place_xy[0], place_xy[1], bin_z + self.PLACE]), OPEN)
+        return self._move(obs, np.array([place_xy[0], place_xy[1], bin_z + self.CARRY + 0.05]), OPEN)
+
+
+EXPERTS: dict[str, type[ScriptedExpert]] = {"Lift": LiftExpert, "PickPlaceCan": PickPlaceCanExpert}
+
+
+def make_expert(task: str, noise: float = 0.0, rng: np.random.Generator | None = None) -> ScriptedExpert:
+    if task not in EXPERTS:
+        raise ValueError(f"no scripted expert for RoboSuite task '{task}'; available: {sorted(EXPERTS)}")
+    return EXPERTS[task](noise=noise, rng=rng)
+
+
+def run_episode(
+    env, expert: ScriptedExpert, seed: int | None = None, on_step: Callable[[bool], None] | None = None
+) -> dict:
+    """Roll ``expert`` out once through a :class:`~lerobot_gralp.envs.robosuite_env.RobosuiteGymEnv`.
+
+    Returns ``observations`` (T env-side obs, the one before each action), ``actions`` (T, 7),
+    ``rewards`` (T,), ``successes`` (T,) and ``terminated`` (ended in success before the horizon).
+    ``on_step(is_success)`` is called after every step.
+    """
+    obs, _ = env.reset(seed=seed)
+    expert.reset()
+    observations, actions, rewards, successes = [], [], [], []
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action = expert.act(env.raw_observation, env.robosuite_env)
+        observations.append(obs)
+        obs, reward, terminated, truncated, info = env.step(action)
+        actions.append(action)
+        rewards.append(reward)
+        successes.append(info["is_success"])
+        if on_step is not None:
+            on_step(bool(info["is_success"]))
+    return {
+        "observations": observations,
+        "actions": np.stack(actions).astype(np.float32),
+        "rewards": np.asarray(rewards, dtype=np.float32),
+        "successes": np.asarray(successes, dtype=bool),
+        "terminated": bool(terminated),
+    }

@@ -1,0 +1,511 @@
+"""RoboSuite data: ``gralp-collect robosuite``, ``gralp-convert robosuite`` (state replay) and
+``gralp-convert robomimic``, on fixtures made from real RoboSuite rollouts
+(tests/fixtures/make_robosuite_fixtures.py)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import logging
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from conftest import REPO_ROOT, subprocess_env
+from lerobot_gralp.cli import collect_main, convert_main
+from lerobot_gralp.data import robomimic, robosuite_demo
+from lerobot_gralp.data.layout import ROBOSUITE_TASK_TEXT, robosuite_layout
+from lerobot_gralp.data.writer import DataError, read_gralp_meta
+
+BIN = Path(sys.executable).parent
+COLUMNS = ["observation.state", "observation.environment_state", "action", "next.reward", "next.done",
+           "next.success", "episode_index", "frame_index"]
+
+
+def _load_maker():
+    path = REPO_ROOT / "tests" / "fixtures" / "make_robosuite_fixtures.py"
+    spec = importlib.util.spec_from_file_location("make_robosuite_fixtures", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def rs(generated_dir) -> dict:
+    """Fixture folder and manifest (rebuilt only when the code that makes them changed)."""
+    out = _load_maker().ensure_fixtures(generated_dir / "robosuite")
+    return {"dir": out, **json.loads((out / "manifest.json").read_text())}
+
+
+def load(root: Path, repo_id: str = "local/test"):
+    from lerobot.datasets import LeRobotDataset
+
+    ds = LeRobotDataset(repo_id, root=root)
+    hf = ds.hf_dataset.with_format("numpy")
+    cols = {k: np.stack(hf[k]) for k in COLUMNS}
+    return ds, cols
+
+
+def lengths(ds) -> list[int]:
+    return [int(n) for n in ds.meta.episodes["length"]]
+
+
+def nothing_at(root: Path) -> bool:
+    leftovers = list(root.parent.glob(f".{root.name}.partial-*"))
+    return not root.exists() and not leftovers
+
+
+# ----------------------------------------------------------------------------------------------
+# demo.hdf5 (written through RoboSuite's DataCollectionWrapper)
+# ----------------------------------------------------------------------------------------------
+def test_demo_hdf5_has_robosuite_gather_layout(rs, tmp_path):
+    """Our gather writes what RoboSuite's own gather_demonstrations_as_hdf5 writes from the same episode folders."""
+    from robosuite.scripts.collect_human_demonstrations import gather_demonstrations_as_hdf5
+
+    ours = rs["dir"] / "lift_demo.hdf5"
+    raw = tmp_path / "raw"
+    shutil.copytree(rs["dir"] / "lift_raw", raw, ignore=shutil.ignore_patterns("demos.json"))
+    with h5py.File(ours, "r") as f:
+        env_info = f["data"].attrs["env_info"]
+    gather_demonstrations_as_hdf5(str(raw), str(tmp_path), env_info)
+    with h5py.File(ours, "r") as a, h5py.File(tmp_path / "demo.hdf5", "r") as b:
+        assert set(a["data"].attrs) == set(b["data"].attrs) == {"date", "time", "repository_version", "env",
+                                                                   "env_info"}
+        for key in ("repository_version", "env", "env_info"):
+            assert a["data"].attrs[key] == b["data"].attrs[key]
+        assert sorted(a["data"]) == sorted(b["data"]) == ["demo_1", "demo_2", "demo_3"]
+        # RoboSuite's gather walks os.listdir order; ours keeps collection order: match demos by content
+        theirs = {b["data"][d]["states"][0].tobytes(): d for d in b["data"]}
+        for demo in a["data"]:
+            other = b["data"][theirs[a["data"][demo]["states"][0].tobytes()]]
+            assert set(a["data"][demo]) == set(other) == {"states", "actions"}
+            assert a["data"][demo].attrs["model_file"] == other.attrs["model_file"]
+            for key in ("states", "actions"):
+                x, y = a["data"][demo][key], other[key]
+                assert x.dtype == y.dtype and x.shape == y.shape
+                np.testing.assert_array_equal(x[()], y[()])
+    mapping = json.loads((rs["dir"] / "lift_raw" / "demos.json").read_text())
+    assert list(mapping) == ["demo_1", "demo_2", "demo_3"]
+
+
+@pytest.mark.parametrize("task", ["Lift", "PickPlaceCan"])
+def test_replay_converter_regenerates_the_collected_dataset_exactly(rs, tmp_path, task, capsys):
+    m = rs[task]
+    root = tmp_path / "converted"
+    code = convert_main(["robosuite", str(rs["dir"] / m["demo_hdf5"]), "--repo-id", "local/test",
+                         "--root", str(root)])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "max |replayed - stored state| = 0 " in out and out.strip().splitlines()[-1].startswith("wrote ")
+    converted, a = load(root)
+    collected, b = load(rs["dir"] / m["collected"], m["collected_repo_id"])
+    assert converted.fps == collected.fps == 20
+    assert lengths(converted) == lengths(collected) and len(lengths(converted)) == len(m["collected_seeds"])
+    for key in COLUMNS:  # live-env observations == observations regenerated from the stored states
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    expected = robosuite_layout(task).features()
+    for key, ft in expected.items():
+        assert tuple(converted.meta.features[key]["shape"]) == tuple(ft["shape"]) and \
+            converted.meta.features[key]["dtype"] == ft["dtype"]
+    # actions are the hdf5's, frame by frame; every demo ends at its (first) success
+    with h5py.File(rs["dir"] / m["demo_hdf5"], "r") as f:
+        actions = np.concatenate([f["data"][f"demo_{i}"]["actions"][()] for i in range(1, len(f["data"]) + 1)])
+    np.testing.assert_array_equal(a["action"], actions.astype(np.float32))
+    ends = np.cumsum(lengths(converted)) - 1
+    assert a["next.done"][ends].all() and a["next.done"].sum() == len(ends)
+    assert a["next.success"][ends].all() and a["next.success"].sum() == len(ends)
+    np.testing.assert_array_equal(a["next.reward"], a["next.success"].astype(np.float32))  # sparse
+    meta = read_gralp_meta(root)
+    assert meta["replay"]["max_deviation"] == 0.0 and meta["task"] == task
+    tasks = converted.meta.tasks
+    assert list(tasks.index) == [ROBOSUITE_TASK_TEXT[task]]
+
+
+def _demo_from_robomimic(src: Path, dst: Path, env_info: str) -> None:
+    """A RoboSuite demo.hdf5 holding the robomimic fixture's states/actions (they run past the success)."""
+    with h5py.File(src, "r") as f, h5py.File(dst, "w") as g:
+        data = g.create_group("data")
+        data.attrs.update(env=json.loads(f["data"].attrs["env_args"])["env_name"], env_info=env_info,
+                          repository_version="1.5.1", date="1-1-2026", time="0:0:0")
+        for i, demo in enumerate(sorted(f["data"], key=lambda n: int(n[5:])), start=1):
+            grp = data.create_group(f"demo_{i}")
+            grp.attrs["model_file"] = f["data"][demo].attrs["model_file"]
+            grp.create_dataset("states", data=f["data"][demo]["states"][()])
+            grp.create_dataset("actions", data=f["data"][demo]["actions"][()])
+
+
+def test_replay_converter_ends_episodes_at_first_success_and_matches_robomimic_obs(rs, tmp_path):
+    m = rs["Lift"]
+    with h5py.File(rs["dir"] / m["demo_hdf5"], "r") as f:
+        env_info = f["data"].attrs["env_info"]
+    src = tmp_path / "demo.hdf5"
+    _demo_from_robomimic(rs["dir"] / m["robomimic_hdf5"], src, env_info)
+    cut = robosuite_demo.convert(src, repo_id="local/test", root=tmp_path / "cut")
+    full = robosuite_demo.convert(src, repo_id="local/test", root=tmp_path / "full", keep_after_success=True)
+    assert cut.frames == sum(s + 1 for s in m["robomimic_first_success"])
+    assert full.frames == sum(m["robomimic_lengths"])
+    ds_cut, a = load(tmp_path / "cut")
+    ds_full, b = load(tmp_path / "full")
+    assert lengths(ds_cut) == [s + 1 for s in m["robomimic_first_success"]]
+    assert lengths(ds_full) == m["robomimic_lengths"]
+    ends = np.cumsum(lengths(ds_cut)) - 1
+    assert a["next.done"][ends].all() and a["next.done"].sum() == len(ends)
+    with h5py.File(rs["dir"] / m["robomimic_hdf5"], "r") as f:
+        demos = [f["data"][f"demo_{i}"] for i in range(len(f["data"]))]
+        state = np.concatenate([np.concatenate([d["obs"][k][()] for k in
+                                                ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")], 1)
+                                for d in demos])
+        obj = np.concatenate([d["obs"]["object"][()] for d in demos])
+        success = np.concatenate([d["dones"][()] for d in demos]).astype(bool)
+    # the same states give the same observations as the live env recorded (RoboSuite's cache semantics too)
+    np.testing.assert_array_equal(b["observation.state"], state.astype(np.float32))
+    np.testing.assert_array_equal(b["observation.environment_state"], obj.astype(np.float32))
+    np.testing.assert_array_equal(b["next.success"], success)
+    # with frames after success kept, the episode is still terminal (it ends in a success state)
+    assert b["next.done"][np.cumsum(lengths(ds_full)) - 1].all()
+
+
+def _edited(src: Path, dst: Path, edit) -> Path:
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        edit(f)
+    return dst
+
+
+def test_replay_check_names_the_demo_and_step_that_does_not_reproduce(rs, tmp_path, caplog):
+    m = rs["Lift"]
+
+    def tamper(f):
+        f["data/demo_2/actions"][10] = f["data/demo_2/actions"][10] + np.array([0.8, 0, 0, 0, 0, 0, 0])
+
+    src = _edited(rs["dir"] / m["demo_hdf5"], tmp_path / "tampered.hdf5", tamper)
+    root = tmp_path / "out"
+    with pytest.raises(DataError, match=r"demo_2.*action 10 .*states\[11\]") as err:
+        robosuite_demo.convert(src, repo_id="local/test", root=root)
+    assert "tampered.hdf5" in str(err.value) and "data/demo_2/states" in str(err.value)
+    assert nothing_at(root)
+    with caplog.at_level(logging.WARNING):
+        summary = robosuite_demo.convert(src, repo_id="local/test", root=root, on_mismatch="warn")
+    assert summary.episodes == 3 and "demo demo_2" in caplog.text and "action 10" in caplog.text
+    reports = {r.demo: r for r in summary.extra["replay"]}
+    assert reports["demo_1"].max_deviation == 0 and reports["demo_3"].max_deviation == 0
+    assert reports["demo_2"].max_deviation > 1e-3 and reports["demo_2"].worst_step == 10
+
+
+# ----------------------------------------------------------------------------------------------
+# robomimic
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("task", ["Lift", "PickPlaceCan"])
+def test_robomimic_round_trip(rs, tmp_path, task):
+    m = rs[task]
+    src = rs["dir"] / m["robomimic_hdf5"]
+    summary = robomimic.convert(src, repo_id="local/test", root=tmp_path / "all", keep_after_success=True)
+    ds, a = load(tmp_path / "all")
+    assert ds.fps == 20 and lengths(ds) == m["robomimic_lengths"] and summary.frames == sum(m["robomimic_lengths"])
+    with h5py.File(src, "r") as f:
+        demos = [f["data"][f"demo_{i}"] for i in range(len(m["robomimic_lengths"]))]
+        for key, parts in {
+            "observation.state": [np.concatenate([d["obs"][k][()] for k in
+                                                  ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")], 1)
+                                  for d in demos],
+            "observation.environment_state": [d["obs"]["object"][()] for d in demos],
+            "action": [d["actions"][()] for d in demos],
+            "next.reward": [d["rewards"][()] for d in demos],
+            "next.success": [d["dones"][()] for d in demos],  # done_mode 0 = success states
+        }.items():
+            np.testing.assert_array_equal(a[key], np.concatenate(parts).astype(a[key].dtype), err_msg=key)
+    np.testing.assert_array_equal(a["episode_index"], np.repeat(np.arange(len(demos)), m["robomimic_lengths"]))
+    # default: each episode ends at its first success
+    ds_cut, b = load(Path(robomimic.convert(src, repo_id="local/test", root=tmp_path / "cut").root))
+    assert lengths(ds_cut) == [s + 1 for s in m["robomimic_first_success"]]
+    ends = np.cumsum(lengths(ds_cut)) - 1
+    assert b["next.done"][ends].all() and b["next.done"].sum() == len(ends) and b["next.success"].sum() == len(ends)
+    assert set(ds_cut.meta.features) >= set(robosuite_layout(task).features())
+
+
+def test_robomimic_filter_keys_and_int_demo_order(rs, tmp_path):
+    m = rs["Lift"]
+    src = rs["dir"] / m["robomimic_hdf5"]
+    train = robomimic.convert(src, repo_id="local/test", root=tmp_path / "train", filter_key="train")
+    valid = robomimic.convert(src, repo_id="local/test", root=tmp_path / "valid", filter_key="valid")
+    first = m["robomimic_first_success"]
+    assert (train.episodes, train.frames) == (2, first[0] + first[1] + 2)
+    assert (valid.episodes, valid.frames) == (1, first[2] + 1)
+
+    def renumber(f):  # demo_0, demo_1, demo_2 -> demo_10, demo_2, demo_9: int order is 2, 9, 10
+        for old, new in (("demo_0", "demo_10"), ("demo_1", "demo_2x"), ("demo_2", "demo_9"), ("demo_2x", "demo_2")):
+            f["data"].move(old, new)
+
+    shuffled = _edited(src, tmp_path / "renumbered.hdf5", renumber)
+    out = robomimic.convert(shuffled, repo_id="local/test", root=tmp_path / "order", keep_after_success=True)
+    assert read_gralp_meta(out.root)["demos"] == ["demo_2", "demo_9", "demo_10"]
+    ds, _ = load(out.root)
+    lens = m["robomimic_lengths"]
+    assert lengths(ds) == [lens[1], lens[2], lens[0]]
+
+
+# ----------------------------------------------------------------------------------------------
+# bad input: each class its own DataError naming file, key and episode; nothing written
+# ----------------------------------------------------------------------------------------------
+def _truncate(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+DEMO_DEFECTS = {
+    "missing key": (lambda f: f["data/demo_2"].__delitem__("actions"), "data/demo_2/actions", "demo_2",
+                    "missing required key"),
+    "missing model_file": (lambda f: f["data/demo_3"].attrs.__delitem__("model_file"), "model_file", "demo_3",
+                           "missing required attribute"),
+    "ragged": (lambda f: _replace(f, "data/demo_1/actions", f["data/demo_1/actions"][:-3]), "data/demo_1/actions",
+               "demo_1", "ragged"),
+    "nan": (lambda f: _set(f, "data/demo_2/states", 5, np.nan), "data/demo_2/states", "demo_2", "NaN/inf"),
+    "inf": (lambda f: _set(f, "data/demo_3/actions", 7, np.inf), "data/demo_3/actions", "demo_3", "NaN/inf"),
+    "empty": (lambda f: (_replace(f, "data/demo_2/states", f["data/demo_2/states"][:0]),
+                         _replace(f, "data/demo_2/actions", f["data/demo_2/actions"][:0])),
+              "data/demo_2/states", "demo_2", "empty"),
+    "action dim": (lambda f: _replace(f, "data/demo_1/actions", f["data/demo_1/actions"][:, :6]),
+                   "data/demo_1/actions", "demo_1", "expected 7 values per frame"),
+    "unknown env": (lambda f: f["data"].attrs.__setitem__("env", "Door"), "data.attrs['env']", None,
+                    "unknown env 'Door'"),
+    "state dim": (lambda f: _replace(f, "data/demo_1/states", f["data/demo_1/states"][:, :-1]), "data/demo_1/states",
+                  "demo_1", "values per frame but"),
+}
+
+
+def _replace(f, key, value):
+    del f[key]
+    f[key] = value
+
+
+def _set(f, key, row, value):
+    arr = f[key][()]
+    arr[row, 0] = value
+    f[key][...] = arr
+
+
+@pytest.mark.parametrize("defect", list(DEMO_DEFECTS))
+def test_demo_converter_rejects_bad_input(rs, tmp_path, defect):
+    edit, key, episode, message = DEMO_DEFECTS[defect]
+    src = _edited(rs["dir"] / rs["Lift"]["demo_hdf5"], tmp_path / "bad.hdf5", edit)
+    root = tmp_path / "out"
+    with pytest.raises(DataError) as err:
+        robosuite_demo.convert(src, repo_id="local/test", root=root)
+    text = str(err.value)
+    assert "bad.hdf5" in text and key in text and message in text, text
+    if episode:
+        assert f"episode {episode}" in text, text
+    assert nothing_at(root)
+
+
+def _rm_set(f, demo, key, row, value):
+    _set(f, f"data/{demo}/obs/{key}", row, value)
+
+
+ROBOMIMIC_DEFECTS = {
+    "missing obs key": (lambda f: f["data/demo_1/obs"].__delitem__("object"), "data/demo_1/obs/object", "demo_1",
+                        "missing required key"),
+    "ragged": (lambda f: _replace(f, "data/demo_2/rewards", f["data/demo_2/rewards"][:-1]), "data/demo_2", "demo_2",
+               "ragged"),
+    "nan": (lambda f: _rm_set(f, "demo_0", "robot0_eef_pos", 3, np.nan), "data/demo_0/obs/robot0_eef_pos", "demo_0",
+            "NaN/inf"),
+    "empty": (lambda f: [_replace(f, f"data/demo_1/{k}", f[f"data/demo_1/{k}"][:0]) for k in
+                         ["actions", "rewards", "dones"] + [f"obs/{o}" for o in list(f["data/demo_1/obs"])]],
+              "data/demo_1/actions", "demo_1", "empty"),
+    "action dim": (lambda f: _replace(f, "data/demo_2/actions", np.zeros((len(f["data/demo_2/actions"]), 8))),
+                   "data/demo_2/actions", "demo_2", "expected 7 values per frame"),
+    "object dim": (lambda f: _replace(f, "data/demo_0/obs/object", f["data/demo_0/obs/object"][:, :9]),
+                   "data/demo_0/obs/object", "demo_0", "expected 10 values per frame"),
+    "unknown env": (lambda f: f["data"].attrs.__setitem__(
+        "env_args", json.dumps({**json.loads(f["data"].attrs["env_args"]), "env_name": "Door"})),
+        "data.attrs['env_args']", None, "unknown env 'Door'"),
+    "bad demo name": (lambda f: f["data"].move("demo_1", "trajectory"), "data", None, "expected demo_<int>"),
+}
+
+
+@pytest.mark.parametrize("defect", list(ROBOMIMIC_DEFECTS))
+def test_robomimic_converter_rejects_bad_input(rs, tmp_path, defect):
+    edit, key, episode, message = ROBOMIMIC_DEFECTS[defect]
+    src = _edited(rs["dir"] / rs["Lift"]["robomimic_hdf5"], tmp_path / "bad.hdf5", edit)
+    root = tmp_path / "out"
+    with pytest.raises(DataError) as err:
+        robomimic.convert(src, repo_id="local/test", root=root)
+    text = str(err.value)
+    assert "bad.hdf5" in text and key in text and message in text, text
+    if episode:
+        assert f"episode {episode}" in text, text
+    assert nothing_at(root)
+
+
+def test_unknown_filter_key(rs, tmp_path):
+    with pytest.raises(DataError, match=r"mask/test.*no filter key 'test' \(available: \['train', 'valid'\]\)"):
+        robomimic.convert(rs["dir"] / rs["Lift"]["robomimic_hdf5"], repo_id="local/test", root=tmp_path / "o",
+                          filter_key="test")
+
+
+@pytest.mark.parametrize("converter", ["robosuite", "robomimic"])
+@pytest.mark.parametrize("damage", ["truncated", "not hdf5", "missing"])
+def test_unreadable_files(rs, tmp_path, converter, damage):
+    name = rs["Lift"]["demo_hdf5" if converter == "robosuite" else "robomimic_hdf5"]
+    src = tmp_path / "broken.hdf5"
+    if damage == "truncated":
+        shutil.copy(rs["dir"] / name, src)
+        _truncate(src)
+    elif damage == "not hdf5":
+        src.write_text("this is not an hdf5 file\n")
+    module = robosuite_demo if converter == "robosuite" else robomimic
+    with pytest.raises(DataError, match="broken.hdf5") as err:
+        module.convert(src, repo_id="local/test", root=tmp_path / "out")
+    expected = "no such file" if damage == "missing" else "cannot open as HDF5 (truncated or corrupt file?)"
+    assert expected in str(err.value)
+    assert nothing_at(tmp_path / "out")
+
+
+def test_existing_root_is_refused_unless_overwrite(rs, tmp_path):
+    src = rs["dir"] / rs["Lift"]["robomimic_hdf5"]
+    root = tmp_path / "out"
+    root.mkdir()
+    (root / "keep.txt").write_text("x")
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        robomimic.convert(src, repo_id="local/test", root=root)
+    assert (root / "keep.txt").exists()
+    robomimic.convert(src, repo_id="local/test", root=root, overwrite=True)
+    assert not (root / "keep.txt").exists() and (root / "meta" / "info.json").exists()
+
+
+def test_cli_reports_bad_input_and_exits_2(rs, tmp_path):
+    src = _edited(rs["dir"] / rs["Lift"]["demo_hdf5"], tmp_path / "bad.hdf5",
+                  lambda f: f["data"].attrs.__setitem__("env", "Door"))
+    proc = subprocess.run([str(BIN / "gralp-convert"), "robosuite", str(src), "--repo-id", "local/t", "--root",
+                           str(tmp_path / "out")], env=subprocess_env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "gralp-convert: error: file" in proc.stderr and "unknown env 'Door'" in proc.stderr
+    assert nothing_at(tmp_path / "out")
+
+
+def test_kill_mid_write_leaves_nothing_at_root(rs, tmp_path):
+    root = tmp_path / "out"
+    proc = subprocess.Popen([str(BIN / "gralp-convert"), "robosuite", str(rs["dir"] / rs["PickPlaceCan"]["demo_hdf5"]),
+                             "--repo-id", "local/t", "--root", str(root)], env=subprocess_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    partial = tmp_path / f".out.partial-{proc.pid}"
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline and proc.poll() is None and not (partial / "meta" / "info.json").exists():
+            time.sleep(0.02)
+        assert proc.poll() is None, "the converter finished before it could be killed"
+        time.sleep(0.5)  # replaying and writing episodes now
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    assert partial.exists(), "the kill did not land while the dataset was being written"
+    assert not root.exists()
+    shutil.rmtree(partial)
+
+
+# ----------------------------------------------------------------------------------------------
+# collector
+# ----------------------------------------------------------------------------------------------
+def test_collector_keeps_failures_and_records_seeds(tmp_path, capsys):
+    root = tmp_path / "mixed"
+    code = collect_main(["robosuite", "--task", "Lift", "--episodes", "3", "--seed", "5", "--horizon", "30",
+                         "--keep-failures", "--repo-id", "local/test", "--root", str(root)])
+    out = capsys.readouterr().out
+    assert code == 0 and "0/3 attempts successful (0.0%), 3 episodes kept" in out  # 30 steps are too few
+    ds, a = load(root)
+    assert lengths(ds) == [30, 30, 30] and not a["next.done"].any() and not a["next.success"].any()
+    meta = read_gralp_meta(root)
+    assert meta["stats"]["seeds"] == [5, 6, 7] and meta["stats"]["success"] == [False] * 3
+    # without --keep-failures the failures are retried and, here, never succeed
+    code = collect_main(["robosuite", "--task", "Lift", "--episodes", "2", "--horizon", "30", "--max-attempts", "2",
+                         "--repo-id", "local/test", "--root", str(tmp_path / "none")])
+    captured = capsys.readouterr()
+    assert code == 2 and "no episodes to write" in captured.err and nothing_at(tmp_path / "none")
+
+
+def test_collector_noise_is_seeded(tmp_path):
+    """--noise perturbs the arm actions reproducibly: the same seed gives the same noisy episode."""
+    base = ["robosuite", "--task", "Lift", "--episodes", "1", "--seed", "3", "--keep-failures", "--repo-id",
+            "local/test"]
+    for name, extra in (("a", ["--noise", "0.3"]), ("b", ["--noise", "0.3"]), ("clean", [])):
+        assert collect_main([*base, *extra, "--root", str(tmp_path / name)]) == 0
+    _, a = load(tmp_path / "a")
+    _, b = load(tmp_path / "b")
+    _, clean = load(tmp_path / "clean")
+    np.testing.assert_array_equal(a["action"], b["action"])
+    np.testing.assert_array_equal(a["observation.state"], b["observation.state"])
+    n = min(len(a["action"]), len(clean["action"]))
+    arm_diff = np.abs(a["action"][:n, :6] - clean["action"][:n, :6])
+    assert arm_diff.mean() > 0.05 and np.array_equal(a["observation.state"][0], clean["observation.state"][0])
+
+
+def test_images_collected_and_replayed_as_video(tmp_path):
+    """--images: 84x84 agentview frames stored as video by the collector and by the replay converter."""
+    raw = tmp_path / "demo.hdf5"
+    assert collect_main(["robosuite", "--task", "Lift", "--episodes", "1", "--images", "--raw-hdf5", str(raw),
+                         "--repo-id", "local/test", "--root", str(tmp_path / "collected")]) == 0
+    assert convert_main(["robosuite", str(raw), "--images", "agentview", "--repo-id", "local/test",
+                         "--root", str(tmp_path / "converted")]) == 0
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
+
+    a = LeRobotDataset("local/test", root=tmp_path / "collected")
+    b = LeRobotDataset("local/test", root=tmp_path / "converted")
+    key = "observation.images.agentview"
+    assert a.meta.features[key]["dtype"] == b.meta.features[key]["dtype"] == "video"
+    assert tuple(a.meta.features[key]["shape"]) == (84, 84, 3)
+    env = RobosuiteGymEnv(task="Lift", obs_type="state+pixels", render_mode=None)
+    obs, _ = env.reset(seed=0)
+    env.close()
+    first = obs["pixels"]["agentview"].astype(np.float32) / 255  # the live env's frame at the same state
+    for ds in (a, b):
+        frames = [ds[i][key] for i in (0, len(ds) // 2, len(ds) - 1)]
+        assert all(f.shape == (3, 84, 84) and f.dtype == torch.float32 for f in frames)
+        decoded = frames[0].permute(1, 2, 0).numpy()
+        assert np.abs(decoded - first).mean() < 0.03  # lossy video codec
+        assert np.abs(frames[0] - frames[-1]).mean() > 0.005  # the scene changed
+    np.testing.assert_allclose(a[len(a) - 1][key].numpy(), b[len(b) - 1][key].numpy(), atol=0.02)
+
+
+# ----------------------------------------------------------------------------------------------
+# training batches with H-step deltas
+# ----------------------------------------------------------------------------------------------
+def test_training_batch_with_horizon_deltas(rs, tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    m = rs["PickPlaceCan"]
+    root = tmp_path / "can"
+    robosuite_demo.convert(rs["dir"] / m["demo_hdf5"], repo_id="local/can", root=root)
+    fps = 20
+    deltas = {
+        "observation.state": [i / fps for i in range(-24, 9)],
+        "observation.environment_state": [i / fps for i in range(-24, 9)],
+        "action": [i / fps for i in range(-24, 8)],
+        "next.reward": [i / fps for i in range(0, 8)],
+    }
+    ds = LeRobotDataset("local/can", root=root, delta_timestamps=deltas)
+    loader = torch.utils.data.DataLoader(ds, batch_size=8, shuffle=True, generator=torch.Generator().manual_seed(0))
+    batch = next(iter(loader))
+    assert batch["observation.state"].shape == (8, 33, 9)
+    assert batch["observation.environment_state"].shape == (8, 33, 14)
+    assert batch["action"].shape == (8, 32, 7) and batch["next.reward"].shape == (8, 8)
+    assert batch["observation.state_is_pad"].shape == (8, 33) and batch["action_is_pad"].shape == (8, 32)
+    # a frame near an episode start pads the past; the real frames match the un-windowed dataset
+    item = ds[3]
+    assert item["observation.state_is_pad"][:21].all() and not item["observation.state_is_pad"][21:].any()
+    plain = LeRobotDataset("local/can", root=root)
+    np.testing.assert_array_equal(item["observation.state"][24].numpy(), plain[3]["observation.state"].numpy())
+    np.testing.assert_array_equal(item["action"][24:].numpy(), torch.stack([plain[i]["action"] for i in
+                                                                           range(3, 11)]).numpy())
