@@ -135,6 +135,9 @@ class CDAE(nn.Module):
             set_alpha_to_one=True,
             prediction_type="epsilon",
         )
+        # The fixed starting noise x_K of every decode (see :meth:`decode`); a buffer, so it is checkpointed.
+        generator = torch.Generator().manual_seed(0)
+        self.register_buffer("decode_noise", torch.randn(config.horizon, action_dim, generator=generator))
 
     # ---- training-time pieces ----------------------------------------------------------------
     def keep_state_mask(self, n: int, device: torch.device, p_drop: float) -> Tensor:
@@ -154,14 +157,15 @@ class CDAE(nn.Module):
     # ---- acting ------------------------------------------------------------------------------
     @torch.no_grad()
     def decode(self, state: Tensor, z: Tensor) -> Tensor:
-        """Deterministic DDIM (eta = 0) decode of a chunk, started from the noise mean (zeros).
+        """Deterministic DDIM (eta = 0) decode of a chunk from a fixed starting noise ``decode_noise``.
 
-        Starting from a fixed point instead of a random draw makes the latent -> action map f_s(z) a
-        function, as the paper's planning assumes (Sec. 3.2): the same (s, z) always decodes to the same
-        actions. Returns (N, H, A) in normalised action units.
+        A fixed start makes the latent -> action map f_s(z) a function, as the paper's planning assumes
+        (Sec. 3.2): the same (s, z) always decodes to the same actions. The start is one draw of N(0, I),
+        not its mean: an all-zero x_K is far from every input the denoiser saw at step K (typical draws
+        have norm sqrt(H * A)) and decodes poorly. Returns (N, H, A) in normalised action units.
         """
         n = state.shape[0]
-        x = torch.zeros(n, self.config.horizon, self.denoiser.action_dim, device=state.device)
+        x = self.decode_noise.expand(n, -1, -1).clone()
         keep = torch.ones(n, 1, device=state.device)
         self.scheduler.set_timesteps(self.config.num_inference_steps, device=state.device)
         for k in self.scheduler.timesteps:

@@ -62,6 +62,11 @@ class GralpConfig(PreTrainedConfig):
         discount: gamma; the H-step target is y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (Eq. 8).
         expectile: tau of the expectile regression of V towards min(Q1, Q2) (Eq. 11, Algorithm 1 l.14).
         cql_alpha: alpha of the latent CQL penalty E_mu[Q] - E_D[Q] (Eq. 10).
+        cql_estimator: how E_mu[Q] is estimated from the proposal samples. ``"logsumexp"`` (ours, default):
+            CQL(H)'s soft maximum over the proposals and the dataset latent, which keeps Q bounded;
+            ``"mean"``: the literal average of Eq. 10, which pushes Q(s, z_D) up by alpha at every backup
+            and lets Q drift (see ``critics.conservative_gap``).
+        cql_temperature: temperature T of the soft maximum, in units of Q (i.e. of reward_scale * reward).
         cql_num_samples: latents drawn per state from each of the three proposal sources of mu(z):
             Gaussian perturbations of the encoder latent, samples of the state prior p(z|s) (local
             variations of dataset skills at s) and samples of the proposal head.
@@ -149,6 +154,8 @@ class GralpConfig(PreTrainedConfig):
     discount: float = 0.99
     expectile: float = 0.7
     cql_alpha: float = 1.0
+    cql_estimator: Literal["logsumexp", "mean"] = "logsumexp"
+    cql_temperature: float = 0.1
     cql_num_samples: int = 4
     cql_noise_std: float = 0.5
     target_update_tau: float = 0.005
@@ -216,7 +223,9 @@ class GralpConfig(PreTrainedConfig):
                      "cem_min_std", "grad_clip_norm"):
             value = getattr(self, name)
             _check(value >= 0.0, name, ">= 0", value)
-        for name in ("zforce_eps", "latent_min_std", "awr_temperature", "reward_scale", "cdae_lr",
+        _check(self.cql_estimator in ("logsumexp", "mean"), "cql_estimator", "'logsumexp' or 'mean'",
+               self.cql_estimator)
+        for name in ("zforce_eps", "latent_min_std", "awr_temperature", "reward_scale", "cql_temperature", "cdae_lr",
                      "critic_lr", "planner_lr"):
             value = getattr(self, name)
             _check(value > 0.0, name, "> 0", value)

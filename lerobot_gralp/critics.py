@@ -7,7 +7,8 @@ decoder is never used to make training transitions.
 * :class:`LatentCritic`: Q1(s, z), Q2(s, z) and V(s) heads on one shared state trunk ("Two Q-networks and a
   value network share a common representation").
 * Losses, one function each: :func:`h_step_return`, :func:`td_target` (Eq. 8), :func:`expectile_value_loss`
-  (Eq. 11 with Algorithm 1 line 14), :func:`cql_q_loss` (Eq. 10), and :func:`cql_proposals` (mu(z)).
+  (Eq. 11 with Algorithm 1 line 14), :func:`conservative_gap` and :func:`cql_q_loss` (Eq. 10), and
+  :func:`cql_proposals` (mu(z)).
 """
 
 from __future__ import annotations
@@ -92,17 +93,40 @@ def cql_proposals(z_data: Tensor, prior: Independent, proposal: Independent, n: 
     return torch.cat([perturbed, sample_n(prior, n), sample_n(proposal, n)], dim=-2).detach()
 
 
-def cql_q_loss(q_data: Tensor, q_proposals: Tensor, y: Tensor, alpha: float, weight: Tensor
-               ) -> tuple[Tensor, Tensor, Tensor]:
-    """Eq. 10 for one Q_i: alpha (E_mu[Q_i(s, z)] - E_D[Q_i(s, z_D)]) + 1/2 E[(Q_i(s, z_D) - y)^2].
+def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temperature: float) -> Tensor:
+    """The bracket of Eq. 10, E_mu[Q(s, z)] - Q(s, z_D), per sample.
 
-    q_data: (...), q_proposals: (..., M), y: (...) (already detached), weight: (...) 0 for padding.
-    Returns (loss, td_term, conservative_gap) for logging.
+    ``"mean"`` takes E_mu literally, as the average over the proposal samples. Its gradient pushes Q(s, z_D)
+    up by alpha whatever the proposals score, so through the bootstrapped target every backup adds alpha
+    and Q drifts up without bound (measured on sparse-reward Lift: the mean Q left the [0, 1] return range
+    within 400 stage 2 steps).
+    ``"logsumexp"`` estimates E_mu[Q] by the soft maximum of CQL(H) (Kumar et al. 2020, Eq. 4) over the
+    proposals together with z_D: T log sum exp(Q / T) - Q(s, z_D) >= 0, and its push on Q(s, z_D) fades
+    once the dataset latent scores above the proposals by a few T, so conservatism no longer inflates Q.
+
+    q_data: (...), q_proposals: (..., M) -> (...)
+    """
+    if estimator == "mean":
+        return q_proposals.mean(dim=-1) - q_data
+    if estimator == "logsumexp":
+        both = torch.cat([q_proposals, q_data.unsqueeze(-1)], dim=-1)
+        return temperature * torch.logsumexp(both / temperature, dim=-1) - q_data
+    raise ValueError(f"unknown CQL estimator {estimator!r}; expected 'mean' or 'logsumexp'")
+
+
+def cql_q_loss(q_data: Tensor, y: Tensor, gap: Tensor | None, alpha: float, weight: Tensor
+               ) -> tuple[Tensor, Tensor, Tensor]:
+    """Eq. 10 for one Q_i: alpha * gap + 1/2 E[(Q_i(s, z_D) - y)^2].
+
+    q_data: (...), y: (...) (already detached), gap: (...) from :func:`conservative_gap` or None (no CQL),
+    weight: (...) 0 for padding. Returns (loss, td_term, mean gap) for logging.
     """
     denom = weight.sum().clamp(min=1.0)
     td = 0.5 * (weight * (q_data - y).pow(2)).sum() / denom
-    gap = (weight * (q_proposals.mean(dim=-1) - q_data)).sum() / denom
-    return alpha * gap + td, td.detach(), gap.detach()
+    if gap is None:
+        return td, td.detach(), torch.zeros((), device=q_data.device)
+    gap_mean = (weight * gap).sum() / denom
+    return alpha * gap_mean + td, td.detach(), gap_mean.detach()
 
 
 @torch.no_grad()

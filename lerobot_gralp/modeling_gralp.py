@@ -51,6 +51,7 @@ from .cem import cem_refine
 from .configuration_gralp import GralpConfig
 from .critics import (
     LatentCritic,
+    conservative_gap,
     cql_proposals,
     cql_q_loss,
     expectile_value_loss,
@@ -256,12 +257,12 @@ class GralpPolicy(PreTrainedPolicy):
         if c.use_cql and c.cql_alpha > 0:
             mu = cql_proposals(z, behaviour, detached(proposal), c.cql_num_samples, c.cql_noise_std)
             q1_mu, q2_mu = self.critic.q(s.unsqueeze(2).expand(-1, -1, mu.shape[2], -1), mu)
-            alpha = c.cql_alpha
+            gap_1 = conservative_gap(q1, q1_mu, c.cql_estimator, c.cql_temperature)
+            gap_2 = conservative_gap(q2, q2_mu, c.cql_estimator, c.cql_temperature)
         else:  # "W/O CQL" ablation: plain TD
-            q1_mu = q2_mu = q1.detach().unsqueeze(-1)
-            alpha = 0.0
-        l_q1, td1, gap1 = cql_q_loss(q1, q1_mu, y, alpha, valid)
-        l_q2, td2, gap2 = cql_q_loss(q2, q2_mu, y, alpha, valid)
+            gap_1 = gap_2 = None
+        l_q1, td1, gap1 = cql_q_loss(q1, y, gap_1, c.cql_alpha, valid)
+        l_q2, td2, gap2 = cql_q_loss(q2, y, gap_2, c.cql_alpha, valid)
 
         # Planner: AWR with w = exp((min Q - V) / tau) (Eq. 11-12), KL to the behaviour prior
         prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)
