@@ -9,6 +9,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
 
+import importlib.util  # noqa: E402
+import json  # noqa: E402
+
 import pytest  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -20,6 +23,28 @@ GENERATED = REPO_ROOT / "tests" / "fixtures" / "generated"
 def generated_dir() -> Path:
     GENERATED.mkdir(parents=True, exist_ok=True)
     return GENERATED
+
+
+def _fixture_maker(name: str):
+    """The module tests/fixtures/make_<name>_fixtures.py (also runnable as a script)."""
+    path = REPO_ROOT / "tests" / "fixtures" / f"make_{name}_fixtures.py"
+    spec = importlib.util.spec_from_file_location(f"make_{name}_fixtures", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def rs(generated_dir) -> dict:
+    """RoboSuite fixtures from real rollouts: folder and manifest (rebuilt when their makers changed)."""
+    out = _fixture_maker("robosuite").ensure_fixtures(generated_dir / "robosuite")
+    return {"dir": out, **json.loads((out / "manifest.json").read_text())}
+
+
+@pytest.fixture(scope="session")
+def fx(generated_dir) -> Path:
+    """D4RL / Minari fixtures from real gymnasium-robotics rollouts (rebuilt when their maker changed)."""
+    return _fixture_maker("d4rl").ensure_fixtures(generated_dir / "d4rl")
 
 
 def subprocess_env(**extra: str) -> dict[str, str]:

@@ -3,7 +3,6 @@ episode boundaries, metadata, every bad-input class, the kill-mid-write case, an
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -17,8 +16,8 @@ import h5py
 import numpy as np
 import pytest
 import torch
-
 from conftest import REPO_ROOT, subprocess_env
+
 from lerobot_gralp.data import d4rl as d4rl_conv
 from lerobot_gralp.data import minari as minari_conv
 from lerobot_gralp.data.layout import KITCHEN_TASK_TEXT
@@ -26,19 +25,6 @@ from lerobot_gralp.data.writer import DataError, read_gralp_meta
 from lerobot_gralp.envs.d4rl_specs import TASKS
 
 BIN = Path(sys.executable).parent
-
-
-def _load_maker():
-    path = REPO_ROOT / "tests" / "fixtures" / "make_d4rl_fixtures.py"
-    spec = importlib.util.spec_from_file_location("make_d4rl_fixtures", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-@pytest.fixture(scope="session")
-def fx(generated_dir) -> Path:
-    return _load_maker().ensure_fixtures(generated_dir / "d4rl")
 
 
 @pytest.fixture(scope="session")

@@ -3,7 +3,6 @@ reward / termination / success, rendering, LeRobot vector envs, normalized score
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -13,8 +12,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-
 from conftest import REPO_ROOT, subprocess_env
+
 from lerobot_gralp.data.layout import KITCHEN_TASK_TEXT, kitchen_from_d4rl, kitchen_from_gymnasium
 from lerobot_gralp.envs import scores
 from lerobot_gralp.envs.adroit import AdroitEnvConfig
@@ -24,19 +23,6 @@ from lerobot_gralp.envs.kitchen import KitchenEnvConfig
 
 BIN = Path(sys.executable).parent
 ADROIT = ("pen", "door", "hammer", "relocate")
-
-
-def _load_maker():
-    path = REPO_ROOT / "tests" / "fixtures" / "make_d4rl_fixtures.py"
-    spec = importlib.util.spec_from_file_location("make_d4rl_fixtures", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-@pytest.fixture(scope="session")
-def fx(generated_dir) -> Path:
-    return _load_maker().ensure_fixtures(generated_dir / "d4rl")
 
 
 def raw_env(gym_id: str, **kwargs):
@@ -99,7 +85,6 @@ def test_adroit_obs_equals_converted_frames_for_the_same_state(fx, tmp_path):
     start, with the simulator restored from the file's infos/{qpos,qvel,desired_orien} (D4RL's
     set_env_state), and (2) on every frame when the file's seeds and actions are replayed."""
     import h5py
-
     from lerobot.datasets import LeRobotDataset
 
     from lerobot_gralp.data import d4rl as d4rl_conv
@@ -225,7 +210,7 @@ def test_pen_terminates_when_dropped_like_d4rl():
     env.reset(seed=0)
     raw.reset(seed=0)
     rng = np.random.default_rng(0)
-    for t in range(100):
+    for _ in range(100):
         a = np.clip(rng.normal(0, 1.5, 24), -1, 1).astype(np.float32)
         _, r, term, trunc, _ = env.step(a)
         _, r_raw, term_raw, _, _ = raw.step(a)
@@ -332,7 +317,6 @@ def test_configs_are_registered_and_light():
 
 def test_yaml_configs_parse():
     import draccus
-
     from lerobot.configs.eval import EvalPipelineConfig
 
     pen = draccus.parse(EvalPipelineConfig, config_path=REPO_ROOT / "configs/env/adroit_pen.yaml", args=[])

@@ -6,8 +6,8 @@ import re
 
 import pytest
 import torch
-
 from lerobot.configs.types import FeatureType, PolicyFeature
+
 from lerobot_gralp.cdae import zforce_loss
 from lerobot_gralp.cem import cem_refine
 from lerobot_gralp.configuration_gralp import GralpConfig
@@ -54,7 +54,8 @@ def make_batch(cfg: GralpConfig, b: int = 6, seed: int = 0) -> dict[str, torch.T
 
 def obs(b: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    return {"observation.state": torch.randn(b, S, generator=g), "observation.environment_state": torch.randn(b, E, generator=g)}
+    return {"observation.state": torch.randn(b, S, generator=g),
+            "observation.environment_state": torch.randn(b, E, generator=g)}
 
 
 def train_steps(policy: GralpPolicy, n: int, seed: int = 0) -> list[dict]:
@@ -273,7 +274,8 @@ def test_decode_is_deterministic():
 def test_bad_observation_shapes_are_clear_errors():
     policy = GralpPolicy(small_config()).eval()
     with pytest.raises(ValueError, match=r"'observation.state' has shape \(2, 7\); GRALP expects \(B, 5\)"):
-        policy.select_action({"observation.state": torch.zeros(2, 7), "observation.environment_state": torch.zeros(2, E)})
+        policy.select_action({"observation.state": torch.zeros(2, 7),
+                              "observation.environment_state": torch.zeros(2, E)})
     with pytest.raises(KeyError, match="needs 'observation.environment_state'"):
         policy.select_action({"observation.state": torch.zeros(2, S)})
 

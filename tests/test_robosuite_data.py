@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import logging
 import shutil
@@ -18,8 +17,8 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from conftest import subprocess_env
 
-from conftest import REPO_ROOT, subprocess_env
 from lerobot_gralp.cli import collect_main, convert_main
 from lerobot_gralp.data import robomimic, robosuite_demo
 from lerobot_gralp.data.layout import ROBOSUITE_TASK_TEXT, robosuite_layout
@@ -28,21 +27,6 @@ from lerobot_gralp.data.writer import DataError, read_gralp_meta
 BIN = Path(sys.executable).parent
 COLUMNS = ["observation.state", "observation.environment_state", "action", "next.reward", "next.done",
            "next.success", "episode_index", "frame_index"]
-
-
-def _load_maker():
-    path = REPO_ROOT / "tests" / "fixtures" / "make_robosuite_fixtures.py"
-    spec = importlib.util.spec_from_file_location("make_robosuite_fixtures", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-@pytest.fixture(scope="session")
-def rs(generated_dir) -> dict:
-    """Fixture folder and manifest (rebuilt only when the code that makes them changed)."""
-    out = _load_maker().ensure_fixtures(generated_dir / "robosuite")
-    return {"dir": out, **json.loads((out / "manifest.json").read_text())}
 
 
 def load(root: Path, repo_id: str = "local/test"):
@@ -411,7 +395,15 @@ def test_kill_mid_write_leaves_nothing_at_root(rs, tmp_path):
     assert proc.returncode == -signal.SIGKILL
     assert partial.exists(), "the kill did not land while the dataset was being written"
     assert not root.exists()
-    shutil.rmtree(partial)
+    # The next write to the same root removes the dead writer's temp folder.
+    from lerobot_gralp.data.layout import Layout
+    from lerobot_gralp.data.writer import Episode, reward_done_success, write_lerobot_dataset
+
+    frames = {"observation.state": np.zeros((3, 2), np.float32), "action": np.zeros((3, 1), np.float32),
+              **reward_done_success(np.zeros(3), terminal_at_end=False, success=np.zeros(3))}
+    write_lerobot_dataset([Episode(frames, "t")], repo_id="local/t", root=root, fps=10,
+                          layout=Layout(state_dim=2, action_dim=1))
+    assert root.exists() and not partial.exists()
 
 
 # ----------------------------------------------------------------------------------------------

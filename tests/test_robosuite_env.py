@@ -3,8 +3,6 @@ vectorized eval through LeRobot's own evaluator, and the scripted experts run th
 
 from __future__ import annotations
 
-import importlib.util
-import json
 from pathlib import Path
 
 import gymnasium as gym
@@ -14,27 +12,12 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from conftest import REPO_ROOT
 from lerobot_gralp.data.layout import ROBOSUITE_OBJECT_DIMS, ROBOSUITE_TASK_TEXT, robosuite_layout, robosuite_state
 from lerobot_gralp.data.scripted import make_expert, run_episode
 from lerobot_gralp.envs.robosuite import GYM_ID, RobosuiteEnvConfig
 from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
 
 TASKS = list(ROBOSUITE_OBJECT_DIMS)
-
-
-def _load_maker():
-    path = REPO_ROOT / "tests" / "fixtures" / "make_robosuite_fixtures.py"
-    spec = importlib.util.spec_from_file_location("make_robosuite_fixtures", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-@pytest.fixture(scope="session")
-def rs(generated_dir) -> dict:
-    out = _load_maker().ensure_fixtures(generated_dir / "robosuite")
-    return {"dir": out, **json.loads((out / "manifest.json").read_text())}
 
 
 @pytest.mark.parametrize(("task", "obs_type"), [("Lift", "state"), ("PickPlaceCan", "state+pixels")])
@@ -164,10 +147,11 @@ def test_render_and_pixels():
 
 
 def test_lerobot_builds_the_env_from_the_registered_config():
-    import lerobot_policy_gralp  # noqa: F401  (what lerobot's plugin discovery imports)
     from lerobot.envs.configs import EnvConfig
     from lerobot.envs.factory import make_env, make_env_config
     from lerobot.envs.utils import preprocess_observation
+
+    import lerobot_policy_gralp  # noqa: F401  (what lerobot's plugin discovery imports)
 
     assert EnvConfig.get_choice_class("robosuite") is RobosuiteEnvConfig
     cfg = make_env_config("robosuite", task="PickPlaceCan", obs_type="state+pixels", episode_length=50)

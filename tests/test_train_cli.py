@@ -11,9 +11,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from safetensors.torch import load_file
-
 from conftest import REPO_ROOT, subprocess_env
+from safetensors.torch import load_file
 from synthetic import write_synthetic_dataset
 
 BIN = Path(sys.executable).parent
@@ -28,7 +27,7 @@ SMALL_POLICY = [
 
 def train_args(data: Path, out: Path, steps: int = 6, stage1: int = 3, save_freq: int = 2) -> list[str]:
     return [
-        f"--dataset.repo_id=local/synthetic", f"--dataset.root={data}", "--policy.type=gralp",
+        "--dataset.repo_id=local/synthetic", f"--dataset.root={data}", "--policy.type=gralp",
         "--policy.device=cpu", "--wandb.enable=false", f"--steps={steps}", "--batch_size=8",
         "--num_workers=0", f"--save_freq={save_freq}", f"--output_dir={out}", "--log_freq=1", "--seed=7",
         f"--policy.stage1_steps={stage1}", f"--policy.stage2_steps={steps - stage1}", *SMALL_POLICY,
@@ -85,6 +84,7 @@ def test_resume_mid_stage2_reproduces_the_uninterrupted_run(trained, dataset, tm
 
 def _load_and_act(path: Path) -> torch.Tensor:
     from lerobot.policies.factory import make_pre_post_processors
+
     from lerobot_gralp.modeling_gralp import GralpPolicy
 
     policy = GralpPolicy.from_pretrained(path)
@@ -93,7 +93,8 @@ def _load_and_act(path: Path) -> torch.Tensor:
     torch.manual_seed(0)
     actions = []
     for _ in range(6):
-        obs = {"observation.state": torch.randn(4, generator=g), "observation.environment_state": torch.randn(2, generator=g)}
+        obs = {"observation.state": torch.randn(4, generator=g),
+               "observation.environment_state": torch.randn(2, generator=g)}
         actions.append(post(policy.select_action(pre(obs))))
     return torch.stack(actions)
 

@@ -252,7 +252,7 @@ def run(args: argparse.Namespace) -> DatasetSummary:
         dense_reward=args.dense_reward,
         raw_env_wrapper=recorder.wrap if recorder else None,
     )
-    env.robosuite_env  # build the simulator now, so the speed reported is the collection speed
+    _ = env.robosuite_env  # build the simulator now, so the speed reported is the collection speed
     expert = make_expert(task, noise=args.noise)
     stats = CollectionStats(task=task)
     raw_tmp = raw_path.parent / f".{raw_path.name}.partial-{os.getpid()}" if raw_path else None

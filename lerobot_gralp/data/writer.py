@@ -4,8 +4,8 @@ Episodes are validated before anything touches the disk at ``root``: every frame
 layout's shape, be finite, and every episode must be non-empty with equal lengths across keys. The
 dataset is written by LeRobot's own :class:`~lerobot.datasets.LeRobotDataset` writer into a temporary
 folder beside ``root`` (``.<name>.partial-<pid>``) and renamed onto ``root`` only after ``finalize()``:
-a failure or a kill leaves no partial dataset at ``root``. An existing ``root`` is refused unless
-``overwrite=True``.
+a failure or a kill leaves no partial dataset at ``root``. A temp folder left by a killed writer is
+removed by the next write to the same ``root``. An existing ``root`` is refused unless ``overwrite=True``.
 """
 
 from __future__ import annotations
@@ -110,6 +110,20 @@ def _partial_dir(root: Path) -> Path:
     return root.parent / f".{root.name}.partial-{os.getpid()}"
 
 
+def _remove_stale_partials(root: Path) -> None:
+    """Delete temp folders of earlier writes to ``root`` whose process is gone (e.g. killed mid-write)."""
+    for path in root.parent.glob(f".{root.name}.partial-*"):
+        pid = path.name.rsplit("-", 1)[-1]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+        except PermissionError:  # alive, owned by someone else
+            continue
+
+
 def write_lerobot_dataset(
     episodes: Iterable[Episode],
     *,
@@ -139,6 +153,7 @@ def write_lerobot_dataset(
     if root.exists() and not overwrite:
         raise FileExistsError(f"target '{root}' already exists; pass --overwrite to replace it")
     root.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_partials(root)
     tmp = _partial_dir(root)
     if tmp.exists():
         shutil.rmtree(tmp)
