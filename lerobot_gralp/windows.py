@@ -1,0 +1,76 @@
+"""In-memory training batches with exactly LeRobotDataset's delta windows, for experiments and benchmarks.
+
+``lerobot-train`` reads batches through :class:`~lerobot.datasets.LeRobotDataset`, which costs about 10 ms
+per sample on a 2-core CPU (it converts every frame of every window element by element). Parameter
+sweeps (``scripts/sweep.py``) instead load the dataset's columns once and cut the same windows with tensor
+indexing: the same clamping to the episode bounds and the same ``<key>_is_pad`` masks as LeRobot's
+``DatasetReader._get_query_indices`` (``tests/test_windows.py`` checks equality with LeRobotDataset).
+"""
+
+from __future__ import annotations
+
+import torch
+from lerobot.datasets import LeRobotDataset
+
+
+class InMemoryWindows:
+    """Random batches of delta windows from a LeRobotDataset held in memory.
+
+    Args:
+        dataset: a LeRobotDataset (its non-video columns are loaded once).
+        delta_indices: ``{key: [frame offsets]}``, e.g. from a policy config's ``*_delta_indices``.
+        keys: extra keys returned for the sampled frame only (no window), e.g. ``episode_index``.
+    """
+
+    def __init__(self, dataset: LeRobotDataset, delta_indices: dict[str, list[int]],
+                 keys: tuple[str, ...] = ("episode_index", "index")):
+        hf = dataset.hf_dataset.with_format("torch")
+        needed = set(delta_indices) | set(keys) | {"episode_index"}
+        missing = sorted(needed - set(hf.column_names))
+        if missing:
+            raise KeyError(f"dataset {dataset.repo_id} has no column(s) {missing}")
+        self.columns = {}
+        for key in needed:
+            column = hf[key]
+            self.columns[key] = column if isinstance(column, torch.Tensor) else torch.stack(list(column))
+        self.delta_indices = {k: torch.as_tensor(v, dtype=torch.long) for k, v in delta_indices.items()}
+        self.keys = keys
+        episodes = dataset.meta.episodes
+        self.ep_start = torch.as_tensor(episodes["dataset_from_index"], dtype=torch.long)
+        self.ep_end = torch.as_tensor(episodes["dataset_to_index"], dtype=torch.long)
+        self.episode_of = self.columns["episode_index"].long().view(-1)
+        self.num_frames = len(self.episode_of)
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def get(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The items at absolute frame indices ``idx`` (B,), stacked as a collated batch."""
+        idx = torch.as_tensor(idx, dtype=torch.long)
+        ep = self.episode_of[idx]
+        start, end = self.ep_start[ep][:, None], self.ep_end[ep][:, None]
+        batch: dict[str, torch.Tensor] = {}
+        for key, deltas in self.delta_indices.items():
+            query = idx[:, None] + deltas[None]
+            batch[f"{key}_is_pad"] = (query < start) | (query >= end)
+            batch[key] = self.columns[key][torch.minimum(torch.maximum(query, start), end - 1)]
+        for key in self.keys:
+            if key not in batch:
+                batch[key] = self.columns[key][idx]
+        return batch
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        return self.get(torch.randint(0, self.num_frames, (batch_size,), generator=generator))
+
+
+def policy_delta_indices(config, dataset: LeRobotDataset) -> dict[str, list[int]]:
+    """The ``{key: offsets}`` LeRobot's ``resolve_delta_timestamps`` would build for ``config``."""
+    out = {}
+    for key in dataset.meta.features:
+        if key == "next.reward" and config.reward_delta_indices is not None:
+            out[key] = list(config.reward_delta_indices)
+        elif key == "action" and config.action_delta_indices is not None:
+            out[key] = list(config.action_delta_indices)
+        elif key.startswith("observation.") and config.observation_delta_indices is not None:
+            out[key] = list(config.observation_delta_indices)
+    return out
