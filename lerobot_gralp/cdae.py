@@ -18,7 +18,6 @@ import math
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
-
 from torch.distributions import Independent, kl_divergence
 
 from .nn_utils import gaussian_head, mlp

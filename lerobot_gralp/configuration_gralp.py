@@ -45,8 +45,10 @@ class GralpConfig(PreTrainedConfig):
         decoder_hidden_dim / decoder_blocks: width and number of FiLM residual blocks of the noise
             predictor eps(a_k, k, s, z); the chunk of H actions is denoised jointly.
         film_embed_dim: size of the (k, s, z) conditioning embedding that produces FiLM's gamma and beta.
-        num_train_timesteps: diffusion steps K of the forward process (Eq. 2).
-        num_inference_steps: deterministic DDIM steps used to decode a latent at acting time.
+        num_train_timesteps: diffusion steps K of the forward process (Eq. 2). Authors' code: 5. Measured
+            here on scripted Lift after 800 steps: 5 steps decode with a third of the action error of the
+            usual 100 (with 10 DDIM steps), since the short chain is learnt much faster.
+        num_inference_steps: deterministic DDIM steps used to decode a latent at acting time (= K here).
         beta_schedule: ``diffusers`` beta schedule name. Authors' code: cosine
             (``squaredcos_cap_v2``).
         state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3).
@@ -139,8 +141,8 @@ class GralpConfig(PreTrainedConfig):
     decoder_hidden_dim: int = 512
     decoder_blocks: int = 3
     film_embed_dim: int = 128
-    num_train_timesteps: int = 100
-    num_inference_steps: int = 10
+    num_train_timesteps: int = 5
+    num_inference_steps: int = 5
     beta_schedule: str = "squaredcos_cap_v2"
     state_dropout: float = 0.3
     zforce_weight: float = 0.01

@@ -41,10 +41,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from torch import Tensor
-
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD
+from torch import Tensor
 
 from .cdae import CDAE, diffusion_loss, kl_loss, zforce_loss
 from .cem import cem_refine
