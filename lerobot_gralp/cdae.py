@@ -133,6 +133,7 @@ class CDAE(nn.Module):
             clip_sample_range=1.0,
             set_alpha_to_one=True,
             prediction_type="epsilon",
+            timestep_spacing="trailing",  # with fewer DDIM than training steps, still start at step K - 1
         )
         # The fixed starting noise x_K of every decode (see :meth:`decode`); a buffer, so it is checkpointed.
         generator = torch.Generator().manual_seed(0)
@@ -145,12 +146,19 @@ class CDAE(nn.Module):
             return torch.ones(n, 1, device=device)
         return (torch.rand(n, 1, device=device) >= p_drop).float()
 
+    def _schedule_on(self, device: torch.device) -> None:
+        """Keep the scheduler's abar table (a plain tensor, not a module buffer) on the policy's device."""
+        if self.scheduler.alphas_cumprod.device != device:
+            self.scheduler.alphas_cumprod = self.scheduler.alphas_cumprod.to(device)
+
     def add_noise(self, actions: Tensor, noise: Tensor, k: Tensor) -> Tensor:
+        self._schedule_on(actions.device)
         return self.scheduler.add_noise(actions, noise, k)
 
     def predict_clean(self, noisy: Tensor, eps: Tensor, k: Tensor) -> Tensor:
         """One-step estimate a_0 = (a_k - sqrt(1 - abar_k) eps) / sqrt(abar_k)."""
-        abar = self.scheduler.alphas_cumprod.to(noisy.device)[k].view(-1, 1, 1)
+        self._schedule_on(noisy.device)
+        abar = self.scheduler.alphas_cumprod[k].view(-1, 1, 1)
         return (noisy - (1.0 - abar).sqrt() * eps) / abar.sqrt()
 
     # ---- acting ------------------------------------------------------------------------------
@@ -166,6 +174,7 @@ class CDAE(nn.Module):
         n = state.shape[0]
         x = self.decode_noise.expand(n, -1, -1).clone()
         keep = torch.ones(n, 1, device=state.device)
+        self._schedule_on(state.device)
         self.scheduler.set_timesteps(self.config.num_inference_steps, device=state.device)
         for k in self.scheduler.timesteps:
             eps = self.denoiser(x, k.expand(n).to(state.device), state, z, keep)
@@ -185,14 +194,18 @@ def diffusion_loss(eps_pred: Tensor, eps: Tensor, action_is_pad: Tensor | None) 
     return (err * valid).sum() / valid.sum().clamp(min=1.0)
 
 
-def zforce_loss(cdae: CDAE, clean: Tensor, state: Tensor, z: Tensor, keep_state: Tensor, eps_floor: float
-                ) -> tuple[Tensor, Tensor]:
+def zforce_loss(cdae: CDAE, clean: Tensor, state: Tensor, z: Tensor, keep_state: Tensor, eps_floor: float,
+                max_norm: float | None = None) -> tuple[Tensor, Tensor]:
     """Eq. 6: -log(||d pi_low / d z|| + eps), the Z-force barrier against a decoder that ignores z.
 
     pi_low is the decoder's one-step action prediction a_0(a_k, k, s, z) at the middle diffusion step
     (the authors' code does the same); z is a detached copy, so the barrier trains the decoder, not the
     encoder. The Jacobian norm uses one backward pass on a random projection: for v ~ N(0, I),
     E ||J^T v||^2 = ||J||_F^2, so ||J^T v|| estimates the Frobenius norm without H*A backward passes.
+
+    ``max_norm`` optionally caps the norm inside the log (the authors' code clamps it), so the barrier stops
+    pushing once the decoder is that sensitive; ``None`` is Eq. 6 as written, whose gradient 1 / (g + eps)
+    only fades as g grows.
 
     Returns the loss (mean over samples) and the mean estimated Jacobian norm (for logging).
     """
@@ -204,7 +217,8 @@ def zforce_loss(cdae: CDAE, clean: Tensor, state: Tensor, z: Tensor, keep_state:
     v = torch.randn_like(a0)
     (jac_t_v,) = torch.autograd.grad((a0 * v).sum(), z, create_graph=True)
     jac_norm = jac_t_v.norm(dim=-1)
-    return -torch.log(jac_norm + eps_floor).mean(), jac_norm.detach().mean()
+    barrier_norm = jac_norm if max_norm is None else jac_norm.clamp(max=max_norm)
+    return -torch.log(barrier_norm + eps_floor).mean(), jac_norm.detach().mean()
 
 
 def kl_loss(posterior: Independent, prior: Independent) -> Tensor:

@@ -51,9 +51,12 @@ class GralpConfig(PreTrainedConfig):
         num_inference_steps: deterministic DDIM steps used to decode a latent at acting time (= K here).
         beta_schedule: ``diffusers`` beta schedule name. Authors' code: cosine
             (``squaredcos_cap_v2``).
-        state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3).
+        state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3). The paper gives
+            no value; ours: 0.3.
         zforce_weight: lambda of the Z-force barrier in Eq. 7.
         zforce_eps: epsilon inside -log(||d pi_low / d z|| + eps) (Eq. 6).
+        zforce_max_norm: optional cap of the Jacobian norm inside the log, where the barrier stops pushing
+            (the authors' code clamps it); None (default) is Eq. 6 as written.
         beta_kl: weight of KL(q(z|tau) || p(z|s)) in Eq. 7 (summed over latent dims, averaged over the
             batch). Authors' code ramps 5e-4 -> 4e-2; ours: a constant in that range.
         latent_min_std: floor of the posterior / prior / planner standard deviations (authors: 0.005).
@@ -62,8 +65,10 @@ class GralpConfig(PreTrainedConfig):
         critic_hidden_dim / critic_layers: width and depth of the shared trunk and of each head
             (Q1, Q2, V). Paper: 3-layer MLPs of width 256.
         discount: gamma; the H-step target is y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (Eq. 8).
-        expectile: tau of the expectile regression of V towards min(Q1, Q2) (Eq. 11, Algorithm 1 l.14).
-        cql_alpha: alpha of the latent CQL penalty E_mu[Q] - E_D[Q] (Eq. 10).
+        expectile: tau of the expectile regression of V towards min(Q1, Q2) (Eq. 11, Algorithm 1 l.14). Ours:
+            0.7, IQL's value for manipulation (the authors' code regresses V with MSE, i.e. 0.5).
+        cql_alpha: alpha of the latent CQL penalty E_mu[Q] - E_D[Q] (Eq. 10). Authors' code: 2 (with the mean
+            estimator); ours: 1 with the soft maximum.
         cql_estimator: how E_mu[Q] is estimated from the proposal samples. ``"logsumexp"`` (ours, default):
             CQL(H)'s soft maximum over the proposals and the dataset latent, which keeps Q bounded;
             ``"mean"``: the literal average of Eq. 10, which pushes Q(s, z_D) up by alpha at every backup
@@ -72,7 +77,8 @@ class GralpConfig(PreTrainedConfig):
         cql_num_samples: latents drawn per state from each of the three proposal sources of mu(z):
             Gaussian perturbations of the encoder latent, samples of the state prior p(z|s) (local
             variations of dataset skills at s) and samples of the proposal head.
-        cql_noise_std: std of the Gaussian perturbations of encoder latents.
+        cql_noise_std: std of the Gaussian perturbations of encoder latents (ours: 0.5, about the spread of
+            the posterior latents on the RoboSuite data).
         target_update_tau: Polyak rate of the target critic, applied in ``update()``.
         reward_scale: multiplies ``next.reward`` before it enters the targets.
         episode_end: how a segment that runs past the last frame of its episode is bootstrapped.
@@ -92,17 +98,20 @@ class GralpConfig(PreTrainedConfig):
         use_rtg: add a return-to-go token input. At training time it is the chunk's H-step target y
             (Eq. 8), at acting time the critic's V(s) (an upper expectile of the returns the data reaches
             from s), so the planner is asked for better-than-average skills.
-        awr_temperature: tau in w = exp(A / tau) (Eq. 12). Authors' code: 2.0 (for dense rewards).
+        awr_temperature: tau in w = exp(A / tau) (Eq. 12), in units of Q. Authors' code: 2.0 on dense-reward
+            D4RL tasks; ours: 0.3 for sparse 0/1 rewards, where Q lies in [0, 1] (scale dense rewards with
+            ``reward_scale`` so Q stays O(1)).
         awr_weight_clip: upper clip of the AWR weights.
         planner_kl_weight: weight of the KL of the planner Gaussian towards the frozen state prior
-            p(z|s), the "behaviour distribution" of Eq. 12.
+            p(z|s), the "behaviour distribution" of Eq. 12 (the paper gives no value; ours: 0.01).
 
     CEM at acting time (Sec. 3.4):
         use_cem: refine the planner Gaussian with CEM scored by min(Q1, Q2). False is the paper's
             "Critic Ignore" ablation: the planner mean is decoded directly.
         cem_iterations: CEM rounds. Paper: 3.
-        cem_population: latents sampled per round (per env).
-        cem_elite_fraction: fraction of the population refitted as the next Gaussian.
+        cem_population: latents sampled per round (per env). Authors' code: 256; ours: 64.
+        cem_elite_fraction: fraction of the population refitted as the next Gaussian. Authors' code: 0.2;
+            ours: 0.1.
         cem_min_std: floor of the CEM standard deviation.
 
     Ablations (Table 2): ``use_zforce`` (W/O Z-force), ``use_state_dropout`` (W/O State Dropout), both
@@ -115,7 +124,8 @@ class GralpConfig(PreTrainedConfig):
             is checkpointed and ``--resume`` continues in the right stage.
         stage2_steps: planned optimizer steps of stage 2; a warning is logged once if training runs past
             ``stage1_steps + stage2_steps`` (stage 2 simply continues).
-        cdae_lr / critic_lr / planner_lr: Adam learning rates of the three parameter groups.
+        cdae_lr / critic_lr / planner_lr: Adam learning rates of the three parameter groups. Authors' code:
+            1e-4 throughout; ours: 3e-4 for the CDAE and critics (short CPU runs), 1e-4 for the planner.
         grad_clip_norm: global gradient-norm clip applied by lerobot-train.
     """
 
@@ -147,6 +157,7 @@ class GralpConfig(PreTrainedConfig):
     state_dropout: float = 0.3
     zforce_weight: float = 0.01
     zforce_eps: float = 1e-3
+    zforce_max_norm: float | None = None
     beta_kl: float = 0.005
     latent_min_std: float = 0.005
 
@@ -231,6 +242,8 @@ class GralpConfig(PreTrainedConfig):
                      "critic_lr", "planner_lr"):
             value = getattr(self, name)
             _check(value > 0.0, name, "> 0", value)
+        _check(self.zforce_max_norm is None or self.zforce_max_norm > 0, "zforce_max_norm", "None or > 0",
+               self.zforce_max_norm)
         _check(self.awr_weight_clip >= 1.0, "awr_weight_clip", ">= 1", self.awr_weight_clip)
         _check(self.planner_dim % self.planner_heads == 0, "planner_dim",
                f"divisible by planner_heads ({self.planner_heads})", self.planner_dim)

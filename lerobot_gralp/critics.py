@@ -6,7 +6,7 @@ decoder is never used to make training transitions.
 
 * :class:`LatentCritic`: Q1(s, z), Q2(s, z) and V(s) heads on one shared state trunk ("Two Q-networks and a
   value network share a common representation").
-* Losses, one function each: :func:`h_step_return`, :func:`td_target` (Eq. 8), :func:`expectile_value_loss`
+* Losses, one function each: :func:`h_step_target` (Eq. 8), :func:`expectile_value_loss`
   (Eq. 11 with Algorithm 1 line 14), :func:`conservative_gap` and :func:`cql_q_loss` (Eq. 10), and
   :func:`cql_proposals` (mu(z)).
 """
@@ -48,25 +48,34 @@ class LatentCritic(nn.Module):
         return self.v_head(self.trunk(state)).squeeze(-1)
 
 
-def h_step_return(rewards: Tensor, reward_is_pad: Tensor, discount: float) -> tuple[Tensor, Tensor]:
-    """R_{t:t+H-1} = sum_h gamma^h r_{t+h} over the rewards inside the episode.
+def h_step_target(rewards: Tensor, reward_is_pad: Tensor, v_next: Tensor, ends_terminal: Tensor,
+                  ends_timeout: Tensor, discount: float) -> tuple[Tensor, Tensor]:
+    """Eq. 8, y = R_{t:t+H-1} + gamma^H V(s_{t+H}) with R = sum_h gamma^h r_{t+h}, at episode ends too.
 
-    rewards, reward_is_pad: (..., H). Returns (R_H, n_valid) where n_valid counts the steps before the
-    episode ended (H when it did not end inside the segment).
+    rewards, reward_is_pad: (..., H); v_next: (...) the target V at the window's s_{t+H}, which LeRobot
+    clamps to the episode's last frame s_{E-1} when the episode ends inside the segment after n steps:
+
+    * no end inside the segment: y = sum_{h<H} gamma^h r + gamma^H V(s_{t+H});
+    * terminal (``ends_terminal``): y = sum_{h<n} gamma^h r, the terminal state is worth 0;
+    * time-out (``ends_timeout``): the state after the last action was never recorded, so the segment is cut
+      one step short and bootstraps from the last recorded state: y = sum_{h<n-1} gamma^h r + gamma^{n-1}
+      V(s_{E-1}), an identity for V. (Bootstrapping gamma^n V(s_{E-1}) after all n rewards would count
+      r_{E-1} twice and make the last frame a self-loop with fixed point r_{E-1} / (1 - gamma).) A segment
+      that starts on the last frame (n = 1) then says nothing and gets weight 0.
+
+    Returns (y, weight), weight 0 where the segment carries no information.
     """
     horizon = rewards.shape[-1]
-    powers = discount ** torch.arange(horizon, device=rewards.device, dtype=rewards.dtype)
-    valid = (~reward_is_pad).to(rewards.dtype)
-    return (rewards * valid * powers).sum(dim=-1), valid.sum(dim=-1)
-
-
-def td_target(r_h: Tensor, v_next: Tensor, n_valid: Tensor, bootstrap: Tensor, discount: float) -> Tensor:
-    """Eq. 8: y = R_H + gamma^n V(s_{t+n}) where n = H unless the episode ended inside the segment.
-
-    ``bootstrap`` is False where the episode ended in a terminal state inside the segment (then V of the
-    terminal is 0). After a time-out, V is taken at the last recorded state, n steps after s_t.
-    """
-    return r_h + bootstrap.to(r_h.dtype) * discount**n_valid * v_next
+    steps = torch.arange(horizon, device=rewards.device)
+    n_valid = (~reward_is_pad).sum(dim=-1)
+    n = torch.where(ends_timeout, n_valid - 1, n_valid)
+    counted = (steps < n.unsqueeze(-1)).to(rewards.dtype)
+    powers = discount ** steps.to(rewards.dtype)
+    r_h = (rewards * counted * powers).sum(dim=-1)
+    bootstrap = (~ends_terminal).to(rewards.dtype)
+    y = r_h + bootstrap * discount ** n.to(rewards.dtype) * v_next
+    weight = (n > 0).to(rewards.dtype)
+    return y, weight
 
 
 def expectile_value_loss(v: Tensor, q_target: Tensor, expectile: float, weight: Tensor) -> Tensor:

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD
+from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD, TRUNCATED
 from torch import Tensor
 
 from .cdae import CDAE, diffusion_loss, kl_loss, zforce_loss
@@ -54,9 +54,8 @@ from .critics import (
     cql_proposals,
     cql_q_loss,
     expectile_value_loss,
-    h_step_return,
+    h_step_target,
     polyak_update,
-    td_target,
 )
 from .nn_utils import detached
 from .planner import CausalPlanner, ProposalHead, awr_planner_loss, awr_weights, proposal_matching_loss
@@ -103,7 +102,12 @@ class GralpPolicy(PreTrainedPolicy):
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         # Seed of the per-step random streams (drawn from the global RNG, which lerobot-train seeds).
         self.register_buffer("rng_seed", torch.randint(0, 2**31 - 1, (), dtype=torch.long))
-        self._episode_terminal = self._episode_terminal_flags(dataset_meta)
+        if dataset_meta is not None and config.stage2_steps > 0 and REWARD not in dataset_meta.features:
+            raise ValueError(
+                f"dataset {dataset_meta.repo_id} has no '{REWARD}' feature, which GRALP's stage 2 (critics and "
+                "planner) needs; convert the data with rewards, or set --policy.stage2_steps=0 to train the CDAE only"
+            )
+        self._episode_terminal = self._episode_terminal_flags(dataset_meta) if config.episode_end == "auto" else None
         self._warned_past_schedule = False
         self.reset()
 
@@ -123,13 +127,20 @@ class GralpPolicy(PreTrainedPolicy):
         self._queue: deque[Tensor] = deque(maxlen=self.config.horizon)
         self._ctx: dict[str, Tensor] | None = None
         self._last_z: Tensor | None = None
+        # (state, action) of every select_action call since the last plan, in normalised units.
+        self._executed: list[tuple[Tensor, Tensor]] = []
 
     @property
     def stage(self) -> int:
         """The stage the next training step runs: 1 (CDAE) or 2 (critics + planner)."""
         return 1 if int(self.train_step) < self.config.stage1_steps else 2
 
-    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        if reduction != "mean":
+            raise ValueError(
+                "GRALP's losses mix per-segment, per-position and per-proposal terms and have no per-sample "
+                f"form; reduction={reduction!r} (lerobot-train's sample weighting) is not supported"
+            )
         stage = self.stage
         window = self._window(batch)
         with self._step_rng():
@@ -166,21 +177,31 @@ class GralpPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One action per call (B, A); a new H-step chunk is planned when the queue is empty."""
+        state = self._acting_state(batch)
+        if self._queue and self._queue[0].shape[0] != state.shape[0]:
+            logger.warning("batch size changed from %d to %d without reset(): resetting the policy",
+                           self._queue[0].shape[0], state.shape[0])
+            self.reset()
         if not self._queue:
             chunk = self.predict_action_chunk(batch)
             self._queue.extend(chunk.transpose(0, 1))
-        return self._queue.popleft()
+        action = self._queue.popleft()
+        self._executed.append((state, action))
+        return action
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Plan at a chunk boundary and decode the chosen skill: (B, H, A) normalised actions.
 
-        Each call is one chunk boundary: the current state (and the skill chosen at the previous call) is
-        appended to the planner context.
+        Each call is one chunk boundary: the current state and the skill executed since the previous boundary
+        are appended to the planner context. That skill is encoded, as in training, by the posterior from the
+        states seen and actions emitted by ``select_action`` over the last chunk; when the chunk was not run
+        through ``select_action``, the latent chosen at the previous call stands in.
         """
         c = self.config
         state = self._acting_state(batch)
-        ctx = self._push_context(state)
+        ctx = self._push_context(state, self._executed_skill())
+        self._executed = []
         plan = self.planner(ctx["states"], ctx["prev"], ctx["has_prev"], ctx["pad"],
                             rtg=ctx["rtg"] if c.use_rtg else None)
         mean, std = plan.mean[:, -1], plan.stddev[:, -1]
@@ -217,8 +238,10 @@ class GralpPolicy(PreTrainedPolicy):
         l_kl = kl_loss(posterior, prior)
         loss = l_diff + c.beta_kl * l_kl
         info = {"diffusion_loss": l_diff.item(), "kl": l_kl.item(), "posterior_std": posterior.stddev.mean().item()}
-        if c.use_zforce and c.zforce_weight > 0:
-            l_force, jac_norm = zforce_loss(self.cdae, actions, s0, z, keep, c.zforce_eps)
+        # Z-force needs a Jacobian, i.e. autograd: it is a training term and is skipped under no_grad
+        # (e.g. lerobot-train's held-out eval loss).
+        if c.use_zforce and c.zforce_weight > 0 and torch.is_grad_enabled():
+            l_force, jac_norm = zforce_loss(self.cdae, actions, s0, z, keep, c.zforce_eps, c.zforce_max_norm)
             loss = loss + c.zforce_weight * l_force
             info.update(zforce_loss=l_force.item(), zforce_jacobian_norm=jac_norm.item())
         info["stage1_loss"] = loss.item()
@@ -239,11 +262,14 @@ class GralpPolicy(PreTrainedPolicy):
             z = posterior.mean.view(b, length, -1)
             behaviour = self.cdae.prior(s)
 
+            if not isinstance(batch.get(REWARD), Tensor):
+                raise KeyError(f"GRALP stage 2 needs '{REWARD}' windows in the batch (a dataset with rewards)")
             rewards = batch[REWARD].reshape(b, length, c.horizon) * c.reward_scale
             reward_is_pad = batch[f"{REWARD}_is_pad"].reshape(b, length, c.horizon)
-            r_h, n_valid = h_step_return(rewards, reward_is_pad, c.discount)
-            bootstrap = ~self._ends_in_terminal(w, batch)
-            y = td_target(r_h, self.critic_target.v(s_next), n_valid, bootstrap, c.discount)
+            ends_terminal, ends_timeout = self._episode_ends(w, batch)
+            y, informative = h_step_target(rewards, reward_is_pad, self.critic_target.v(s_next), ends_terminal,
+                                           ends_timeout, c.discount)
+            td_weight = valid * informative
             q_target = self.critic_target.q_min(s, z)
 
         # V: expectile regression towards min Q (Eq. 11)
@@ -260,8 +286,8 @@ class GralpPolicy(PreTrainedPolicy):
             gap_2 = conservative_gap(q2, q2_mu, c.cql_estimator, c.cql_temperature)
         else:  # "W/O CQL" ablation: plain TD
             gap_1 = gap_2 = None
-        l_q1, td1, gap1 = cql_q_loss(q1, y, gap_1, c.cql_alpha, valid)
-        l_q2, td2, gap2 = cql_q_loss(q2, y, gap_2, c.cql_alpha, valid)
+        l_q1, td1, gap1 = cql_q_loss(q1, y, gap_1, c.cql_alpha, td_weight)
+        l_q2, td2, gap2 = cql_q_loss(q2, y, gap_2, c.cql_alpha, td_weight)
 
         # Planner: AWR with w = exp((min Q - V) / tau) (Eq. 11-12), KL to the behaviour prior
         prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)
@@ -290,18 +316,15 @@ class GralpPolicy(PreTrainedPolicy):
         }
         return loss, info
 
-    def _ends_in_terminal(self, w: Window, batch: dict[str, Tensor]) -> Tensor:
-        """(B, L) True where a segment's episode ends inside it in a terminal state (no bootstrap).
+    def _episode_ends(self, w: Window, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(B, L) masks of segments whose episode ends inside them, in a terminal state / by a time-out.
 
         Only the current (last) segment can reach past the end of its episode: s_{t+H} is then padding.
         """
-        ends = torch.zeros_like(w.valid)
+        terminal, timeout = torch.zeros_like(w.valid), torch.zeros_like(w.valid)
         ended = w.boundary_is_pad[:, -1]
-        if self.config.episode_end == "timeout" or not ended.any():
-            return ends
-        if self.config.episode_end == "terminal":
-            terminal = ended
-        else:
+        mode = self.config.episode_end
+        if mode == "auto":
             if self._episode_terminal is None:
                 raise ValueError(
                     "GralpConfig.episode_end='auto' needs the dataset metadata to know which episodes end in a "
@@ -310,14 +333,21 @@ class GralpPolicy(PreTrainedPolicy):
                 )
             if "episode_index" not in batch:
                 raise KeyError("GRALP stage 2 with episode_end='auto' needs 'episode_index' in the batch")
-            flags = self._episode_terminal.to(ended.device)
-            terminal = ended & flags[batch["episode_index"].long().view(-1)]
-        ends[:, -1] = terminal
-        return ends
+            flags = self._episode_terminal.to(ended.device)[batch["episode_index"].long().view(-1)]
+        else:
+            flags = torch.full_like(ended, mode == "terminal")
+        terminal[:, -1] = ended & flags
+        timeout[:, -1] = ended & ~flags
+        return terminal, timeout
 
     @staticmethod
     def _episode_terminal_flags(dataset_meta) -> Tensor | None:
-        """Per-episode "ended in a terminal state" flags, from ``next.done`` in the episode statistics."""
+        """Per-episode "ended in a terminal state" flags from the per-episode statistics of ``next.done``.
+
+        ``next.done`` is read as "terminated". Datasets recorded by LeRobot itself (lerobot-eval, lerobot-record)
+        set it on time-outs too but then also carry ``next.truncated``: an episode counts as terminal when it
+        has a done frame and no truncated frame.
+        """
         if dataset_meta is None:
             return None
         if DONE not in dataset_meta.features:
@@ -326,13 +356,17 @@ class GralpPolicy(PreTrainedPolicy):
         from lerobot.datasets.io_utils import load_nested_dataset
         from lerobot.datasets.utils import EPISODES_DIR
 
-        column = f"stats/{DONE}/max"
+        columns = [f"stats/{DONE}/max"] + ([f"stats/{TRUNCATED}/max"] if TRUNCATED in dataset_meta.features else [])
         episodes = load_nested_dataset(Path(dataset_meta.root) / EPISODES_DIR).select_columns(
-            ["episode_index", column]
+            ["episode_index", *columns]
         )
         flags = torch.zeros(int(max(episodes["episode_index"])) + 1, dtype=torch.bool)
-        for ep, done_max in zip(episodes["episode_index"], episodes[column], strict=True):
-            flags[int(ep)] = bool(torch.as_tensor(done_max).max() > 0)
+        for row in episodes:
+            done = bool(torch.as_tensor(row[columns[0]]).max() > 0)
+            truncated = len(columns) > 1 and bool(torch.as_tensor(row[columns[1]]).max() > 0)
+            flags[int(row["episode_index"])] = done and not truncated
+        logger.info("GRALP: %d of %d episodes end in a terminal state (no bootstrap), the others in a time-out",
+                    int(flags.sum()), len(episodes))
         return flags
 
     # ------------------------------------------------------------------------------------------
@@ -379,10 +413,20 @@ class GralpPolicy(PreTrainedPolicy):
     def _acting_state(self, batch: dict[str, Tensor]) -> Tensor:
         return self._concat_state(batch, expected_ndim=2)
 
-    def _push_context(self, state: Tensor) -> dict[str, Tensor]:
+    def _executed_skill(self) -> Tensor | None:
+        """Posterior mean of the last chunk as executed (tokens [s_{t+h}, a_{t+h}], h < H), if it was."""
+        if len(self._executed) == self.config.horizon:  # select_action resets on batch-size changes
+            states = torch.stack([s for s, _ in self._executed], dim=1)
+            actions = torch.stack([a for _, a in self._executed], dim=1)
+            return self.cdae.posterior(states, actions).mean
+        return self._last_z
+
+    def _push_context(self, state: Tensor, prev_skill: Tensor | None) -> dict[str, Tensor]:
         """Append the current chunk-boundary token; returns the (B, L, ...) planner inputs."""
         c = self.config
         b, length = state.shape[0], c.planner_context
+        if self._ctx is not None and self._ctx["states"].device != state.device:
+            self._ctx = {k: v.to(state.device) for k, v in self._ctx.items()}
         if self._ctx is None or self._ctx["states"].shape[0] != b:
             dev = state.device
             self._ctx = {
@@ -392,12 +436,12 @@ class GralpPolicy(PreTrainedPolicy):
                 "pad": torch.ones(b, length, dtype=torch.bool, device=dev),
                 "rtg": torch.zeros(b, length, device=dev),
             }
-            self._last_z = None
+            prev_skill = None
         ctx = {k: torch.roll(v, shifts=-1, dims=1) for k, v in self._ctx.items()}
         ctx["states"][:, -1] = state
         ctx["pad"][:, -1] = False
-        if self._last_z is not None:
-            ctx["prev"][:, -1] = self._last_z
+        if prev_skill is not None:
+            ctx["prev"][:, -1] = prev_skill.to(state.device)
             ctx["has_prev"][:, -1] = True
         else:
             ctx["has_prev"][:, -1] = False

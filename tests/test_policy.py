@@ -11,6 +11,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_gralp.cdae import zforce_loss
 from lerobot_gralp.cem import cem_refine
 from lerobot_gralp.configuration_gralp import GralpConfig
+from lerobot_gralp.critics import h_step_target
 from lerobot_gralp.modeling_gralp import GralpPolicy
 
 S, E, A = 5, 3, 2
@@ -198,17 +199,57 @@ def test_zforce_has_gradient_wrt_decoder_and_ablation_switches_it_off():
         info["diffusion_loss"] + ablated.config.beta_kl * info["kl"], rel=1e-5)
 
 
-def test_terminal_segments_are_not_bootstrapped():
+def test_episode_end_masks_for_terminal_and_timeout():
     torch.manual_seed(0)
     batch = make_batch(small_config())
     for episode_end, expect_terminal in (("terminal", True), ("timeout", False)):
         policy = GralpPolicy(small_config(episode_end=episode_end))
-        ends = policy._ends_in_terminal(policy._window(batch), batch)
-        assert bool(ends[1, -1]) is expect_terminal  # sample 1's episode ends inside the current segment
-        assert not ends[0].any() and not ends[:, :-1].any()
+        terminal, timeout = policy._episode_ends(policy._window(batch), batch)
+        # sample 1's episode ends inside the current segment; no other segment ends
+        assert bool(terminal[1, -1]) is expect_terminal and bool(timeout[1, -1]) is not expect_terminal
+        for mask in (terminal, timeout):
+            assert not mask[0].any() and not mask[:, :-1].any() and not mask[2:].any()
     auto = GralpPolicy(small_config(episode_end="auto"))
     with pytest.raises(ValueError, match="needs the dataset metadata"):
-        auto._ends_in_terminal(auto._window(batch), batch)
+        auto._episode_ends(auto._window(batch), batch)
+
+
+def test_h_step_target_at_episode_ends():
+    g, v = 0.9, torch.tensor([10.0, 10.0, 10.0, 10.0])
+    rewards = torch.tensor([[1.0, 2.0, 3.0]] * 4)
+    pad = torch.tensor([[False, False, False], [False, False, True], [False, False, True], [False, True, True]])
+    terminal = torch.tensor([False, True, False, False])
+    timeout = torch.tensor([False, False, True, True])
+    y, weight = h_step_target(rewards, pad, v, terminal, timeout, g)
+    expected = torch.tensor([
+        1 + g * 2 + g**2 * 3 + g**3 * 10,  # no end: H rewards + gamma^H V(s_{t+H})
+        1 + g * 2,  # terminal after 2 steps: no bootstrap
+        1 + g * 10,  # time-out after 2 steps: 1 reward + gamma V(last recorded state)
+        10.0,  # time-out on the first frame: y = V(s_t), no information
+    ])
+    torch.testing.assert_close(y, expected)
+    torch.testing.assert_close(weight, torch.tensor([1.0, 1.0, 1.0, 0.0]))
+
+
+def test_stage1_forward_under_no_grad_skips_zforce():
+    policy = GralpPolicy(small_config()).eval()
+    with torch.no_grad():
+        loss, info = policy.forward(make_batch(policy.config))
+    assert torch.isfinite(loss) and "zforce_loss" not in info and info["stage"] == 1
+
+
+def test_per_sample_reduction_is_refused():
+    policy = GralpPolicy(small_config())
+    with pytest.raises(ValueError, match="no per-sample"):
+        policy.forward(make_batch(policy.config), reduction="none")
+
+
+def test_dataset_without_rewards_is_refused_for_stage2():
+    from types import SimpleNamespace
+
+    meta = SimpleNamespace(repo_id="local/noreward", features={"observation.state": {}, "action": {}})
+    with pytest.raises(ValueError, match="no 'next.reward' feature"):
+        GralpPolicy(small_config(), dataset_meta=meta)
 
 
 def test_bad_training_batch_shapes_are_clear_errors():
@@ -243,6 +284,26 @@ def test_select_action_plans_once_per_chunk_and_reset_clears(monkeypatch):
     assert policy._ctx is None and not policy._queue
     policy.select_action(obs(b=3))
     assert len(calls) == 4 and int((~policy._ctx["pad"]).sum(dim=1)[0]) == 1
+
+
+def test_previous_skill_is_the_posterior_of_the_executed_chunk():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config()).eval()
+    h = policy.config.horizon
+    observations = [obs(b=2, seed=t) for t in range(h + 1)]
+    actions = [policy.select_action(o) for o in observations[:h]]
+    policy.select_action(observations[h])  # the next boundary: plans with the executed chunk as its skill
+    states = torch.stack([torch.cat([o["observation.state"], o["observation.environment_state"]], -1)
+                          for o in observations[:h]], dim=1)
+    expected = policy.cdae.posterior(states, torch.stack(actions, dim=1)).mean
+    torch.testing.assert_close(policy._ctx["prev"][:, -1], expected)
+    assert policy._ctx["has_prev"][:, -1].all() and not policy._ctx["has_prev"][:, 0].any()
+
+
+def test_batch_size_change_resets_the_queue():
+    policy = GralpPolicy(small_config()).eval()
+    policy.select_action(obs(b=2))
+    assert policy.select_action(obs(b=3)).shape == (3, A)
 
 
 def test_predict_action_chunk_shape_and_bounds():
@@ -311,3 +372,29 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path):
         return torch.stack([p.select_action(obs(b=2, seed=t)) for t in range(6)])
 
     torch.testing.assert_close(act(policy), act(loaded), rtol=0, atol=0)
+
+
+def test_auto_episode_end_reads_done_and_truncated_from_episode_stats(tmp_path):
+    import numpy as np
+    from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+
+    feats = {"observation.state": {"dtype": "float32", "shape": (S,), "names": None},
+             "action": {"dtype": "float32", "shape": (A,), "names": None},
+             "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+             "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+             "next.truncated": {"dtype": "bool", "shape": (1,), "names": None}}
+    ds = LeRobotDataset.create("local/ends", fps=10, features=feats, root=tmp_path / "ends", use_videos=False)
+    # episode 0 terminates; episode 1 times out the way LeRobot's recorders mark it (done and truncated);
+    # episode 2 times out with done left False
+    for done_last, truncated_last in ((True, False), (True, True), (False, False)):
+        for t in range(5):
+            last = t == 4
+            ds.add_frame({"observation.state": np.zeros(S, np.float32), "action": np.zeros(A, np.float32),
+                          "next.reward": np.zeros(1, np.float32), "next.done": np.array([last and done_last]),
+                          "next.truncated": np.array([last and truncated_last]), "task": "t"})
+        ds.save_episode()
+    ds.finalize()
+    meta = LeRobotDatasetMetadata("local/ends", root=tmp_path / "ends")
+    cfg = small_config(episode_end="auto", input_features={"observation.state": PolicyFeature(FeatureType.STATE, (S,))})
+    policy = GralpPolicy(cfg, dataset_meta=meta)
+    assert policy._episode_terminal.tolist() == [True, False, False]

@@ -1,0 +1,44 @@
+"""End-to-end in RoboSuite: scripted demos (gralp-collect) -> lerobot-train GRALP (both stages, tiny) ->
+the real ``lerobot-eval`` with ``--env.type=robosuite`` writes eval_info.json and a video."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from conftest import REPO_ROOT, subprocess_env
+from test_train_cli import SMALL_POLICY
+
+BIN = Path(sys.executable).parent
+
+
+def run(cmd: list[str], timeout: int = 600) -> str:
+    proc = subprocess.run(cmd, env=subprocess_env(), capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT)
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, f"{Path(cmd[0]).name} failed ({proc.returncode}):\n{log[-4000:]}"
+    return log
+
+
+def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
+    data, out, evals = tmp_path / "lift", tmp_path / "train", tmp_path / "eval"
+    log = run([str(BIN / "gralp-collect"), "robosuite", "--task", "Lift", "--episodes", "2", "--seed", "0",
+               "--root", str(data), "--repo-id", "local/lift"])
+    assert "wrote 2 episodes" in log
+    run([str(BIN / "lerobot-train"), "--dataset.repo_id=local/lift", f"--dataset.root={data}", "--policy.type=gralp",
+         "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--steps=4", "--batch_size=8",
+         "--num_workers=0", "--save_freq=4", f"--output_dir={out}", "--policy.stage1_steps=2",
+         "--policy.stage2_steps=2", *SMALL_POLICY])
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=robosuite", "--env.task=Lift",
+         "--env.episode_length=12", "--env.visualization_height=64", "--env.visualization_width=64",
+         "--eval.n_episodes=2", "--eval.batch_size=2", "--eval.use_async_envs=false", "--seed=0",
+         f"--output_dir={evals}"])
+    info = json.loads((evals / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
+    task = info["per_task"][0]
+    assert task["task_group"] == "Lift" and len(task["metrics"]["successes"]) == 2
+    videos = sorted(evals.rglob("*.mp4"))
+    assert videos and all(v.stat().st_size > 0 for v in videos)
