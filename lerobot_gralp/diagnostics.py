@@ -2,7 +2,9 @@
 
 * :func:`reconstruction_errors`: how well the deterministic DDIM decode reproduces dataset chunks from the
   posterior latent, the prior mean, and a shuffled (wrong) latent. A decoder that ignores z scores the
-  same for all three (posterior collapse); a useful one is much worse with the shuffled latent.
+  same for all three (posterior collapse); a useful one is much worse with the shuffled latent. It also
+  decodes the posterior latent from zeros instead of the fixed ``decode_noise`` draw (the alternative
+  deterministic start discussed in ``docs/method.md``).
 * :func:`latent_sensitivity`: mean ||Delta a|| of the decoded chunk against ||Delta z|| for random latent
   directions, the quantity of the paper's Fig. 3 (Z-force keeps it from collapsing to ~0).
 * :func:`critic_summary`: conservative critic values on dataset latents vs perturbed latents.
@@ -36,6 +38,13 @@ def reconstruction_errors(policy: GralpPolicy, batch: dict[str, Tensor], seed: i
     for name, z in (("posterior", posterior), ("prior", prior), ("shuffled", posterior[perm])):
         err = (policy.cdae.decode(s, z) - actions).pow(2).mean(dim=-1)
         out[f"mse_{name}"] = err[valid].mean().item()
+    noise = policy.cdae.decode_noise.clone()
+    try:
+        policy.cdae.decode_noise.zero_()
+        err = (policy.cdae.decode(s, posterior) - actions).pow(2).mean(dim=-1)
+        out["mse_zero_start"] = err[valid].mean().item()
+    finally:
+        policy.cdae.decode_noise.copy_(noise)
     return out
 
 

@@ -114,7 +114,8 @@ def main() -> None:
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
     rows = [train_variant(name, {**base, **json.loads(spec)}, args, meta) for name, spec in variants]
 
-    cols = [c for c in ("variant", "mse_posterior", "mse_prior", "mse_shuffled", "action_variance", "q_dataset",
+    cols = [c for c in ("variant", "mse_posterior", "mse_prior", "mse_shuffled", "mse_zero_start",
+                        "action_variance", "q_dataset",
                         "q_perturbed", "v", "td_loss", "success", "mean_len", "train_s") if c in rows[0]]
     print("\n" + " | ".join(f"{c:>14}" for c in cols))
     for row in rows:

@@ -398,3 +398,21 @@ def test_auto_episode_end_reads_done_and_truncated_from_episode_stats(tmp_path):
     cfg = small_config(episode_end="auto", input_features={"observation.state": PolicyFeature(FeatureType.STATE, (S,))})
     policy = GralpPolicy(cfg, dataset_meta=meta)
     assert policy._episode_terminal.tolist() == [True, False, False]
+
+
+def test_diagnostics_report_every_error_and_leave_the_decode_noise_unchanged():
+    from lerobot_gralp import diagnostics
+
+    policy = GralpPolicy(small_config())
+    train_steps(policy, 3)
+    policy.eval()
+    noise = policy.cdae.decode_noise.clone()
+    batch = make_batch(policy.config, b=8, seed=99)
+    errors = diagnostics.reconstruction_errors(policy, batch)
+    assert set(errors) == {"action_variance", "mse_posterior", "mse_prior", "mse_shuffled", "mse_zero_start"}
+    assert all(v > 0 and v == v for v in errors.values())
+    assert errors["mse_zero_start"] != errors["mse_posterior"]
+    torch.testing.assert_close(policy.cdae.decode_noise, noise, rtol=0, atol=0)
+    sens = diagnostics.latent_sensitivity(policy, batch, radii=(0.5, 1.0))
+    assert set(sens) == {0.5, 1.0} and all(v > 0 for v in sens.values())
+    assert set(diagnostics.critic_summary(policy, batch)) == {"q_dataset", "q_perturbed", "v"}

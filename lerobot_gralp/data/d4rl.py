@@ -52,7 +52,6 @@ from pathlib import Path
 import numpy as np
 
 from ..envs.d4rl_specs import (
-    CONTROL_DT,
     D4RL_ENVS,
     KITCHEN,
     KITCHEN_DEFAULT_TASKS,
@@ -60,6 +59,7 @@ from ..envs.d4rl_specs import (
     d4rl_task,
     kitchen_task_text,
     kitchen_tasks_from_goal,
+    reference_metadata,
 )
 from .layout import (
     ACTION,
@@ -288,18 +288,10 @@ def iter_episodes(f: D4RLFile, spans: list[EpisodeSpan]) -> Iterator[Episode]:
 
 
 def gralp_metadata(f: D4RLFile, spans: list[EpisodeSpan]) -> dict:
-    spec = d4rl_task(f.env)
     meta = {
         "source_format": "d4rl_hdf5",
         "source_file": str(f.path.resolve()),
-        "env": f.env,
-        "suite": spec.suite,
-        "gym_id": spec.gym_id,
-        "ref_min_score": spec.ref_min_score,
-        "ref_max_score": spec.ref_max_score,
-        "max_episode_steps": spec.max_episode_steps,
-        "fps": spec.fps,
-        "control_dt": CONTROL_DT[spec.suite],
+        **reference_metadata(f.env),
         "reward_convention": "d4rl (rewards as stored in the file)",
         "episode_ends": {
             "terminal": sum(s.terminal for s in spans),

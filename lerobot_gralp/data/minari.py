@@ -51,7 +51,6 @@ import numpy as np
 
 from ..envs.d4rl_specs import (
     ADROIT_TASKS,
-    CONTROL_DT,
     D4RL_ENVS,
     KITCHEN,
     KITCHEN_TASK_ORDER,
@@ -59,6 +58,7 @@ from ..envs.d4rl_specs import (
     d4rl_task,
     kitchen_task_text,
     order_kitchen_tasks,
+    reference_metadata,
 )
 from .layout import (
     ACTION,
@@ -311,14 +311,7 @@ def convert(
         "dataset_id": dataset.id,
         "env_spec_id": spec_id,
         "minari_version": dataset.minari_version,
-        "env": env,
-        "suite": spec.suite,
-        "gym_id": spec.gym_id,
-        "ref_min_score": spec.ref_min_score,
-        "ref_max_score": spec.ref_max_score,
-        "max_episode_steps": spec.max_episode_steps,
-        "fps": spec.fps,
-        "control_dt": CONTROL_DT[spec.suite],
+        **reference_metadata(env),
         "reward_convention": "d4rl",
         "source_reward_convention": convention,
         "has_success": has_success,

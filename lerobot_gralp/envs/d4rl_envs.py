@@ -174,7 +174,22 @@ def d4rl_adroit_reward(task: str, env: Any) -> tuple[float, bool, bool]:
     raise ValueError(f"unknown Adroit task '{task}'")
 
 
-class AdroitD4RLEnv(gym.Env):
+class _GymnasiumRoboticsWrapper(gym.Env):
+    """Shared rendering and closing of the D4RL wrappers around a gymnasium-robotics env ``self._inner``."""
+
+    render_mode: str | None
+    _inner: gym.Env
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        return np.asarray(self._inner.render(), dtype=np.uint8)
+
+    def close(self):
+        self._inner.close()
+
+
+class AdroitD4RLEnv(_GymnasiumRoboticsWrapper):
     """D4RL ``pen/door/hammer/relocate`` on gymnasium-robotics ``AdroitHand*-v1`` (see the module docstring).
 
     Observation: ``{"agent_pos": float32 (obs_dim,)}``, the full D4RL observation vector. Action: the
@@ -245,14 +260,6 @@ class AdroitD4RLEnv(gym.Env):
         truncated = bool(self._steps >= self._max_episode_steps)
         return self._obs(raw), reward, terminated, truncated, self._info(goal_achieved)
 
-    def render(self):
-        if self.render_mode is None:
-            return None
-        return np.asarray(self._inner.render(), dtype=np.uint8)
-
-    def close(self):
-        self._inner.close()
-
 
 # ----------------------------------------------------------------------------------------------
 # Kitchen
@@ -275,7 +282,7 @@ def _d4rl_object_noise_amp() -> np.ndarray:
     return np.asarray(amps)
 
 
-class KitchenD4RLEnv(gym.Env):
+class KitchenD4RLEnv(_GymnasiumRoboticsWrapper):
     """D4RL kitchen on gymnasium-robotics ``FrankaKitchen-v1`` (see the module docstring).
 
     Observation: ``{"agent_pos": robot qpos (9), "environment_state": object qpos (21)}`` (float32,
@@ -370,14 +377,6 @@ class KitchenD4RLEnv(gym.Env):
         terminated = bool(not self._remaining)
         truncated = bool(self._steps >= self._max_episode_steps)
         return out, float(len(completions)), terminated, truncated, self._info()
-
-    def render(self):
-        if self.render_mode is None:
-            return None
-        return np.asarray(self._inner.render(), dtype=np.uint8)
-
-    def close(self):
-        self._inner.close()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -72,6 +72,21 @@ def d4rl_task(name: str) -> D4RLTask:
         raise ValueError(f"unknown D4RL env '{name}'; supported: {', '.join(D4RL_ENVS)}") from None
 
 
+def reference_metadata(name: str) -> dict:
+    """What a converted dataset records about its D4RL task in ``meta/gralp.json`` (read back by gralp-eval)."""
+    spec = d4rl_task(name)
+    return {
+        "env": name,
+        "suite": spec.suite,
+        "gym_id": spec.gym_id,
+        "ref_min_score": spec.ref_min_score,
+        "ref_max_score": spec.ref_max_score,
+        "max_episode_steps": spec.max_episode_steps,
+        "fps": spec.fps,
+        "control_dt": CONTROL_DT[spec.suite],
+    }
+
+
 def adroit_task(name: str) -> D4RLTask:
     if name not in ADROIT_TASKS:
         raise ValueError(f"unknown Adroit task '{name}'; supported: {', '.join(ADROIT_TASKS)}")
