@@ -2,7 +2,7 @@
 # The main job, end to end on a CPU: scripted RoboSuite demos -> LeRobotDataset -> lerobot-train GRALP
 # (both stages) -> lerobot-eval in RoboSuite. Creates/reuses the project venv first.
 #
-#   scripts/quickstart.sh                   Lift, sized for a 2-core laptop CPU (about 30 minutes)
+#   scripts/quickstart.sh                   Lift, sized for a 2-core laptop CPU (19 minutes measured, see README)
 #   scripts/quickstart.sh --task PickPlaceCan
 #   scripts/quickstart.sh --long            4x the training steps
 #   scripts/quickstart.sh --out DIR         where data, checkpoints and eval results go (default runs/quickstart)

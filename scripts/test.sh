@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Run the test suite in the project venv (created and installed on first use).
-#   scripts/test.sh                 default suite (fast tests, ~10 min on 2 CPU cores)
-#   scripts/test.sh -m slow         the slow end-to-end tests
+#   scripts/test.sh                 default suite (fast tests, about 4 minutes on 2 CPU cores)
+#   scripts/test.sh -m slow         the slow end-to-end tests (about 2 minutes)
 #   scripts/test.sh -m ""           everything
 # Extra arguments go to pytest. Exits non-zero when no test was collected.
 set -euo pipefail
