@@ -360,11 +360,10 @@ class GralpPolicy(PreTrainedPolicy):
         episodes = load_nested_dataset(Path(dataset_meta.root) / EPISODES_DIR).select_columns(
             ["episode_index", *columns]
         )
-        flags = torch.zeros(int(max(episodes["episode_index"])) + 1, dtype=torch.bool)
-        for row in episodes:
-            done = bool(torch.as_tensor(row[columns[0]]).max() > 0)
-            truncated = len(columns) > 1 and bool(torch.as_tensor(row[columns[1]]).max() > 0)
-            flags[int(row["episode_index"])] = done and not truncated
+        index = torch.as_tensor(episodes["episode_index"]).long()
+        ended = [torch.as_tensor(episodes[col]).reshape(len(index), -1).amax(dim=1) > 0 for col in columns]
+        flags = torch.zeros(int(index.max()) + 1, dtype=torch.bool)
+        flags[index] = ended[0] & ~ended[1] if len(ended) > 1 else ended[0]
         logger.info("GRALP: %d of %d episodes end in a terminal state (no bootstrap), the others in a time-out",
                     int(flags.sum()), len(episodes))
         return flags

@@ -127,5 +127,6 @@ def main() -> None:
     print(f"ratio gralp / diffusion select_action: {gralp_act / diff_act:.3g}x "
           f"(diffusion takes {diff_act / gralp_act:.3g}x as long per call)")
 
+
 if __name__ == "__main__":
     main()
