@@ -23,6 +23,11 @@ from torch.distributions import Independent, kl_divergence
 from .nn_utils import gaussian_head, mlp
 
 
+def fixed_starts(m: int, horizon: int, action_dim: int) -> Tensor:
+    """M fixed draws of N(0, I), shape (M, H, A), from torch's CPU generator seeded with 0."""
+    return torch.randn(m, horizon, action_dim, generator=torch.Generator().manual_seed(0))
+
+
 class GRUPosterior(nn.Module):
     """q_phi(z | tau) over the tokens x_h = [s_{t+h}, a_{t+h}], h = 0..H-1.
 
@@ -135,9 +140,16 @@ class CDAE(nn.Module):
             prediction_type="epsilon",
             timestep_spacing="trailing",  # with fewer DDIM than training steps, still start at step K - 1
         )
-        # The fixed starting noise x_K of every decode (see :meth:`decode`); a buffer, so it is checkpointed.
-        generator = torch.Generator().manual_seed(0)
-        self.register_buffer("decode_noise", torch.randn(config.horizon, action_dim, generator=generator))
+        # The M = decode_starts fixed starting points x_K of every decode (see :meth:`decode`); a buffer, so
+        # it is checkpointed.
+        self.register_buffer("decode_noise", fixed_starts(config.decode_starts, config.horizon, action_dim))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Checkpoints written before ``decode_starts`` existed hold one (H, A) start: read it as (1, H, A).
+        key = prefix + "decode_noise"
+        if key in state_dict and state_dict[key].dim() == 2:
+            state_dict[key] = state_dict[key].unsqueeze(0)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     # ---- training-time pieces ----------------------------------------------------------------
     def keep_state_mask(self, n: int, device: torch.device, p_drop: float) -> Tensor:
@@ -163,23 +175,28 @@ class CDAE(nn.Module):
 
     # ---- acting ------------------------------------------------------------------------------
     @torch.no_grad()
-    def decode(self, state: Tensor, z: Tensor) -> Tensor:
-        """Deterministic DDIM (eta = 0) decode of a chunk from a fixed starting noise ``decode_noise``.
+    def decode(self, state: Tensor, z: Tensor, starts: Tensor | None = None) -> Tensor:
+        """Deterministic DDIM (eta = 0) decode of a chunk: the mean of the chains run from M fixed starts.
 
         A fixed start makes the latent -> action map f_s(z) a function, as the paper's planning assumes
-        (Sec. 3.2): the same (s, z) always decodes to the same actions. The start is one draw of N(0, I),
-        not its mean: an all-zero x_K is far from every input the denoiser saw at step K (typical draws
-        have norm sqrt(H * A)) and decodes poorly. Returns (N, H, A) in normalised action units.
+        (Sec. 3.2): the same (s, z) always decodes to the same actions. The starts ``decode_noise`` (M, H, A)
+        are draws of N(0, I), not its mean: an all-zero x_K is far from every input the denoiser saw at step
+        K (typical draws have norm sqrt(H * A)) and decodes poorly. Where (s, z) leaves the chunk uncertain,
+        one start turns that uncertainty into the same offset in every decoded chunk; the mean over M > 1
+        chains approaches the decoder's mean chunk. ``starts`` overrides the buffer (diagnostics).
+        Returns (N, H, A) in normalised action units.
         """
-        n = state.shape[0]
-        x = self.decode_noise.expand(n, -1, -1).clone()
-        keep = torch.ones(n, 1, device=state.device)
+        starts = self.decode_noise if starts is None else starts
+        n, m = state.shape[0], starts.shape[0]
+        x = starts.repeat(n, 1, 1)  # (N * M, H, A): sample i uses rows i*M .. i*M + M - 1
+        state, z = state.repeat_interleave(m, dim=0), z.repeat_interleave(m, dim=0)
+        keep = torch.ones(n * m, 1, device=state.device)
         self._schedule_on(state.device)
         self.scheduler.set_timesteps(self.config.num_inference_steps, device=state.device)
         for k in self.scheduler.timesteps:
-            eps = self.denoiser(x, k.expand(n).to(state.device), state, z, keep)
+            eps = self.denoiser(x, k.expand(n * m).to(state.device), state, z, keep)
             x = self.scheduler.step(eps, k, x, eta=0.0).prev_sample
-        return x
+        return x.view(n, m, *x.shape[1:]).mean(dim=1)
 
 
 # ---------------------------------------------------------------------------------------------

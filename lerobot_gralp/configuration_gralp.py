@@ -49,6 +49,10 @@ class GralpConfig(PreTrainedConfig):
             here on scripted Lift after 800 steps: 5 steps decode with a third of the action error of the
             usual 100 (with 10 DDIM steps), since the short chain is learnt much faster.
         num_inference_steps: deterministic DDIM steps used to decode a latent at acting time (= K here).
+        decode_starts: number M of fixed N(0, I) starting points whose deterministic DDIM decodes are averaged
+            into one chunk (ours; the paper only asks for a deterministic decode). 1 (default) decodes from a
+            single fixed draw. Where z does not pin the chunk down (noisy data), one draw adds the same
+            offset to every chunk; averaging M chains shrinks it (docs/method.md), at M times the decode cost.
         beta_schedule: ``diffusers`` beta schedule name. Authors' code: cosine
             (``squaredcos_cap_v2``).
         state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3). The paper gives
@@ -153,6 +157,7 @@ class GralpConfig(PreTrainedConfig):
     film_embed_dim: int = 128
     num_train_timesteps: int = 5
     num_inference_steps: int = 5
+    decode_starts: int = 1
     beta_schedule: str = "squaredcos_cap_v2"
     state_dropout: float = 0.3
     zforce_weight: float = 0.01
@@ -212,8 +217,8 @@ class GralpConfig(PreTrainedConfig):
         positive_ints = [
             "horizon", "latent_dim", "encoder_layers", "encoder_hidden_dim", "prior_hidden_dim",
             "prior_layers", "decoder_hidden_dim", "decoder_blocks", "film_embed_dim", "num_train_timesteps",
-            "num_inference_steps", "critic_hidden_dim", "critic_layers", "cql_num_samples", "planner_layers",
-            "planner_heads", "planner_dim", "planner_context", "cem_iterations", "cem_population",
+            "num_inference_steps", "decode_starts", "critic_hidden_dim", "critic_layers", "cql_num_samples",
+            "planner_layers", "planner_heads", "planner_dim", "planner_context", "cem_iterations", "cem_population",
         ]
         for name in positive_ints:
             value = getattr(self, name)

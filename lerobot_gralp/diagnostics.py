@@ -3,8 +3,9 @@
 * :func:`reconstruction_errors`: how well the deterministic DDIM decode reproduces dataset chunks from the
   posterior latent, the prior mean, and a shuffled (wrong) latent. A decoder that ignores z scores the
   same for all three (posterior collapse); a useful one is much worse with the shuffled latent. It also
-  decodes the posterior latent from zeros instead of the fixed ``decode_noise`` draw (the alternative
-  deterministic start discussed in ``docs/method.md``).
+  reports the error's systematic part (the offset every chunk shares) and decodes the posterior latent from
+  zeros instead of the fixed ``decode_noise`` starts (deterministic starts are discussed in
+  ``docs/method.md``).
 * :func:`latent_sensitivity`: mean ||Delta a|| of the decoded chunk against ||Delta z|| for random latent
   directions, the quantity of the paper's Fig. 3 (Z-force keeps it from collapsing to ~0).
 * :func:`critic_summary`: conservative critic values on dataset latents vs perturbed latents.
@@ -28,7 +29,13 @@ def _current_segment(policy: GralpPolicy, batch: dict[str, Tensor]):
 
 @torch.no_grad()
 def reconstruction_errors(policy: GralpPolicy, batch: dict[str, Tensor], seed: int = 0) -> dict[str, float]:
-    """Action MSE of decoded chunks for posterior-mean, prior-mean and shuffled latents (preprocessed batch)."""
+    """Action errors of decoded chunks on a preprocessed batch.
+
+    ``mse_posterior`` / ``mse_prior`` / ``mse_shuffled``: MSE for the posterior mean, the prior mean and a
+    shuffled latent, decoded as at acting time. ``offset_posterior``: RMS over the chunk's (step, action)
+    entries of the batch-mean error for the posterior latent, the part of the error that repeats in every
+    chunk (``decode_starts`` shrinks it). ``mse_zero_start``: the posterior latent decoded from x_K = 0.
+    """
     _, s, states, actions, pad = _current_segment(policy, batch)
     posterior = policy.cdae.posterior(states, actions, pad).mean
     prior = policy.cdae.prior(s).mean
@@ -36,15 +43,15 @@ def reconstruction_errors(policy: GralpPolicy, batch: dict[str, Tensor], seed: i
     valid = ~pad
     out = {"action_variance": actions[valid].var(dim=0).mean().item()}
     for name, z in (("posterior", posterior), ("prior", prior), ("shuffled", posterior[perm])):
-        err = (policy.cdae.decode(s, z) - actions).pow(2).mean(dim=-1)
-        out[f"mse_{name}"] = err[valid].mean().item()
-    noise = policy.cdae.decode_noise.clone()
-    try:
-        policy.cdae.decode_noise.zero_()
-        err = (policy.cdae.decode(s, posterior) - actions).pow(2).mean(dim=-1)
-        out["mse_zero_start"] = err[valid].mean().item()
-    finally:
-        policy.cdae.decode_noise.copy_(noise)
+        err = policy.cdae.decode(s, z) - actions
+        out[f"mse_{name}"] = err.pow(2).mean(dim=-1)[valid].mean().item()
+        if name == "posterior":
+            w = valid.unsqueeze(-1).to(err.dtype)
+            offset = (err * w).sum(dim=0) / w.sum(dim=0).clamp(min=1.0)  # (H, A)
+            out["offset_posterior"] = offset.pow(2).mean().sqrt().item()
+    zeros = torch.zeros_like(policy.cdae.decode_noise[:1])
+    err = (policy.cdae.decode(s, posterior, starts=zeros) - actions).pow(2).mean(dim=-1)
+    out["mse_zero_start"] = err[valid].mean().item()
     return out
 
 

@@ -9,7 +9,8 @@ Each variant trains both stages in this process from in-memory windows (``lerobo
 windows as LeRobotDataset, ~10x faster to draw on a CPU; ``lerobot-train`` itself is not used), then reports
 the CDAE reconstruction errors (``lerobot_gralp.diagnostics``), the critic's values and, with
 ``--eval-episodes > 0``, the success rate in ``RobosuiteGymEnv`` over seeds 100000, 100001, ...
-Variant values are JSON dicts of GralpConfig overrides on top of ``--base`` (also JSON).
+Variant values are JSON dicts of GralpConfig overrides on top of ``--base`` (also JSON). ``--acting``
+overrides change only how a trained model acts (CEM, ``decode_starts``), so they share its training.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import time
 
 import numpy as np
 import torch
+
+ACTING_FIELDS = {"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std", "decode_starts"}
 
 
 def train_variant(name: str, overrides: dict, args, meta):
@@ -54,13 +57,32 @@ def train_variant(name: str, overrides: dict, args, meta):
             shown = {k: round(v, 3) for k, v in info.items() if k in args.log_keys}
             print(f"[{name}] step {step + 1} {time.perf_counter() - start:.0f}s {shown}", flush=True)
     policy.eval()
-    row = {"variant": name, "train_s": time.perf_counter() - start}
-    row.update(diagnostics.reconstruction_errors(policy, held_out))
-    row.update(diagnostics.critic_summary(policy, held_out))
-    row["td_loss"] = last.get("td_loss", float("nan"))
-    if args.eval_episodes > 0:
-        row.update(evaluate(policy, pre, post, args))
-    return row
+    train_s = time.perf_counter() - start
+    rows = []
+    trained = {key: getattr(cfg, key) for key in ACTING_FIELDS}
+    for acting_name, acting in args.acting:
+        set_acting(policy, {**trained, **acting})
+        row = {"variant": f"{name}+{acting_name}" if acting_name else name, "train_s": train_s}
+        row.update(diagnostics.reconstruction_errors(policy, held_out))
+        row.update(diagnostics.critic_summary(policy, held_out))
+        row["td_loss"] = last.get("td_loss", float("nan"))
+        if args.eval_episodes > 0:
+            row.update(evaluate(policy, pre, post, args))
+        rows.append(row)
+    return rows
+
+
+def set_acting(policy, overrides: dict) -> None:
+    """Apply acting-time GralpConfig overrides to a trained policy (fields that leave the weights alone)."""
+    from lerobot_gralp.cdae import fixed_starts
+
+    for key, value in overrides.items():
+        setattr(policy.config, key, value)
+    cdae = policy.cdae
+    if cdae.decode_noise.shape[0] != policy.config.decode_starts:
+        _, horizon, action_dim = cdae.decode_noise.shape
+        cdae.decode_noise = fixed_starts(policy.config.decode_starts, horizon, action_dim).to(
+            cdae.decode_noise.device)
 
 
 @torch.no_grad()
@@ -97,6 +119,9 @@ def main() -> None:
     parser.add_argument("--task", default="Lift", help="RoboSuite task for the success rate")
     parser.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
                         help="a named set of GralpConfig overrides (repeatable)")
+    parser.add_argument("--acting", action="append", default=[], metavar="NAME=JSON",
+                        help="acting-time overrides (use_cem, cem_*, decode_starts) evaluated on every trained "
+                             "variant besides its own config, as row VARIANT+NAME (repeatable)")
     parser.add_argument("--base", default="{}", help="JSON overrides shared by all variants")
     parser.add_argument("--stage1", type=int, default=800)
     parser.add_argument("--stage2", type=int, default=600)
@@ -112,9 +137,15 @@ def main() -> None:
     base = json.loads(args.base)
     variants = [v.split("=", 1) for v in args.variant] or [["base", "{}"]]
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
-    rows = [train_variant(name, {**base, **json.loads(spec)}, args, meta) for name, spec in variants]
+    acting = [v.split("=", 1) for v in args.acting]
+    args.acting = [["", {}]] + [[name, json.loads(spec)] for name, spec in acting]
+    for name, overrides in args.acting:
+        if unknown := sorted(set(overrides) - ACTING_FIELDS):
+            parser.error(f"--acting {name} sets {unknown}, not acting-time fields; use one of "
+                         f"{sorted(ACTING_FIELDS)} (train-time fields go in --variant)")
+    rows = [row for name, spec in variants for row in train_variant(name, {**base, **json.loads(spec)}, args, meta)]
 
-    cols = [c for c in ("variant", "mse_posterior", "mse_prior", "mse_shuffled", "mse_zero_start",
+    cols = [c for c in ("variant", "mse_posterior", "mse_prior", "mse_shuffled", "offset_posterior", "mse_zero_start",
                         "action_variance", "q_dataset",
                         "q_perturbed", "v", "td_loss", "success", "mean_len", "train_s") if c in rows[0]]
     print("\n" + " | ".join(f"{c:>14}" for c in cols))

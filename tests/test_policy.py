@@ -82,6 +82,7 @@ def train_steps(policy: GralpPolicy, n: int, seed: int = 0) -> list[dict]:
         ("state_dropout", 1.5, "state_dropout must be in [0, 1)"),
         ("planner_dim", 31, "planner_dim must be divisible by planner_heads"),
         ("num_inference_steps", 50, "num_inference_steps must be <= num_train_timesteps"),
+        ("decode_starts", 0, "decode_starts must be an integer >= 1"),
         ("episode_end", "sometimes", "episode_end must be one of"),
         ("cem_elite_fraction", 0.0, "cem_elite_fraction must be in (0, 1]"),
         ("awr_temperature", 0.0, "awr_temperature must be > 0"),
@@ -332,6 +333,21 @@ def test_decode_is_deterministic():
     torch.testing.assert_close(policy.cdae.decode(s, z), policy.cdae.decode(s, z), rtol=0, atol=0)
 
 
+def test_decode_starts_averages_the_chains_of_fixed_starts():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(decode_starts=3)).eval()
+    cdae = policy.cdae
+    assert cdae.decode_noise.shape == (3, policy.config.horizon, A)
+    s, z = torch.randn(2, S + E), torch.randn(2, policy.config.latent_dim)
+    singles = [cdae.decode(s, z, starts=cdae.decode_noise[i:i + 1]) for i in range(3)]
+    torch.testing.assert_close(cdae.decode(s, z), torch.stack(singles).mean(0), rtol=1e-5, atol=1e-6)
+    assert (singles[0] - singles[1]).abs().max() > 1e-3  # the starts differ, so averaging does something
+    # A single start is the original buffer: the same draw as randn(H, A) with seed 0.
+    one = GralpPolicy(small_config()).cdae.decode_noise
+    torch.testing.assert_close(one[0], torch.randn(policy.config.horizon, A,
+                                                   generator=torch.Generator().manual_seed(0)), rtol=0, atol=0)
+
+
 def test_bad_observation_shapes_are_clear_errors():
     policy = GralpPolicy(small_config()).eval()
     with pytest.raises(ValueError, match=r"'observation.state' has shape \(2, 7\); GRALP expects \(B, 5\)"):
@@ -374,6 +390,16 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path):
     torch.testing.assert_close(act(policy), act(loaded), rtol=0, atol=0)
 
 
+def test_checkpoint_with_a_single_2d_decode_start_still_loads():
+    """Checkpoints written before ``decode_starts`` stored decode_noise as (H, A)."""
+    policy = GralpPolicy(small_config())
+    state = policy.state_dict()
+    state["cdae.decode_noise"] = state["cdae.decode_noise"][0].clone()
+    fresh = GralpPolicy(small_config())
+    fresh.load_state_dict(state)
+    torch.testing.assert_close(fresh.cdae.decode_noise, policy.cdae.decode_noise, rtol=0, atol=0)
+
+
 def test_auto_episode_end_reads_done_and_truncated_from_episode_stats(tmp_path):
     import numpy as np
     from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
@@ -409,9 +435,11 @@ def test_diagnostics_report_every_error_and_leave_the_decode_noise_unchanged():
     noise = policy.cdae.decode_noise.clone()
     batch = make_batch(policy.config, b=8, seed=99)
     errors = diagnostics.reconstruction_errors(policy, batch)
-    assert set(errors) == {"action_variance", "mse_posterior", "mse_prior", "mse_shuffled", "mse_zero_start"}
+    assert set(errors) == {"action_variance", "mse_posterior", "mse_prior", "mse_shuffled", "offset_posterior",
+                           "mse_zero_start"}
     assert all(v > 0 and v == v for v in errors.values())
     assert errors["mse_zero_start"] != errors["mse_posterior"]
+    assert errors["offset_posterior"] ** 2 <= errors["mse_posterior"]  # the mean error's square <= the MSE
     torch.testing.assert_close(policy.cdae.decode_noise, noise, rtol=0, atol=0)
     sens = diagnostics.latent_sensitivity(policy, batch, radii=(0.5, 1.0))
     assert set(sens) == {0.5, 1.0} and all(v > 0 for v in sens.values())
