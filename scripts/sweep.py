@@ -145,9 +145,9 @@ def main() -> None:
                          f"{sorted(ACTING_FIELDS)} (train-time fields go in --variant)")
     rows = [row for name, spec in variants for row in train_variant(name, {**base, **json.loads(spec)}, args, meta)]
 
-    cols = [c for c in ("variant", "mse_posterior", "mse_prior", "mse_shuffled", "offset_posterior", "mse_zero_start",
-                        "action_variance", "q_dataset",
-                        "q_perturbed", "v", "td_loss", "success", "mean_len", "train_s") if c in rows[0]]
+    cols = [c for c in ("variant", "mse_posterior", "mse_prior", "mse_shuffled", "offset_posterior",
+                        "mse_zero_start", "action_variance", "q_dataset", "q_perturbed", "v", "td_loss", "success",
+                        "mean_len", "train_s") if c in rows[0]]
     print("\n" + " | ".join(f"{c:>14}" for c in cols))
     for row in rows:
         print(" | ".join(f"{row[c]:>14.4f}" if isinstance(row[c], float) else f"{row[c]:>14}" for c in cols))
