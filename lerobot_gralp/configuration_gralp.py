@@ -14,6 +14,10 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+#: Fields that change only how a trained policy acts, not its weights (``GralpPolicy.set_acting``).
+ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std",
+                           "decode_starts"})
+
 
 def _check(cond: bool, name: str, allowed: str, value) -> None:
     if not cond:

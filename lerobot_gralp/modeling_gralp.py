@@ -37,7 +37,7 @@ import copy
 import logging
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -45,9 +45,9 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD, TRUNCATED
 from torch import Tensor
 
-from .cdae import CDAE, diffusion_loss, kl_loss, zforce_loss
+from .cdae import CDAE, diffusion_loss, fixed_starts, kl_loss, zforce_loss
 from .cem import cem_refine
-from .configuration_gralp import GralpConfig
+from .configuration_gralp import ACTING_FIELDS, GralpConfig
 from .critics import (
     LatentCritic,
     conservative_gap,
@@ -129,6 +129,20 @@ class GralpPolicy(PreTrainedPolicy):
         self._last_z: Tensor | None = None
         # (state, action) of every select_action call since the last plan, in normalised units.
         self._executed: list[tuple[Tensor, Tensor]] = []
+
+    def set_acting(self, **overrides) -> None:
+        """Change how this trained policy acts, leaving its weights as they are: the ``ACTING_FIELDS`` of
+        GralpConfig (``use_cem``, ``cem_*``, ``decode_starts``), validated as the config validates them.
+        ``decode_starts`` rebuilds the fixed DDIM starts. Clears the action queue and planner context."""
+        if unknown := sorted(set(overrides) - ACTING_FIELDS):
+            raise ValueError(f"set_acting: {unknown} are not acting-time fields (allowed: {sorted(ACTING_FIELDS)})")
+        replace(self.config, **overrides)  # runs GralpConfig.__post_init__'s checks on the new values
+        for key, value in overrides.items():
+            setattr(self.config, key, value)
+        starts = self.cdae.decode_noise
+        if starts.shape[0] != self.config.decode_starts:
+            self.cdae.decode_noise = fixed_starts(self.config.decode_starts, *starts.shape[1:]).to(starts.device)
+        self.reset()
 
     @property
     def stage(self) -> int:

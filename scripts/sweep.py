@@ -11,6 +11,10 @@ the CDAE reconstruction errors (``lerobot_gralp.diagnostics``), the critic's val
 ``--eval-episodes > 0``, the success rate in ``RobosuiteGymEnv`` over seeds 100000, 100001, ...
 Variant values are JSON dicts of GralpConfig overrides on top of ``--base`` (also JSON). ``--acting``
 overrides change only how a trained model acts (CEM, ``decode_starts``), so they share its training.
+
+Runs are bitwise reproducible for a given torch thread count (``OMP_NUM_THREADS``; each row records
+``threads``). Another thread count reorders floating-point sums, and two otherwise identical runs drift
+apart within a few hundred steps, which moves the success rate about as much as another seed would.
 """
 
 from __future__ import annotations
@@ -22,14 +26,13 @@ import time
 import numpy as np
 import torch
 
-ACTING_FIELDS = {"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std", "decode_starts"}
-
 
 def train_variant(name: str, overrides: dict, args, meta):
     from lerobot.datasets import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
 
     from lerobot_gralp import diagnostics
+    from lerobot_gralp.configuration_gralp import ACTING_FIELDS
     from lerobot_gralp.windows import InMemoryWindows, policy_delta_indices
 
     torch.manual_seed(args.seed)
@@ -58,11 +61,17 @@ def train_variant(name: str, overrides: dict, args, meta):
             print(f"[{name}] step {step + 1} {time.perf_counter() - start:.0f}s {shown}", flush=True)
     policy.eval()
     train_s = time.perf_counter() - start
+    if args.save:
+        out = f"{args.save}/{name}"
+        for part in (policy, pre, post):  # the folder layout lerobot-eval --policy.path reads
+            part.save_pretrained(out)
+        print(f"[{name}] saved to {out}", flush=True)
     rows = []
     trained = {key: getattr(cfg, key) for key in ACTING_FIELDS}
     for acting_name, acting in args.acting:
-        set_acting(policy, {**trained, **acting})
-        row = {"variant": f"{name}+{acting_name}" if acting_name else name, "train_s": train_s}
+        policy.set_acting(**{**trained, **acting})
+        row = {"variant": f"{name}+{acting_name}" if acting_name else name, "train_s": train_s,
+               "threads": torch.get_num_threads()}
         row.update(diagnostics.reconstruction_errors(policy, held_out))
         row.update(diagnostics.critic_summary(policy, held_out))
         row["td_loss"] = last.get("td_loss", float("nan"))
@@ -70,19 +79,6 @@ def train_variant(name: str, overrides: dict, args, meta):
             row.update(evaluate(policy, pre, post, args))
         rows.append(row)
     return rows
-
-
-def set_acting(policy, overrides: dict) -> None:
-    """Apply acting-time GralpConfig overrides to a trained policy (fields that leave the weights alone)."""
-    from lerobot_gralp.cdae import fixed_starts
-
-    for key, value in overrides.items():
-        setattr(policy.config, key, value)
-    cdae = policy.cdae
-    if cdae.decode_noise.shape[0] != policy.config.decode_starts:
-        _, horizon, action_dim = cdae.decode_noise.shape
-        cdae.decode_noise = fixed_starts(policy.config.decode_starts, horizon, action_dim).to(
-            cdae.decode_noise.device)
 
 
 @torch.no_grad()
@@ -112,6 +108,7 @@ def main() -> None:
     from lerobot.datasets import LeRobotDatasetMetadata
 
     import lerobot_policy_gralp  # noqa: F401  (registers --policy.type=gralp)
+    from lerobot_gralp.configuration_gralp import ACTING_FIELDS
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repo-id", required=True)
@@ -132,6 +129,8 @@ def main() -> None:
     parser.add_argument("--log-keys", nargs="*", default=["diffusion_loss", "kl", "td_loss", "cql_gap", "q_mean",
                                                           "target_mean", "planner_loss"])
     parser.add_argument("--json", help="also write the rows to this file")
+    parser.add_argument("--save", metavar="DIR", help="save each trained variant (policy and processors) to "
+                                                       "DIR/NAME, a folder lerobot-eval --policy.path accepts")
     args = parser.parse_args()
 
     base = json.loads(args.base)

@@ -8,7 +8,7 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_gralp.cdae import zforce_loss
+from lerobot_gralp.cdae import fixed_starts, zforce_loss
 from lerobot_gralp.cem import cem_refine
 from lerobot_gralp.configuration_gralp import GralpConfig
 from lerobot_gralp.critics import h_step_target
@@ -346,6 +346,24 @@ def test_decode_starts_averages_the_chains_of_fixed_starts():
     one = GralpPolicy(small_config()).cdae.decode_noise
     torch.testing.assert_close(one[0], torch.randn(policy.config.horizon, A,
                                                    generator=torch.Generator().manual_seed(0)), rtol=0, atol=0)
+
+
+def test_set_acting_changes_acting_only_and_validates():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config()).eval()
+    weights = {k: v.clone() for k, v in policy.state_dict().items() if k != "cdae.decode_noise"}
+    policy.select_action(obs(b=2))
+    policy.set_acting(decode_starts=4, use_cem=False)
+    assert not policy.config.use_cem and len(policy._queue) == 0  # queue cleared
+    torch.testing.assert_close(policy.cdae.decode_noise,
+                               fixed_starts(4, policy.config.horizon, A), rtol=0, atol=0)
+    for name, value in weights.items():
+        assert torch.equal(policy.state_dict()[name], value), name
+    with pytest.raises(ValueError, match=r"\['horizon'\] are not acting-time fields"):
+        policy.set_acting(horizon=2)
+    with pytest.raises(ValueError, match="cem_elite_fraction"):
+        policy.set_acting(cem_elite_fraction=1.5)
+    assert policy.config.cem_elite_fraction == small_config().cem_elite_fraction  # a refused value is not kept
 
 
 def test_bad_observation_shapes_are_clear_errors():
