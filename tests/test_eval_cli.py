@@ -42,3 +42,12 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     assert task["task_group"] == "Lift" and len(task["metrics"]["successes"]) == 2
     videos = sorted(evals.rglob("*.mp4"))
     assert videos and all(v.stat().st_size > 0 for v in videos)
+
+    # scripts/expert_gap.py reads the same checkpoint and dataset
+    gap = REPO_ROOT / "scripts" / "expert_gap.py"
+    log = run([sys.executable, str(gap), "policy", str(ckpt), "--episodes", "1", "--episode-length", "12",
+               "--acting", '{"use_cem": false}'])
+    assert "episode 0 (seed 100000): success False, 12 steps" in log and "all 12 steps: bias [" in log
+    frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
+    log = run([sys.executable, str(gap), "data", "--repo-id", "local/lift", "--root", str(data)])
+    assert f"{frames} frames, 2 episodes, 2 successful" in log

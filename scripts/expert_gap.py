@@ -1,0 +1,133 @@
+#!/usr/bin/env python
+"""Where does a policy trained on scripted RoboSuite demos part from the scripted expert?
+
+    # roll a saved policy out and compare each action with the clean expert's action at the same state
+    python scripts/expert_gap.py policy CKPT --task Lift --episodes 3 [--acting '{"use_cem": false}']
+    # the dataset side: mean vertical action by height above the object, split by episode outcome
+    python scripts/expert_gap.py data --repo-id local/lift-noisy --root runs/noisy/lift-noisy
+
+``policy``: CKPT is a folder with the policy and its processors (``lerobot-train``'s
+``checkpoints/*/pretrained_model`` or ``scripts/sweep.py --save DIR``'s ``DIR/NAME``). The noise-free
+scripted expert (``lerobot_gralp.data.scripted``) shadows the rollout: at every step it sees the state the
+policy reached and its phase machine advances as if it were acting, but the policy's action is the one
+executed. Printed per episode: success, length, closest gripper-object distance, the steps the expert spent
+in each phase, and per action dimension the mean (bias) and RMS of policy action - expert action, in
+env action units ([-1, 1]; OSC_POSE: 1 = a 5 cm / 0.5 rad step). ``--acting`` sets acting-time
+GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``) before the rollout.
+
+``data``: frames with the gripper within 3 cm of the object horizontally, binned by its height above the
+object; per bin and by whether the episode succeeded, the number of frames and the mean z and gripper
+actions. The object position is the first 3 entries of ``observation.environment_state`` (Lift's cube,
+PickPlaceCan's can, ``lerobot_gralp.data.layout``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+HEIGHT_BINS = (-1.0, 0.02, 0.05, 0.10, 1.0)  # metres of gripper height above the object
+
+
+def policy_gap(args) -> None:
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_gralp.data.scripted import make_expert
+    from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
+    from lerobot_gralp.modeling_gralp import GralpPolicy
+
+    policy = GralpPolicy.from_pretrained(args.checkpoint)
+    policy.eval()
+    policy.set_acting(**json.loads(args.acting))
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=args.checkpoint)
+    env = RobosuiteGymEnv(task=args.task, episode_length=args.episode_length)
+    expert = make_expert(args.task)
+    gaps = []
+    torch.manual_seed(args.seed)
+    for ep in range(args.episodes):
+        obs, _ = env.reset(seed=args.seed + ep)
+        policy.reset()
+        expert.reset()
+        done, info, episode_gaps, distances, phases = False, {}, [], [], []
+        while not done:
+            raw = env.raw_observation
+            expert_action = expert.act(raw, env.robosuite_env)
+            phases.append(expert.phase)
+            distances.append(float(np.linalg.norm(raw[f"{_object_name(args.task)}_pos"] - raw["robot0_eef_pos"])))
+            batch = pre({"observation.state": torch.as_tensor(obs["agent_pos"]),
+                         "observation.environment_state": torch.as_tensor(obs["environment_state"])})
+            with torch.no_grad():
+                action = post(policy.select_action(batch))[0].numpy()
+            episode_gaps.append(np.clip(action, -1, 1) - expert_action)
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+        gap = np.asarray(episode_gaps)
+        gaps.append(gap)
+        steps = {phase: phases.count(phase) for phase in expert.phases if phase in phases}
+        print(f"episode {ep} (seed {args.seed + ep}): success {bool(info.get('is_success'))}, {len(gap)} steps, "
+              f"closest {min(distances):.3f} m, expert phases {steps}")
+        print(f"    bias {_fmt(gap.mean(0))}  rms {_fmt(np.sqrt((gap ** 2).mean(0)), sign=" ")}")
+    env.close()
+    gap = np.concatenate(gaps)
+    print(f"all {len(gap)} steps: bias {_fmt(gap.mean(0))}  rms {_fmt(np.sqrt((gap ** 2).mean(0)), sign=" ")}")
+
+
+def data_profile(args) -> None:
+    from lerobot.datasets import LeRobotDataset
+
+    dataset = LeRobotDataset(args.repo_id, root=args.root)
+    table = dataset.hf_dataset.with_format("numpy")[:]
+    for key in ("observation.state", "observation.environment_state", "next.success"):
+        if key not in table:
+            raise SystemExit(f"{args.root}: the dataset has no '{key}' feature (gralp-collect writes it)")
+    state, env_state = table["observation.state"], table["observation.environment_state"]
+    action, episode = table["action"], table["episode_index"]
+    success = table["next.success"].astype(bool).reshape(-1)
+    succeeded = np.zeros(int(episode.max()) + 1, dtype=bool)
+    np.logical_or.at(succeeded, episode, success)
+    frame_succeeded = succeeded[episode]
+    height = state[:, 2] - env_state[:, 2]
+    aligned = np.linalg.norm(state[:, :2] - env_state[:, :2], axis=1) < 0.03
+    print(f"{len(action)} frames, {len(succeeded)} episodes, {succeeded.sum()} successful; frames with the "
+          f"gripper within 3 cm of the object horizontally:")
+    print(f"{'height above object':>22} | {'episode':>9} | {'frames':>6} | {'mean a_z':>8} | {'mean gripper':>12}")
+    for lo, hi in zip(HEIGHT_BINS[:-1], HEIGHT_BINS[1:], strict=True):
+        for outcome in (False, True):
+            mask = aligned & (height >= lo) & (height < hi) & (frame_succeeded == outcome)
+            if mask.any():
+                print(f"{f'[{lo:+.2f}, {hi:+.2f}) m':>22} | {'success' if outcome else 'failure':>9} | "
+                      f"{mask.sum():>6} | {action[mask, 2].mean():>+8.3f} | {action[mask, 6].mean():>+12.2f}")
+
+
+def _object_name(task: str) -> str:
+    return {"Lift": "cube", "PickPlaceCan": "Can"}[task]
+
+
+def _fmt(values: np.ndarray, sign: str = "+") -> str:
+    return "[" + " ".join(f"{v:{sign}.2f}" for v in values) + "]"
+
+
+def main() -> None:
+    import lerobot_policy_gralp  # noqa: F401  (registers --policy.type=gralp)
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="mode", required=True)
+    p = sub.add_parser("policy", help="roll a saved policy out beside the clean scripted expert")
+    p.add_argument("checkpoint")
+    p.add_argument("--task", default="Lift", choices=["Lift", "PickPlaceCan"])
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--seed", type=int, default=100_000, help="first env seed (sweep.py evaluates from 100000)")
+    p.add_argument("--acting", default="{}", help="JSON acting-time GralpConfig overrides")
+    p.add_argument("--episode-length", type=int, help="steps before a time-out (default: the task's)")
+    d = sub.add_parser("data", help="vertical actions near the object, by episode outcome")
+    d.add_argument("--repo-id", required=True)
+    d.add_argument("--root", required=True)
+    args = parser.parse_args()
+    policy_gap(args) if args.mode == "policy" else data_profile(args)
+
+
+if __name__ == "__main__":
+    main()
