@@ -145,10 +145,16 @@ class CDAE(nn.Module):
         self.register_buffer("decode_noise", fixed_starts(config.decode_starts, config.horizon, action_dim))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # Checkpoints written before ``decode_starts`` existed hold one (H, A) start: read it as (1, H, A).
         key = prefix + "decode_noise"
-        if key in state_dict and state_dict[key].dim() == 2:
-            state_dict[key] = state_dict[key].unsqueeze(0)
+        if key in state_dict:
+            saved = state_dict[key]
+            if saved.dim() == 2:  # written before ``decode_starts`` existed: one (H, A) start
+                saved = saved.unsqueeze(0)
+            if saved.shape[0] != self.decode_noise.shape[0] and saved.shape[1:] == self.decode_noise.shape[1:]:
+                # the config asks for another number of starts (e.g. ``lerobot-eval --policy.decode_starts=8``):
+                # the starts are fixed draws, not learnt, so take the config's
+                saved = fixed_starts(self.decode_noise.shape[0], *saved.shape[1:])
+            state_dict[key] = saved
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     # ---- training-time pieces ----------------------------------------------------------------

@@ -418,6 +418,17 @@ def test_checkpoint_with_a_single_2d_decode_start_still_loads():
     torch.testing.assert_close(fresh.cdae.decode_noise, policy.cdae.decode_noise, rtol=0, atol=0)
 
 
+def test_loading_with_another_decode_starts_takes_the_configs_starts(tmp_path):
+    """``lerobot-eval --policy.path=CKPT --policy.decode_starts=8`` loads a checkpoint trained with M = 1."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    GralpPolicy(small_config()).save_pretrained(tmp_path / "ckpt")
+    config = PreTrainedConfig.from_pretrained(tmp_path / "ckpt")
+    config.decode_starts = 8
+    loaded = GralpPolicy.from_pretrained(tmp_path / "ckpt", config=config)
+    torch.testing.assert_close(loaded.cdae.decode_noise, fixed_starts(8, config.horizon, A), rtol=0, atol=0)
+
+
 def test_auto_episode_end_reads_done_and_truncated_from_episode_stats(tmp_path):
     import numpy as np
     from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
