@@ -8,7 +8,8 @@
 Each variant trains both stages in this process from in-memory windows (``lerobot_gralp.windows``: the same
 windows as LeRobotDataset, ~10x faster to draw on a CPU; ``lerobot-train`` itself is not used), then reports
 the CDAE reconstruction errors (``lerobot_gralp.diagnostics``), the critic's values and, with
-``--eval-episodes > 0``, the success rate in ``RobosuiteGymEnv`` over seeds 100000, 100001, ...
+``--eval-episodes > 0``, the success rate in ``RobosuiteGymEnv`` over seeds 100000, 100001, ... (env and
+torch seeded per episode, so a row does not depend on the rows before it, and ``--load`` repeats it)
 Variant values are JSON dicts of GralpConfig overrides on top of ``--base`` (also JSON). ``--acting``
 overrides change only how a trained model acts (CEM, ``decode_starts``), so they share its training.
 
@@ -27,23 +28,9 @@ import numpy as np
 import torch
 
 
-def train_variant(name: str, overrides: dict, args, meta):
-    from lerobot.datasets import LeRobotDataset
-    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
-
-    from lerobot_gralp import diagnostics
-    from lerobot_gralp.configuration_gralp import ACTING_FIELDS
-    from lerobot_gralp.windows import InMemoryWindows, policy_delta_indices
-
-    torch.manual_seed(args.seed)
-    cfg = make_policy_config("gralp", device="cpu", push_to_hub=False, stage1_steps=args.stage1,
-                             stage2_steps=args.stage2, **overrides)
-    policy = make_policy(cfg, ds_meta=meta)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    dataset = LeRobotDataset(args.repo_id, root=args.root)
-    windows = InMemoryWindows(dataset, policy_delta_indices(cfg, dataset))
+def train(name: str, policy, pre, windows, args) -> tuple[dict, float]:
+    """Both stages, as lerobot-train runs them; returns the last logged values and the seconds taken."""
     optimizer = torch.optim.Adam(policy.get_optim_params())
-    held_out = pre(windows.sample(256, torch.Generator().manual_seed(12345)))
     data_gen = torch.Generator().manual_seed(args.seed)
     start = time.perf_counter()
     policy.train()
@@ -52,15 +39,43 @@ def train_variant(name: str, overrides: dict, args, meta):
         loss, info = policy.forward(pre(windows.sample(args.batch_size, data_gen)))
         optimizer.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip_norm)
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), policy.config.grad_clip_norm)
         optimizer.step()
         policy.update()
         last.update(info)
         if args.log_every and (step + 1) % args.log_every == 0:
             shown = {k: round(v, 3) for k, v in info.items() if k in args.log_keys}
             print(f"[{name}] step {step + 1} {time.perf_counter() - start:.0f}s {shown}", flush=True)
+    return last, time.perf_counter() - start
+
+
+def train_variant(name: str, overrides: dict, args, meta):
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
+
+    from lerobot_gralp import diagnostics
+    from lerobot_gralp.configuration_gralp import ACTING_FIELDS
+    from lerobot_gralp.modeling_gralp import GralpPolicy
+    from lerobot_gralp.windows import InMemoryWindows, policy_delta_indices
+
+    if args.load:  # a variant saved by an earlier --save: evaluate it again, e.g. with other --acting
+        path = f"{args.load}/{name}"
+        policy = GralpPolicy.from_pretrained(path)
+        cfg = policy.config
+        pre, post = make_pre_post_processors(cfg, pretrained_path=path)
+    else:
+        torch.manual_seed(args.seed)
+        cfg = make_policy_config("gralp", device="cpu", push_to_hub=False, stage1_steps=args.stage1,
+                                 stage2_steps=args.stage2, **overrides)
+        policy = make_policy(cfg, ds_meta=meta)
+        pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    dataset = LeRobotDataset(args.repo_id, root=args.root)
+    windows = InMemoryWindows(dataset, policy_delta_indices(cfg, dataset))
+    held_out = pre(windows.sample(256, torch.Generator().manual_seed(12345)))
+    last, train_s = {}, float("nan")
+    if not args.load:
+        last, train_s = train(name, policy, pre, windows, args)
     policy.eval()
-    train_s = time.perf_counter() - start
     if args.save:
         out = f"{args.save}/{name}"
         for part in (policy, pre, post):  # the folder layout lerobot-eval --policy.path reads
@@ -89,6 +104,7 @@ def evaluate(policy, pre, post, args) -> dict:
     successes, lengths = [], []
     for ep in range(args.eval_episodes):
         obs, _ = env.reset(seed=100_000 + ep)
+        torch.manual_seed(100_000 + ep)  # CEM's draws: the same per episode whatever ran before
         policy.reset()
         done, steps, info = False, 0, {}
         while not done:
@@ -131,6 +147,8 @@ def main() -> None:
     parser.add_argument("--json", help="also write the rows to this file")
     parser.add_argument("--save", metavar="DIR", help="save each trained variant (policy and processors) to "
                                                        "DIR/NAME, a folder lerobot-eval --policy.path accepts")
+    parser.add_argument("--load", metavar="DIR", help="instead of training, load each --variant NAME from DIR/NAME "
+                                                       "(saved by --save; the variant's JSON is then ignored)")
     args = parser.parse_args()
 
     base = json.loads(args.base)
