@@ -182,7 +182,7 @@ class CDAE(nn.Module):
     # ---- acting ------------------------------------------------------------------------------
     @torch.no_grad()
     def decode(self, state: Tensor, z: Tensor, starts: Tensor | None = None) -> Tensor:
-        """Deterministic DDIM (eta = 0) decode of a chunk: the mean (or median) of the chains from M fixed starts.
+        """Deterministic DDIM (eta = 0) decode of a chunk: the mean of the chains run from M fixed starts.
 
         A fixed start makes the latent -> action map f_s(z) a function, as the paper's planning assumes
         (Sec. 3.2): the same (s, z) always decodes to the same actions. The starts ``decode_noise`` (M, H, A)
@@ -202,10 +202,7 @@ class CDAE(nn.Module):
         for k in self.scheduler.timesteps:
             eps = self.denoiser(x, k.expand(n * m).to(state.device), state, z, keep)
             x = self.scheduler.step(eps, k, x, eta=0.0).prev_sample
-        chains = x.view(n, m, *x.shape[1:])
-        if self.config.decode_reduce == "median":  # per entry; for even M the lower of the two middle values
-            return chains.median(dim=1).values
-        return chains.mean(dim=1)
+        return x.view(n, m, *x.shape[1:]).mean(dim=1)
 
 
 # ---------------------------------------------------------------------------------------------

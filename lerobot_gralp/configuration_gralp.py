@@ -16,7 +16,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 #: Fields that change only how a trained policy acts, not its weights (``GralpPolicy.set_acting``).
 ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std",
-                           "decode_starts", "decode_reduce"})
+                           "decode_starts"})
 
 
 def _check(cond: bool, name: str, allowed: str, value) -> None:
@@ -57,9 +57,6 @@ class GralpConfig(PreTrainedConfig):
             into one chunk (ours; the paper only asks for a deterministic decode). 1 (default) decodes from a
             single fixed draw. Where z does not pin the chunk down (noisy data), one draw adds the same
             offset to every chunk; averaging M chains shrinks it (docs/method.md), at M times the decode cost.
-        decode_reduce: how the M chains become one chunk: ``"mean"`` (default) or ``"median"``, taken per
-            action entry. The median is always one of the chains' values, so a gripper command that some chains
-            switch and others do not stays at one of its two levels instead of stopping half-way.
         beta_schedule: ``diffusers`` beta schedule name. Authors' code: cosine
             (``squaredcos_cap_v2``).
         state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3). The paper gives
@@ -165,7 +162,6 @@ class GralpConfig(PreTrainedConfig):
     num_train_timesteps: int = 5
     num_inference_steps: int = 5
     decode_starts: int = 1
-    decode_reduce: Literal["mean", "median"] = "mean"
     beta_schedule: str = "squaredcos_cap_v2"
     state_dropout: float = 0.3
     zforce_weight: float = 0.01
@@ -235,7 +231,6 @@ class GralpConfig(PreTrainedConfig):
                self.n_obs_steps)
         _check(self.num_inference_steps <= self.num_train_timesteps, "num_inference_steps",
                f"<= num_train_timesteps ({self.num_train_timesteps})", self.num_inference_steps)
-        _check(self.decode_reduce in ("mean", "median"), "decode_reduce", "'mean' or 'median'", self.decode_reduce)
         _check(self.beta_schedule in ("linear", "scaled_linear", "squaredcos_cap_v2"), "beta_schedule",
                "one of 'linear', 'scaled_linear', 'squaredcos_cap_v2'", self.beta_schedule)
         for name in ("state_dropout", "planner_dropout"):

@@ -83,7 +83,6 @@ def train_steps(policy: GralpPolicy, n: int, seed: int = 0) -> list[dict]:
         ("planner_dim", 31, "planner_dim must be divisible by planner_heads"),
         ("num_inference_steps", 50, "num_inference_steps must be <= num_train_timesteps"),
         ("decode_starts", 0, "decode_starts must be an integer >= 1"),
-        ("decode_reduce", "mode", "decode_reduce must be 'mean' or 'median'"),
         ("episode_end", "sometimes", "episode_end must be one of"),
         ("cem_elite_fraction", 0.0, "cem_elite_fraction must be in (0, 1]"),
         ("awr_temperature", 0.0, "awr_temperature must be > 0"),
@@ -343,10 +342,6 @@ def test_decode_starts_averages_the_chains_of_fixed_starts():
     singles = [cdae.decode(s, z, starts=cdae.decode_noise[i:i + 1]) for i in range(3)]
     torch.testing.assert_close(cdae.decode(s, z), torch.stack(singles).mean(0), rtol=1e-5, atol=1e-6)
     assert (singles[0] - singles[1]).abs().max() > 1e-3  # the starts differ, so averaging does something
-    policy.set_acting(decode_reduce="median")
-    median = cdae.decode(s, z)
-    torch.testing.assert_close(median, torch.stack(singles).median(0).values, rtol=1e-5, atol=1e-6)
-    assert ((median - torch.stack(singles)).abs().min(0).values < 1e-5).all()  # every entry is one chain's
     # A single start is the original buffer: the same draw as randn(H, A) with seed 0.
     one = GralpPolicy(small_config()).cdae.decode_noise
     torch.testing.assert_close(one[0], torch.randn(policy.config.horizon, A,
