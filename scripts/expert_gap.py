@@ -33,6 +33,7 @@ HEIGHT_BINS = (-1.0, 0.02, 0.05, 0.10, 1.0)  # metres of gripper height above th
 
 
 def policy_gap(args) -> None:
+    from lerobot.envs.utils import preprocess_observation
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_gralp.data.scripted import make_expert
@@ -57,8 +58,7 @@ def policy_gap(args) -> None:
             expert_action = expert.act(raw, env.robosuite_env)
             phases.append(expert.phase)
             distances.append(float(np.linalg.norm(raw[f"{_object_name(args.task)}_pos"] - raw["robot0_eef_pos"])))
-            batch = pre({"observation.state": torch.as_tensor(obs["agent_pos"]),
-                         "observation.environment_state": torch.as_tensor(obs["environment_state"])})
+            batch = pre(preprocess_observation(obs))  # env keys -> policy keys, as lerobot-eval maps them
             with torch.no_grad():
                 action = post(policy.select_action(batch))[0].numpy()
             episode_gaps.append(np.clip(action, -1, 1) - expert_action)
@@ -69,10 +69,10 @@ def policy_gap(args) -> None:
         steps = {phase: phases.count(phase) for phase in expert.phases if phase in phases}
         print(f"episode {ep} (seed {args.seed + ep}): success {bool(info.get('is_success'))}, {len(gap)} steps, "
               f"closest {min(distances):.3f} m, expert phases {steps}")
-        print(f"    bias {_fmt(gap.mean(0))}  rms {_fmt(np.sqrt((gap ** 2).mean(0)), sign=" ")}")
+        print(f"    {_bias_rms(gap)}")
     env.close()
     gap = np.concatenate(gaps)
-    print(f"all {len(gap)} steps: bias {_fmt(gap.mean(0))}  rms {_fmt(np.sqrt((gap ** 2).mean(0)), sign=" ")}")
+    print(f"all {len(gap)} steps: {_bias_rms(gap)}")
 
 
 def data_profile(args) -> None:
@@ -106,8 +106,11 @@ def _object_name(task: str) -> str:
     return {"Lift": "cube", "PickPlaceCan": "Can"}[task]
 
 
-def _fmt(values: np.ndarray, sign: str = "+") -> str:
-    return "[" + " ".join(f"{v:{sign}.2f}" for v in values) + "]"
+def _bias_rms(gap: np.ndarray) -> str:
+    """Per action dimension: mean (signed) and RMS of (steps, A) gaps."""
+    bias = " ".join(f"{v:+.2f}" for v in gap.mean(0))
+    rms = " ".join(f"{v: .2f}" for v in np.sqrt((gap ** 2).mean(0)))
+    return f"bias [{bias}]  rms [{rms}]"
 
 
 def main() -> None:

@@ -98,6 +98,8 @@ def train_variant(name: str, overrides: dict, args, meta):
 
 @torch.no_grad()
 def evaluate(policy, pre, post, args) -> dict:
+    from lerobot.envs.utils import preprocess_observation
+
     from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
 
     env = RobosuiteGymEnv(task=args.task)
@@ -108,8 +110,7 @@ def evaluate(policy, pre, post, args) -> dict:
         policy.reset()
         done, steps, info = False, 0, {}
         while not done:
-            batch = pre({"observation.state": torch.as_tensor(obs["agent_pos"]),
-                         "observation.environment_state": torch.as_tensor(obs["environment_state"])})
+            batch = pre(preprocess_observation(obs))  # env keys -> policy keys, as lerobot-eval maps them
             action = post(policy.select_action(batch))[0].numpy()
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
