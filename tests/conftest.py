@@ -19,6 +19,21 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 GENERATED = REPO_ROOT / "tests" / "fixtures" / "generated"
 
 
+@pytest.fixture(autouse=True)
+def _seed_global_rngs():
+    """Seed Python's, NumPy's and torch's global RNGs before every test, so that a test which draws
+    from them without its own seed (a shuffled DataLoader, an unseeded randn) sees the same numbers
+    on every run and in any test order, instead of passing or failing by chance."""
+    import random
+
+    import numpy as np
+    import torch
+
+    random.seed(0)
+    np.random.seed(0)
+    torch.manual_seed(0)
+
+
 @pytest.fixture(scope="session")
 def generated_dir() -> Path:
     GENERATED.mkdir(parents=True, exist_ok=True)

@@ -151,25 +151,33 @@ def test_split_episodes_terminal_wins_and_trailing():
         (0, 2, True, False), (2, 4, False, False), (4, 5, True, False), (5, 7, False, True)]
 
 
-def test_gralp_training_batch_with_horizon_deltas(fx, tmp_path):
-    """A GRALP-style batch: observation window -24..8, actions -24..7, rewards 0..7 (H = 8)."""
+def test_gralp_training_batch_with_horizon_deltas(fx, manifest, tmp_path):
+    """A GRALP-style batch: observation window -24..8, actions -24..7, rewards 0..7 (H = 8).
+
+    The frames are chosen, not shuffled, so the padding each window must carry is known exactly:
+    the first frame of episode 0 pads everything before it, its last frame pads everything after.
+    """
     d4rl_conv.convert(fx / "d4rl" / "kitchen.hdf5", "kitchen", repo_id="local/k", root=tmp_path / "k")
     fps = 12
-    delta = {
-        "observation.state": [i / fps for i in range(-24, 9)],
-        "observation.environment_state": [i / fps for i in range(-24, 9)],
-        "action": [i / fps for i in range(-24, 8)],
-        "next.reward": [i / fps for i in range(0, 8)],
+    offsets = {
+        "observation.state": range(-24, 9),
+        "observation.environment_state": range(-24, 9),
+        "action": range(-24, 8),
+        "next.reward": range(0, 8),
     }
+    delta = {key: [i / fps for i in offs] for key, offs in offsets.items()}
     ds = load(tmp_path / "k", "local/k", delta_timestamps=delta)
-    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4, shuffle=True)))
-    assert batch["observation.state"].shape == (4, 33, 9)
-    assert batch["observation.environment_state"].shape == (4, 33, 21)
-    assert batch["action"].shape == (4, 32, 9)
-    assert batch["next.reward"].shape[:2] == (4, 8)
-    for key in delta:
-        assert batch[f"{key}_is_pad"].shape == batch[key].shape[:2]
-        assert batch[f"{key}_is_pad"].any()  # 10- and 12-frame episodes: the windows are padded
+    first_len = manifest["d4rl"]["kitchen"]["lengths"][0]
+    frames = [0, first_len - 1]  # first and last frame of episode 0
+    batch = next(iter(torch.utils.data.DataLoader(torch.utils.data.Subset(ds, frames), batch_size=2)))
+    assert batch["observation.state"].shape == (2, 33, 9)
+    assert batch["observation.environment_state"].shape == (2, 33, 21)
+    assert batch["action"].shape == (2, 32, 9)
+    assert batch["next.reward"].shape[:2] == (2, 8)
+    for key, offs in offsets.items():
+        for row, frame in enumerate(frames):
+            expected = torch.tensor([not 0 <= frame + o < first_len for o in offs])
+            assert torch.equal(batch[f"{key}_is_pad"][row], expected), (key, frame)
 
 
 def test_pen_batch_loads(fx, tmp_path):
