@@ -218,13 +218,16 @@ def diffusion_loss(eps_pred: Tensor, eps: Tensor, action_is_pad: Tensor | None) 
 
 
 def zforce_loss(cdae: CDAE, clean: Tensor, state: Tensor, z: Tensor, keep_state: Tensor, eps_floor: float,
-                max_norm: float | None = None) -> tuple[Tensor, Tensor]:
+                max_norm: float | None = None, action_is_pad: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Eq. 6: -log(||d pi_low / d z|| + eps), the Z-force barrier against a decoder that ignores z.
 
     pi_low is the decoder's one-step action prediction a_0(a_k, k, s, z) at the middle diffusion step
     (the authors' code does the same); z is a detached copy, so the barrier trains the decoder, not the
     encoder. The Jacobian norm uses one backward pass on a random projection: for v ~ N(0, I),
     E ||J^T v||^2 = ||J||_F^2, so ||J^T v|| estimates the Frobenius norm without H*A backward passes.
+
+    ``action_is_pad`` (N, H) masks the steps past the episode end out of the projection, so the barrier asks for
+    sensitivity only where the diffusion loss trains the decoder (padded steps repeat the last action).
 
     ``max_norm`` optionally caps the norm inside the log (the authors' code clamps it), so the barrier stops
     pushing once the decoder is that sensitive; ``None`` is Eq. 6 as written, whose gradient 1 / (g + eps)
@@ -238,6 +241,8 @@ def zforce_loss(cdae: CDAE, clean: Tensor, state: Tensor, z: Tensor, keep_state:
     noisy = cdae.add_noise(clean, torch.randn_like(clean), k)
     a0 = cdae.predict_clean(noisy, cdae.denoiser(noisy, k, state, z, keep_state), k)
     v = torch.randn_like(a0)
+    if action_is_pad is not None:
+        v = v * (~action_is_pad).unsqueeze(-1).to(v.dtype)
     (jac_t_v,) = torch.autograd.grad((a0 * v).sum(), z, create_graph=True)
     jac_norm = jac_t_v.norm(dim=-1)
     barrier_norm = jac_norm if max_norm is None else jac_norm.clamp(max=max_norm)

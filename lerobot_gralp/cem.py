@@ -32,13 +32,14 @@ def cem_refine(
         iterations: CEM rounds (the paper uses 3).
         population: candidates sampled per round and env.
         elite_fraction: share of the population refitted each round (at least one elite).
-        min_std: floor of the refitted standard deviation.
+        min_std: floor of the standard deviation, in every round including the first.
 
     Returns:
         (best latent (B, D), its score (B,)).
     """
     b, d = mean.shape
     n_elites = max(1, int(round(elite_fraction * population)))
+    std = std.clamp(min=min_std)  # the planner's std can be far below the floor (AWR sharpens it)
     best_z = mean.clone()
     best_score = score(mean.unsqueeze(1)).squeeze(1)
     for _ in range(iterations):

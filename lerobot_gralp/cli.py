@@ -63,3 +63,71 @@ def convert_main(argv: list[str] | None = None) -> int:
 
 def collect_main(argv: list[str] | None = None) -> int:
     return _main("gralp-collect", COLLECTORS, "Collect scripted demonstrations into a LeRobotDataset v3.", argv)
+
+
+def diagnose_main(argv: list[str] | None = None) -> int:
+    """``gralp-diagnose CKPT --repo-id R --root ROOT [--episodes N] [--seed S]``: a checkpoint's health report.
+
+    Prints a short table, then the whole report as one JSON object on the last line (see
+    :func:`lerobot_gralp.diagnostics.health_report` for the keys). The chunks are every frame of the episodes
+    the checkpoint did not train on (from its ``train_config.json``), or of every episode when it records
+    none; the JSON says which (``episodes``, ``held_out``, ``episodes_note``).
+    """
+    import json
+
+    parser = argparse.ArgumentParser(prog="gralp-diagnose", description=diagnose_main.__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint", help="a pretrained_model folder (lerobot-train) or scripts/sweep.py --save DIR/NAME")
+    parser.add_argument("--repo-id", required=True, help="dataset repo id")
+    parser.add_argument("--root", required=True, help="dataset folder")
+    parser.add_argument("--episodes", type=int, default=None, metavar="N",
+                        help="diagnose N of the held-out episodes, drawn with --seed (default: all of them)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episode draw and of every sample (default 0)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        report = _diagnose(args)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        print(f"gralp-diagnose: error: {e}", file=sys.stderr)
+        return 2
+    from .diagnostics import format_report
+
+    print(format_report(report))
+    print(f"episodes: {report['episodes_note']}")
+    print(json.dumps({k: None if isinstance(v, float) and v != v else v for k, v in report.items()}))  # NaN -> null
+    return 0
+
+
+def _diagnose(args) -> dict:
+    from pathlib import Path
+
+    import torch
+    from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from . import diagnostics
+    from .modeling_gralp import GralpPolicy
+    from .windows import InMemoryWindows, policy_delta_indices
+
+    ckpt = Path(args.checkpoint)
+    if not (ckpt / "config.json").is_file():
+        raise FileNotFoundError(f"{ckpt}: no config.json; pass a pretrained_model folder of a GRALP checkpoint")
+    if not (Path(args.root) / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"{args.root}: no meta/info.json; --root must be a LeRobotDataset folder")
+    meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    policy = GralpPolicy.from_pretrained(ckpt, dataset_meta=meta)
+    policy.eval()
+    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    episodes, held_out, note = diagnostics.held_out_episodes(
+        diagnostics.training_record(ckpt), args.repo_id, args.root, list(meta.episodes["tasks"]))
+    if args.episodes is not None and args.episodes < len(episodes):
+        pick = torch.randperm(len(episodes), generator=torch.Generator().manual_seed(args.seed))[: args.episodes]
+        episodes = sorted(episodes[i] for i in pick.tolist())
+    dataset = LeRobotDataset(args.repo_id, root=args.root)
+    windows = InMemoryWindows(dataset, policy_delta_indices(policy.config, dataset))
+    returns, terminal = diagnostics.dataset_returns(policy, windows)
+    frames = torch.nonzero(torch.isin(windows.episode_of, torch.tensor(episodes))).view(-1)
+    report = diagnostics.health_report(policy, pre, windows, frames, returns, terminal, seed=args.seed)
+    report.update(checkpoint=str(ckpt), train_step=int(policy.train_step), episodes=episodes, held_out=held_out,
+                  episodes_note=note)
+    return report

@@ -11,12 +11,23 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+from .critics import CQL_ESTIMATORS
+from .optim import GralpAdamConfig, GralpSchedulerConfig
 
 #: Fields that change only how a trained policy acts, not its weights (``GralpPolicy.set_acting``).
 ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std",
                            "decode_starts"})
+
+#: Fields that stage 1 never reads (critics, planner, CEM, their schedule): models that differ only in these
+#: can share one trained CDAE (``scripts/sweep.py`` does).
+STAGE2_FIELDS = ACTING_FIELDS | frozenset({
+    "critic_hidden_dim", "critic_layers", "discount", "expectile", "cql_alpha", "cql_estimator", "cql_temperature",
+    "cql_num_samples", "cql_noise_std", "target_update_tau", "reward_scale", "episode_end", "planner_layers",
+    "planner_heads", "planner_dim", "planner_dropout", "use_rtg", "awr_temperature", "awr_weight_clip",
+    "planner_kl_weight", "use_cql", "stage2_steps", "critic_lr", "planner_lr",
+})
 
 
 def _check(cond: bool, name: str, allowed: str, value) -> None:
@@ -72,8 +83,9 @@ class GralpConfig(PreTrainedConfig):
         latent_min_std: floor of the posterior / prior / planner standard deviations (authors: 0.005).
 
     Critics, stage 2 (Sec. 3.4, Eq. 8-11):
-        critic_hidden_dim / critic_layers: width and depth of the shared trunk and of each head
-            (Q1, Q2, V). Paper: 3-layer MLPs of width 256.
+        critic_hidden_dim / critic_layers: width and number of linear layers of each of Q1, Q2 and V, counting
+            the first layer, which the three share (the trunk). Paper: 3-layer MLPs of width 256 sharing a
+            representation.
         discount: gamma; the H-step target is y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (Eq. 8).
         expectile: tau of the expectile regression of V towards min(Q1, Q2) (Eq. 11, Algorithm 1 l.14). Ours:
             0.7, IQL's value for manipulation (the authors' code regresses V with MSE, i.e. 0.5).
@@ -136,7 +148,10 @@ class GralpConfig(PreTrainedConfig):
             ``stage1_steps + stage2_steps`` (stage 2 simply continues).
         cdae_lr / critic_lr / planner_lr: Adam learning rates of the three parameter groups. Authors' code:
             1e-4 throughout; ours: 3e-4 for the CDAE and critics (short CPU runs), 1e-4 for the planner.
-        grad_clip_norm: global gradient-norm clip applied by lerobot-train.
+        grad_clip_norm: gradient-norm clip of each parameter group (CDAE, critics, planner + proposal head),
+            applied by GRALP's optimizer preset (``lerobot_gralp.optim.GroupClippedAdam``) in place of
+            lerobot-train's global clip, so that the planner's large AWR gradients (norms 100-500) do not scale
+            down the critic's (1-5).
     """
 
     # ---- inputs / outputs ------------------------------------------------------------------
@@ -178,7 +193,7 @@ class GralpConfig(PreTrainedConfig):
     discount: float = 0.99
     expectile: float = 0.7
     cql_alpha: float = 1.0
-    cql_estimator: Literal["logsumexp", "mean"] = "logsumexp"
+    cql_estimator: Literal["hinge", "logsumexp", "logsumexp_detached", "mean"] = "logsumexp"
     cql_temperature: float = 0.1
     cql_num_samples: int = 4
     cql_noise_std: float = 0.5
@@ -231,6 +246,8 @@ class GralpConfig(PreTrainedConfig):
             _check(isinstance(value, int) and value >= 1, name, "an integer >= 1", value)
         _check(self.n_obs_steps == 1, "n_obs_steps", "1 (history enters through planner_context)",
                self.n_obs_steps)
+        _check(self.critic_layers >= 2, "critic_layers", "an integer >= 2 (the shared trunk layer and an output layer)",
+               self.critic_layers)
         _check(self.num_inference_steps <= self.num_train_timesteps, "num_inference_steps",
                f"<= num_train_timesteps ({self.num_train_timesteps})", self.num_inference_steps)
         _check(self.beta_schedule in ("linear", "scaled_linear", "squaredcos_cap_v2"), "beta_schedule",
@@ -247,8 +264,7 @@ class GralpConfig(PreTrainedConfig):
                      "cem_min_std", "grad_clip_norm"):
             value = getattr(self, name)
             _check(value >= 0.0, name, ">= 0", value)
-        _check(self.cql_estimator in ("logsumexp", "mean"), "cql_estimator", "'logsumexp' or 'mean'",
-               self.cql_estimator)
+        _check(self.cql_estimator in CQL_ESTIMATORS, "cql_estimator", f"one of {CQL_ESTIMATORS}", self.cql_estimator)
         for name in ("zforce_eps", "latent_min_std", "awr_temperature", "reward_scale", "cql_temperature", "cdae_lr",
                      "critic_lr", "planner_lr"):
             value = getattr(self, name)
@@ -271,13 +287,14 @@ class GralpConfig(PreTrainedConfig):
                "MIN_MAX (the DDIM decoder clips samples to [-1, 1])", action_mode)
 
     # ---- LeRobot hooks -----------------------------------------------------------------------
-    def get_optimizer_preset(self) -> AdamConfig:
-        # Per-group learning rates come from GralpPolicy.get_optim_params(); this lr is the fallback.
-        return AdamConfig(lr=self.cdae_lr, grad_clip_norm=self.grad_clip_norm)
+    def get_optimizer_preset(self) -> GralpAdamConfig:
+        # Per-group learning rates come from GralpPolicy.get_optim_params(); this lr is the fallback. The clip is
+        # per parameter group (lerobot_gralp.optim), LeRobot's global one is off.
+        return GralpAdamConfig(lr=self.cdae_lr, grad_clip_norm=0.0, group_clip_norm=self.grad_clip_norm)
 
-    def get_scheduler_preset(self) -> None:
-        # One LR scheduler would span both stages; constant rates suit both.
-        return None
+    def get_scheduler_preset(self) -> GralpSchedulerConfig:
+        # One LR scheduler spans both stages: constant rates suit both, and building it checks --steps.
+        return GralpSchedulerConfig(stage1_steps=self.stage1_steps, stage2_steps=self.stage2_steps)
 
     def validate_features(self) -> None:
         if OBS_STATE not in self.input_features:

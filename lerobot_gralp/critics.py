@@ -23,13 +23,18 @@ from .nn_utils import mlp, sample_n
 class LatentCritic(nn.Module):
     """Shared trunk phi(s); heads Q_i([phi(s), z]) and V(phi(s)).
 
-    The trunk is one hidden layer of width ``hidden_dim``; each head is an MLP with ``num_layers`` linear
-    layers (``num_layers - 1`` hidden layers of width ``hidden_dim``).
+    Each of Q1, Q2 and V is an MLP of ``num_layers`` linear layers of width ``hidden_dim`` (the paper's
+    "3-layer MLPs, width 256") whose first layer, the trunk phi(s) = Mish(LN(W s)), is shared by all three
+    ("share a common representation"); z joins at the second layer. So each head adds ``num_layers - 1``
+    linear layers (``num_layers - 2`` hidden ones) on top of the trunk.
     """
 
     def __init__(self, state_dim: int, latent_dim: int, hidden_dim: int, num_layers: int):
         super().__init__()
-        hidden = [hidden_dim] * (num_layers - 1)
+        if num_layers < 2:
+            raise ValueError(f"LatentCritic needs num_layers >= 2 (a shared trunk layer and an output layer); "
+                             f"got {num_layers}")
+        hidden = [hidden_dim] * (num_layers - 2)
         self.trunk = nn.Sequential(nn.Linear(state_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Mish())
         self.q1 = mlp(hidden_dim + latent_dim, hidden, 1)
         self.q2 = mlp(hidden_dim + latent_dim, hidden, 1)
@@ -103,24 +108,40 @@ def cql_proposals(z_data: Tensor, prior: Independent, proposal: Independent, n: 
 
 
 def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temperature: float) -> Tensor:
-    """The bracket of Eq. 10, E_mu[Q(s, z)] - Q(s, z_D), per sample.
+    """The bracket of Eq. 10, E_mu[Q(s, z)] - Q(s, z_D), per sample, in one of four estimators.
 
-    ``"mean"`` takes E_mu literally, as the average over the proposal samples. Its gradient pushes Q(s, z_D)
-    up by alpha whatever the proposals score, so through the bootstrapped target every backup adds alpha
-    and Q drifts up without bound (measured on sparse-reward Lift: the mean Q left the [0, 1] return range
-    within 400 stage 2 steps).
-    ``"logsumexp"`` estimates E_mu[Q] by the soft maximum of CQL(H) (Kumar et al. 2020, Eq. 4) over the
-    proposals together with z_D: T log sum exp(Q / T) - Q(s, z_D) >= 0, and its push on Q(s, z_D) fades
-    once the dataset latent scores above the proposals by a few T, so conservatism no longer inflates Q.
+    q_data: (...), q_proposals: (..., M) -> (...). alpha times this is added to the TD loss
+    (:func:`cql_q_loss`). What each estimator does to Q on the data (z_D), where the TD term pulls Q back with
+    gradient (Q - y):
 
-    q_data: (...), q_proposals: (..., M) -> (...)
+    * ``"mean"``: E_mu taken literally, the average over the proposals. Its gradient on Q(s, z_D) is -alpha
+      whatever the proposals score, so each backup settles at Q = y + alpha, and through the bootstrapped
+      target the excess compounds towards alpha / (1 - gamma^H).
+    * ``"logsumexp"``: CQL(H)'s soft maximum (Kumar et al. 2020, Eq. 4) over the proposals and z_D,
+      T log sum exp([Q_mu, Q_D] / T) - Q_D >= 0. Its gradient on Q(s, z_D) is -alpha (1 - p_D), p_D the
+      softmax weight of z_D: each backup settles at y + alpha (1 - p_D), which also compounds. The push fades
+      only once z_D beats every proposal by about T ln(M (1 - p_D) / p_D), so it does not fade in practice.
+    * ``"logsumexp_detached"``: the same soft maximum with Q(s, z_D) detached: only the proposals are pushed,
+      by (1 - p_D) in all, until the data latent dominates the soft maximum.
+    * ``"hinge"``: mean_j max(0, Q(s, z_j) - Q(s, z_D)) with Q(s, z_D) detached: a proposal is pushed down
+      only while it scores above the data latent of its own sample, and Q(s, z_D) gets no conservative
+      gradient at all, so the TD fit alone sets it and its fixed point is the target y. The push stops once
+      every proposal is at or below the data, so at that point the penalty also stops dragging Q(s, z_D)
+      down through the network's generalisation.
     """
     if estimator == "mean":
         return q_proposals.mean(dim=-1) - q_data
-    if estimator == "logsumexp":
-        both = torch.cat([q_proposals, q_data.unsqueeze(-1)], dim=-1)
-        return temperature * torch.logsumexp(both / temperature, dim=-1) - q_data
-    raise ValueError(f"unknown CQL estimator {estimator!r}; expected 'mean' or 'logsumexp'")
+    if estimator == "hinge":
+        return (q_proposals - q_data.detach().unsqueeze(-1)).clamp(min=0.0).mean(dim=-1)
+    if estimator in ("logsumexp", "logsumexp_detached"):
+        data = q_data if estimator == "logsumexp" else q_data.detach()
+        both = torch.cat([q_proposals, data.unsqueeze(-1)], dim=-1)
+        return temperature * torch.logsumexp(both / temperature, dim=-1) - data
+    raise ValueError(f"unknown CQL estimator {estimator!r}; expected one of {CQL_ESTIMATORS}")
+
+
+#: The estimators :func:`conservative_gap` knows.
+CQL_ESTIMATORS = ("hinge", "logsumexp", "logsumexp_detached", "mean")
 
 
 def cql_q_loss(q_data: Tensor, y: Tensor, gap: Tensor | None, alpha: float, weight: Tensor

@@ -44,6 +44,7 @@ import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD, TRUNCATED
 from torch import Tensor
+from torch.distributions import Independent
 
 from .cdae import CDAE, diffusion_loss, fixed_starts, kl_loss, zforce_loss
 from .cem import cem_refine
@@ -109,6 +110,7 @@ class GralpPolicy(PreTrainedPolicy):
             )
         self._episode_terminal = self._episode_terminal_flags(dataset_meta) if config.episode_end == "auto" else None
         self._warned_past_schedule = False
+        self._warned_untrained_stage2 = False
         self.reset()
 
     # ------------------------------------------------------------------------------------------
@@ -213,6 +215,7 @@ class GralpPolicy(PreTrainedPolicy):
         through ``select_action``, the latent chosen at the previous call stands in.
         """
         c = self.config
+        self._warn_untrained_stage2()
         state = self._acting_state(batch)
         ctx = self._push_context(state, self._executed_skill())
         self._executed = []
@@ -255,7 +258,8 @@ class GralpPolicy(PreTrainedPolicy):
         # Z-force needs a Jacobian, i.e. autograd: it is a training term and is skipped under no_grad
         # (e.g. lerobot-train's held-out eval loss).
         if c.use_zforce and c.zforce_weight > 0 and torch.is_grad_enabled():
-            l_force, jac_norm = zforce_loss(self.cdae, actions, s0, z, keep, c.zforce_eps, c.zforce_max_norm)
+            l_force, jac_norm = zforce_loss(self.cdae, actions, s0, z, keep, c.zforce_eps, c.zforce_max_norm,
+                                            action_is_pad)
             loss = loss + c.zforce_weight * l_force
             info.update(zforce_loss=l_force.item(), zforce_jacobian_norm=jac_norm.item())
         info["stage1_loss"] = loss.item()
@@ -266,23 +270,13 @@ class GralpPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------------------------------
     def _stage2_loss(self, w: Window, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         c = self.config
-        b, length = w.valid.shape
         valid = w.valid.float()
         s, s_next = w.boundary[:, :-1], w.boundary[:, 1:]  # (B, L, S)
 
         with torch.no_grad():  # the CDAE is frozen; D_z is encoded on the fly
-            posterior = self.cdae.posterior(w.seg_states.flatten(0, 1), w.seg_actions.flatten(0, 1),
-                                            w.action_is_pad.flatten(0, 1))
-            z = posterior.mean.view(b, length, -1)
+            z = self.encode_window(w)
             behaviour = self.cdae.prior(s)
-
-            if not isinstance(batch.get(REWARD), Tensor):
-                raise KeyError(f"GRALP stage 2 needs '{REWARD}' windows in the batch (a dataset with rewards)")
-            rewards = batch[REWARD].reshape(b, length, c.horizon) * c.reward_scale
-            reward_is_pad = batch[f"{REWARD}_is_pad"].reshape(b, length, c.horizon)
-            ends_terminal, ends_timeout = self._episode_ends(w, batch)
-            y, informative = h_step_target(rewards, reward_is_pad, self.critic_target.v(s_next), ends_terminal,
-                                           ends_timeout, c.discount)
+            y, informative = self.h_step_targets(w, batch)
             td_weight = valid * informative
             q_target = self.critic_target.q_min(s, z)
 
@@ -304,23 +298,21 @@ class GralpPolicy(PreTrainedPolicy):
         l_q2, td2, gap2 = cql_q_loss(q2, y, gap_2, c.cql_alpha, td_weight)
 
         # Planner: AWR with w = exp((min Q - V) / tau) (Eq. 11-12), KL to the behaviour prior
-        prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)
-        has_prev = torch.cat([torch.zeros_like(w.valid[:, :1]), w.valid[:, :-1]], dim=1)
-        plan = self.planner(s, prev, has_prev, ~w.valid, rtg=y if c.use_rtg else None)
+        plan = self.plan_over_window(w, z, rtg=y if c.use_rtg else None)
         advantage = q_target - v.detach()
         weights = awr_weights(advantage, c.awr_temperature, c.awr_weight_clip)
         l_pi, kl_pi = awr_planner_loss(plan, z, weights, behaviour, c.planner_kl_weight, valid)
         l_prop = proposal_matching_loss(proposal, detached(plan), valid)
 
         loss = l_v + l_q1 + l_q2 + l_pi + l_prop
-        mask = w.valid
+        mask, fit = w.valid, td_weight > 0  # fit: the segments the TD term trains
         info = {
             "value_loss": l_v.item(),
             "td_loss": 0.5 * (td1 + td2).item(),
             "cql_gap": 0.5 * (gap1 + gap2).item(),
-            "q_mean": q1[mask].mean().item(),
+            "q_mean": torch.minimum(q1, q2)[fit].mean().item(),  # min(Q1, Q2) where the TD term fits it
+            "target_mean": y[fit].mean().item(),
             "v_mean": v[mask].mean().item(),
-            "target_mean": y[mask].mean().item(),
             "advantage_mean": advantage[mask].mean().item(),
             "awr_weight_mean": weights[mask].mean().item(),
             "planner_loss": l_pi.item(),
@@ -329,6 +321,38 @@ class GralpPolicy(PreTrainedPolicy):
             "stage2_loss": loss.item(),
         }
         return loss, info
+
+    def encode_window(self, w: Window) -> Tensor:
+        """The posterior mean of every segment of the window: (B, L, Dz), the latents of D_z."""
+        b, length = w.valid.shape
+        posterior = self.cdae.posterior(w.seg_states.flatten(0, 1), w.seg_actions.flatten(0, 1),
+                                        w.action_is_pad.flatten(0, 1))
+        return posterior.mean.view(b, length, -1)
+
+    def plan_over_window(self, w: Window, z: Tensor, rtg: Tensor | None = None) -> Independent:
+        """The planner's Gaussian over the next skill at every position of the window (batch shape (B, L)).
+
+        Token j holds the state at the start of segment j and the skill z_{j-1} executed before it (none for
+        the first token and for tokens whose previous segment lies before the episode start); padded segments
+        are masked out of the attention.
+        """
+        prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)
+        has_prev = torch.cat([torch.zeros_like(w.valid[:, :1]), w.valid[:, :-1]], dim=1)
+        return self.planner(w.boundary[:, :-1], prev, has_prev, ~w.valid, rtg=rtg)
+
+    def h_step_targets(self, w: Window, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Eq. 8 for every segment of the window, with the target critic's V: (y, informative), each (B, L)."""
+        c = self.config
+        b, length = w.valid.shape
+        for key in (REWARD, f"{REWARD}_is_pad"):
+            if not isinstance(batch.get(key), Tensor):
+                raise KeyError(f"GRALP stage 2 needs '{key}' windows in the batch (a dataset with rewards, "
+                               f"loaded with GralpConfig.reward_delta_indices); got keys {sorted(batch)}")
+        rewards = batch[REWARD].reshape(b, length, c.horizon) * c.reward_scale
+        reward_is_pad = batch[f"{REWARD}_is_pad"].reshape(b, length, c.horizon)
+        ends_terminal, ends_timeout = self._episode_ends(w, batch)
+        return h_step_target(rewards, reward_is_pad, self.critic_target.v(w.boundary[:, 1:]), ends_terminal,
+                             ends_timeout, c.discount)
 
     def _episode_ends(self, w: Window, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """(B, L) masks of segments whose episode ends inside them, in a terminal state / by a time-out.
@@ -354,8 +378,7 @@ class GralpPolicy(PreTrainedPolicy):
         timeout[:, -1] = ended & ~flags
         return terminal, timeout
 
-    @staticmethod
-    def _episode_terminal_flags(dataset_meta) -> Tensor | None:
+    def _episode_terminal_flags(self, dataset_meta) -> Tensor | None:
         """Per-episode "ended in a terminal state" flags from the per-episode statistics of ``next.done``.
 
         ``next.done`` is read as "terminated". Datasets recorded by LeRobot itself (lerobot-eval, lerobot-record)
@@ -365,8 +388,15 @@ class GralpPolicy(PreTrainedPolicy):
         if dataset_meta is None:
             return None
         if DONE not in dataset_meta.features:
-            logger.warning("dataset has no '%s' feature: every episode end is treated as a time-out", DONE)
-            return torch.zeros(dataset_meta.total_episodes, dtype=torch.bool)
+            if self.config.stage2_steps == 0:
+                return None  # the CDAE alone never looks at episode ends
+            raise ValueError(
+                f"dataset {dataset_meta.repo_id} has no '{DONE}' feature, so GRALP cannot tell episodes that end in "
+                "a terminal state (no bootstrap) from time-outs (bootstrap from the last recorded state). Taking "
+                "every end as a time-out would drop each episode's last reward, which in sparse-reward data is the "
+                "success reward. Say which it is: --policy.episode_end=terminal (every episode ends when the task "
+                "ends, e.g. at success or failure) or --policy.episode_end=timeout (episodes are cut by a step limit)"
+            )
         from lerobot.datasets.io_utils import load_nested_dataset
         from lerobot.datasets.utils import EPISODES_DIR
 
@@ -378,8 +408,9 @@ class GralpPolicy(PreTrainedPolicy):
         ended = [torch.as_tensor(episodes[col]).reshape(len(index), -1).amax(dim=1) > 0 for col in columns]
         flags = torch.zeros(int(index.max()) + 1, dtype=torch.bool)
         flags[index] = ended[0] & ~ended[1] if len(ended) > 1 else ended[0]
-        logger.info("GRALP: %d of %d episodes end in a terminal state (no bootstrap), the others in a time-out",
-                    int(flags.sum()), len(episodes))
+        n_terminal = int(flags[index].sum())
+        logger.info("GRALP: %d of %d episodes end in a terminal state (no bootstrap), %d in a time-out (bootstrap "
+                    "from the last state)", n_terminal, len(episodes), len(episodes) - n_terminal)
         return flags
 
     # ------------------------------------------------------------------------------------------
@@ -397,8 +428,20 @@ class GralpPolicy(PreTrainedPolicy):
                 f"'{ACTION}' batch has shape {tuple(actions.shape)}; GRALP expects (B, {frames - 1}, "
                 f"{self.action_dim}) from GralpConfig.action_delta_indices"
             )
-        obs_pad = batch.get(f"{OBS_STATE}_is_pad", torch.zeros(b, frames, dtype=torch.bool, device=state.device))
-        act_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(b, frames - 1, dtype=torch.bool, device=state.device))
+        # Training needs to know where each window leaves its episode: without the masks every segment would
+        # count as valid, episode ends would never be seen, and the last frame would be a self-loop.
+        for key in (f"{OBS_STATE}_is_pad", f"{ACTION}_is_pad"):
+            if not isinstance(batch.get(key), Tensor):
+                raise KeyError(
+                    f"GRALP's training batch needs '{key}' (LeRobotDataset adds it for the delta windows of "
+                    f"GralpConfig); got keys {sorted(batch)}"
+                )
+        obs_pad, act_pad = batch[f"{OBS_STATE}_is_pad"].bool(), batch[f"{ACTION}_is_pad"].bool()
+        if obs_pad.shape != (b, frames) or act_pad.shape != (b, frames - 1):
+            raise ValueError(
+                f"padding masks have shapes {tuple(obs_pad.shape)} ('{OBS_STATE}_is_pad') and "
+                f"{tuple(act_pad.shape)} ('{ACTION}_is_pad'); GRALP expects ({b}, {frames}) and ({b}, {frames - 1})"
+            )
         return Window(
             seg_states=state[:, :-1].reshape(b, length, horizon, -1),
             seg_actions=actions.reshape(b, length, horizon, -1),
@@ -464,6 +507,20 @@ class GralpPolicy(PreTrainedPolicy):
             ctx["rtg"][:, -1] = self.critic.v(state)
         self._ctx = ctx
         return ctx
+
+    def _warn_untrained_stage2(self) -> None:
+        """Once per policy: acting before stage 2 trained means a random critic and planner choose the skills."""
+        if self._warned_untrained_stage2 or self.training:
+            return
+        self._warned_untrained_stage2 = True
+        done, start = int(self.train_step), self.config.stage1_steps
+        if done <= start:
+            logger.warning(
+                "GRALP IS ACTING WITH AN UNTRAINED CRITIC AND PLANNER: this model trained %d steps and stage 2 "
+                "(critics, planner) starts after step %d, so the planner's proposals and CEM's ranking are random. "
+                "Train for stage1_steps + stage2_steps = %d steps (lerobot-train --steps).",
+                done, start, start + self.config.stage2_steps,
+            )
 
     def _warn_past_schedule(self) -> None:
         total = self.config.stage1_steps + self.config.stage2_steps

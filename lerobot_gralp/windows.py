@@ -20,10 +20,12 @@ class InMemoryWindows:
         dataset: a LeRobotDataset (its non-video columns are loaded once).
         delta_indices: ``{key: [frame offsets]}``, e.g. from a policy config's ``*_delta_indices``.
         keys: extra keys returned for the sampled frame only (no window), e.g. ``episode_index``.
+        episodes: if given, :meth:`sample` draws only frames of these episodes (a training split); windows
+            are still cut from the whole dataset, as LeRobotDataset(episodes=...) cuts them within each episode.
     """
 
     def __init__(self, dataset: LeRobotDataset, delta_indices: dict[str, list[int]],
-                 keys: tuple[str, ...] = ("episode_index", "index")):
+                 keys: tuple[str, ...] = ("episode_index", "index"), episodes: list[int] | None = None):
         hf = dataset.hf_dataset.with_format("torch")
         needed = set(delta_indices) | set(keys) | {"episode_index"}
         missing = sorted(needed - set(hf.column_names))
@@ -35,11 +37,17 @@ class InMemoryWindows:
             self.columns[key] = column if isinstance(column, torch.Tensor) else torch.stack(list(column))
         self.delta_indices = {k: torch.as_tensor(v, dtype=torch.long) for k, v in delta_indices.items()}
         self.keys = keys
-        episodes = dataset.meta.episodes
-        self.ep_start = torch.as_tensor(episodes["dataset_from_index"], dtype=torch.long)
-        self.ep_end = torch.as_tensor(episodes["dataset_to_index"], dtype=torch.long)
+        bounds = dataset.meta.episodes
+        self.ep_start = torch.as_tensor(bounds["dataset_from_index"], dtype=torch.long)
+        self.ep_end = torch.as_tensor(bounds["dataset_to_index"], dtype=torch.long)
         self.episode_of = self.columns["episode_index"].long().view(-1)
         self.num_frames = len(self.episode_of)
+        if episodes is None:
+            self.sample_frames = torch.arange(self.num_frames)
+        else:
+            self.sample_frames = torch.nonzero(torch.isin(self.episode_of, torch.as_tensor(episodes))).view(-1)
+            if len(self.sample_frames) == 0:
+                raise ValueError(f"dataset {dataset.repo_id} has no frame in episodes {list(episodes)[:10]}")
 
     def __len__(self) -> int:
         return self.num_frames
@@ -60,7 +68,9 @@ class InMemoryWindows:
         return batch
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        return self.get(torch.randint(0, self.num_frames, (batch_size,), generator=generator))
+        """A batch of windows at frames drawn uniformly (with replacement) from the sampled episodes."""
+        pick = torch.randint(0, len(self.sample_frames), (batch_size,), generator=generator)
+        return self.get(self.sample_frames[pick])
 
 
 def policy_delta_indices(config, dataset: LeRobotDataset) -> dict[str, list[int]]:

@@ -29,6 +29,8 @@ import json
 import numpy as np
 import torch
 
+from lerobot_gralp.protocol import VALIDATION_SEED
+
 HEIGHT_BINS = (-1.0, 0.02, 0.05, 0.10, 1.0)  # metres of gripper height above the object
 
 
@@ -122,7 +124,8 @@ def main() -> None:
     p.add_argument("checkpoint")
     p.add_argument("--task", default="Lift", choices=["Lift", "PickPlaceCan"])
     p.add_argument("--episodes", type=int, default=3)
-    p.add_argument("--seed", type=int, default=100_000, help="first env seed (sweep.py evaluates from 100000)")
+    p.add_argument("--seed", type=int, default=VALIDATION_SEED,
+                   help=f"first env seed (default {VALIDATION_SEED}: the validation seeds, lerobot_gralp.protocol)")
     p.add_argument("--acting", default="{}", help="JSON acting-time GralpConfig overrides")
     p.add_argument("--episode-length", type=int, help="steps before a time-out (default: the task's)")
     d = sub.add_parser("data", help="vertical actions near the object, by episode outcome")

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job, end to end on a CPU: scripted RoboSuite demos -> LeRobotDataset -> lerobot-train GRALP
-# (both stages) -> lerobot-eval in RoboSuite. Creates/reuses the project venv first.
+# (both stages, 10% of the episodes held out) -> lerobot-eval in RoboSuite on test seeds -> gralp-diagnose
+# on the held-out episodes. Creates/reuses the project venv first.
 #
 #   scripts/quickstart.sh                   Lift, sized for a 2-core laptop CPU (19 minutes measured, see README)
 #   scripts/quickstart.sh --task PickPlaceCan
@@ -49,29 +50,33 @@ eval_dir="$out/eval/$name"
 repo_id="local/$name-scripted"
 start=$(date +%s)
 
-echo "== 1/3 collect $episodes scripted $task demos -> $data"
+echo "== 1/4 collect $episodes scripted $task demos -> $data"
 if [[ -f "$data/meta/info.json" ]]; then
     echo "   (reusing the existing dataset)"
 else
     "$bin/gralp-collect" robosuite --task "$task" --episodes "$episodes" --seed 0 --root "$data" --repo-id "$repo_id"
 fi
 
-echo "== 2/3 lerobot-train --policy.type=gralp: stage 1 $stage1 steps, stage 2 $stage2 steps -> $train_dir"
+echo "== 2/4 lerobot-train --policy.type=gralp: stage 1 $stage1 steps, stage 2 $stage2 steps -> $train_dir"
 rm -rf "$train_dir"
 "$bin/lerobot-train" \
     --config_path="$repo/configs/policy/gralp_quickstart.yaml" \
     --dataset.repo_id="$repo_id" --dataset.root="$data" \
     --policy.stage1_steps="$stage1" --policy.stage2_steps="$stage2" --steps=$((stage1 + stage2)) \
-    --save_freq=$((stage1 + stage2)) --output_dir="$train_dir" "${extra[@]}"
+    --save_freq=$((stage1 + stage2)) --output_dir="$train_dir" --dataset.eval_split=0.1 "${extra[@]}"
 ckpt="$train_dir/checkpoints/last/pretrained_model"
 train_end=$(date +%s)
 
-echo "== 3/3 lerobot-eval --env.type=robosuite --env.task=$task: $eval_episodes episodes -> $eval_dir"
+# Test seeds (lerobot_gralp/protocol.py): the episodes no setting was chosen on.
+echo "== 3/4 lerobot-eval --env.type=robosuite --env.task=$task: $eval_episodes episodes (test seeds) -> $eval_dir"
 rm -rf "$eval_dir"
 "$bin/lerobot-eval" --policy.path="$ckpt" --env.type=robosuite --env.task="$task" \
     --eval.n_episodes="$eval_episodes" --eval.batch_size=5 --eval.use_async_envs=false \
-    --seed=100000 --output_dir="$eval_dir"
+    --seed=200000 --output_dir="$eval_dir"
 end=$(date +%s)
+
+echo "== 4/4 gralp-diagnose: the critic and decoder on the held-out episodes"
+"$bin/gralp-diagnose" "$ckpt" --repo-id "$repo_id" --root "$data" | tee "$eval_dir/diagnose.txt" | head -n -1
 
 "$py" - "$eval_dir/eval_info.json" <<'EOF'
 import json, sys
@@ -81,5 +86,6 @@ print(f"success rate: {info['pc_success']:.1f}% over {info['n_episodes']} episod
 EOF
 echo "checkpoint:   $ckpt"
 echo "eval info:    $eval_dir/eval_info.json"
+echo "diagnosis:    $eval_dir/diagnose.txt (its last line is the JSON report)"
 echo "videos:       $eval_dir/videos/"
 echo "time:         collect+train $(( (train_end - start) / 60 )) min, eval $(( (end - train_end) / 60 )) min, total $(( (end - start) / 60 )) min"

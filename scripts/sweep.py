@@ -1,17 +1,34 @@
 #!/usr/bin/env python
-"""Compare GRALP variants side by side on one dataset: same data, seeds, steps and eval episodes.
+"""Compare GRALP variants side by side on one dataset: same data, training seeds, steps and eval episodes.
 
     python scripts/sweep.py --repo-id local/lift --root DATA --task Lift \\
-        --variant base='{}' --variant mean_cql='{"cql_estimator": "mean"}' \\
-        --stage1 800 --stage2 600 --eval-episodes 10
+        --variant base='{}' --variant hinge='{"cql_estimator": "hinge"}' \\
+        --stage1 1500 --stage2 1500 --seeds 0 1 2 --eval-episodes 20 --results results/lift_critic
 
 Each variant trains both stages in this process from in-memory windows (``lerobot_gralp.windows``: the same
-windows as LeRobotDataset, ~10x faster to draw on a CPU; ``lerobot-train`` itself is not used), then reports
-the CDAE reconstruction errors (``lerobot_gralp.diagnostics``), the critic's values and, with
-``--eval-episodes > 0``, the success rate in ``RobosuiteGymEnv`` over seeds 100000, 100001, ... (env and
-torch seeded per episode, so a row does not depend on the rows before it, and ``--load`` repeats it)
+windows as LeRobotDataset, ~10x faster to draw on a CPU; ``lerobot-train`` itself is not used), once per
+training seed (``--seeds``: model initialisation, data order and the per-step noise). The evaluation protocol
+(``lerobot_gralp.protocol``, ``docs/method.md``) is built in:
+
+* the dataset is split by episode with LeRobot's rule (``--eval-split``, as ``lerobot-train
+  --dataset.eval_split``): training windows come from the training episodes only, and the health report of
+  ``gralp-diagnose`` (``lerobot_gralp.diagnostics.health_report``) is computed on the held-out episodes;
+* with ``--eval-episodes > 0`` each model is rolled out in ``RobosuiteGymEnv``: ``--split validation`` (the
+  default: for choosing anything) uses env seeds 100000, 100001, ...; ``--split test`` (for reporting, with
+  every setting frozen) uses 200000, 200001, .... Env and torch are seeded per episode, so a row does not
+  depend on the rows before it, and ``--load`` repeats it.
+
 Variant values are JSON dicts of GralpConfig overrides on top of ``--base`` (also JSON). ``--acting``
 overrides change only how a trained model acts (CEM, ``decode_starts``), so they share its training.
+Variants that differ only in fields stage 1 never reads (``configuration_gralp.STAGE2_FIELDS``: critics,
+planner, CEM) share one trained CDAE per seed: stage 1 runs once, and each such variant starts stage 2 from
+the same CDAE weights, data-order state and noise seed (a variant with the critic and planner architecture of
+the first is then bitwise the model a run from scratch would give).
+
+With ``--results DIR`` each finished (variant, seed) run is written at once to ``DIR/<variant>__seed<k>.json``
+(its config overrides, the health report, the success rate, timings, thread count, git commit), and a later
+run of the same command skips the runs whose file exists, so an interrupted sweep continues. The table at
+the end shows every run and, for variants with several seeds, mean +- std over seeds.
 
 Runs are bitwise reproducible for a given torch thread count (``OMP_NUM_THREADS``; each row records
 ``threads``). Another thread count reorders floating-point sums, and two otherwise identical runs drift
@@ -21,35 +38,132 @@ apart within a few hundred steps, which moves the success rate about as much as 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
+import subprocess
 import time
+from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 import torch
 
+GROUPS = ("cdae", "critic", "planner")
 
-def train(name: str, policy, pre, windows, args) -> tuple[dict, float]:
-    """Both stages, as lerobot-train runs them; returns the last logged values and the seconds taken."""
-    optimizer = torch.optim.Adam(policy.get_optim_params())
-    data_gen = torch.Generator().manual_seed(args.seed)
+
+def group_grad_norms(policy) -> dict[str, float]:
+    """The gradient norm of each parameter group of ``get_optim_params`` (CDAE, critic, planner + proposal)."""
+    out = {}
+    for name, group in zip(GROUPS, policy.get_optim_params(), strict=True):
+        grads = [p.grad.norm() for p in group["params"] if p.grad is not None]
+        if grads:
+            out[f"grad_norm_{name}"] = float(torch.stack(grads).norm())
+    return out
+
+
+def train(name: str, policy, pre, windows, args, data_gen: torch.Generator, steps: range) -> tuple[dict, float]:
+    """Training steps ``steps`` as lerobot-train runs them (forward, backward, LeRobot's global clip if the preset
+    asks for one, the preset's optimizer step, update()); returns the mean of each logged value over the last
+    ``--log-every`` steps and the seconds taken."""
+    preset = policy.config.get_optimizer_preset()
+    optimizer = preset.build(policy.get_optim_params())
     start = time.perf_counter()
     policy.train()
-    last = {}
-    for step in range(args.stage1 + args.stage2):
+    recent: dict[str, list[float]] = {}
+    for step in steps:
         loss, info = policy.forward(pre(windows.sample(args.batch_size, data_gen)))
         optimizer.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), policy.config.grad_clip_norm)
+        info.update(group_grad_norms(policy))
+        if preset.grad_clip_norm > 0:
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
         optimizer.step()
         policy.update()
-        last.update(info)
+        for key, value in info.items():
+            recent.setdefault(key, []).append(float(value))
         if args.log_every and (step + 1) % args.log_every == 0:
-            shown = {k: round(v, 3) for k, v in info.items() if k in args.log_keys}
+            shown = {k: round(float(np.mean(v)), 3) for k, v in recent.items() if k in args.log_keys}
             print(f"[{name}] step {step + 1} {time.perf_counter() - start:.0f}s {shown}", flush=True)
-    return last, time.perf_counter() - start
+            if step + 1 < steps.stop:
+                recent = {}
+    return {k: float(np.mean(v)) for k, v in recent.items()}, time.perf_counter() - start
 
 
-def train_variant(name: str, overrides: dict, args, meta):
+class Stage1Cache:
+    """One trained CDAE per (seed, stage-1 config): what stage 2 of every variant that shares them starts from.
+
+    With a ``folder`` (``--stage1-cache``) the entries are also written there (one ``.pt`` per key, named by
+    its hash), so later sweeps on the same data and stage-1 settings skip stage 1 too."""
+
+    def __init__(self, folder: str | None = None, data_id: str = ""):
+        self.entries: dict[str, dict] = {}
+        self.folder = Path(folder) if folder else None
+        self.data_id = data_id
+
+    def _file(self, key: str) -> Path | None:
+        if self.folder is None:
+            return None
+        import hashlib
+
+        return self.folder / f"stage1_{hashlib.sha1((self.data_id + key).encode()).hexdigest()[:16]}.pt"
+
+    def _lookup(self, key: str) -> dict | None:
+        if key not in self.entries and (path := self._file(key)) is not None and path.exists():
+            self.entries[key] = torch.load(path, weights_only=False)
+        return self.entries.get(key)
+
+    def _store(self, key: str, entry: dict) -> None:
+        self.entries[key] = entry
+        if (path := self._file(key)) is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            torch.save(entry, path.with_suffix(".tmp"))
+            path.with_suffix(".tmp").rename(path)
+
+    @staticmethod
+    def key(cfg, seed: int) -> str:
+        from lerobot_gralp.configuration_gralp import STAGE2_FIELDS
+
+        fields = {k: v for k, v in asdict(cfg).items() if k not in STAGE2_FIELDS}
+        return json.dumps({"seed": seed, **fields}, sort_keys=True, default=str)
+
+    def stage1(self, name: str, policy, pre, windows, args, seed: int) -> tuple[torch.Generator, dict, float]:
+        """Bring ``policy`` (freshly built) to the end of stage 1: train it, or copy a cached CDAE into it.
+        Returns the data generator positioned after stage 1, stage 1's last logged values and its seconds."""
+        key = self.key(policy.config, seed)
+        if (entry := self._lookup(key)) is not None:
+            policy.cdae.load_state_dict(entry["cdae"])
+            policy.train_step.fill_(entry["train_step"])
+            policy.rng_seed.fill_(entry["rng_seed"])
+            data_gen = torch.Generator()
+            data_gen.set_state(entry["data_state"])
+            print(f"[{name}] stage 1 shared with [{entry['name']}]", flush=True)
+            return data_gen, dict(entry["last"]), 0.0
+        data_gen = torch.Generator().manual_seed(seed)
+        last, seconds = train(name, policy, pre, windows, args, data_gen, range(policy.config.stage1_steps))
+        self._store(key, {"name": name, "cdae": copy.deepcopy(policy.cdae.state_dict()),
+                          "train_step": int(policy.train_step), "rng_seed": int(policy.rng_seed),
+                          "data_state": data_gen.get_state(), "last": last, "threads": torch.get_num_threads()})
+        return data_gen, last, seconds
+
+
+def save_run(out: Path, policy, pre, post, args, seed: int, train_episodes: list[int]) -> None:
+    """The policy, its processors and a train_config.json, the folder layout lerobot-eval --policy.path and
+    gralp-diagnose read (the train_config.json records the dataset and the held-out split)."""
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.configs.train import TrainPipelineConfig
+
+    for part in (policy, pre, post):
+        part.save_pretrained(out)
+    record = TrainPipelineConfig(
+        dataset=DatasetConfig(repo_id=args.repo_id, root=str(Path(args.root).resolve()), eval_split=args.eval_split),
+        policy=policy.config, seed=seed, steps=policy.config.stage1_steps + policy.config.stage2_steps,
+        batch_size=args.batch_size, output_dir=out,
+    )
+    record._save_pretrained(out)
+    print(f"saved to {out} (trained on {len(train_episodes)} episodes)", flush=True)
+
+
+def run_variant(name: str, overrides: dict, seed: int, args, meta, cache: Stage1Cache, split) -> list[dict]:
     from lerobot.datasets import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
 
@@ -58,38 +172,41 @@ def train_variant(name: str, overrides: dict, args, meta):
     from lerobot_gralp.modeling_gralp import GralpPolicy
     from lerobot_gralp.windows import InMemoryWindows, policy_delta_indices
 
-    if args.load:  # a variant saved by an earlier --save: evaluate it again, e.g. with other --acting
-        path = f"{args.load}/{name}"
-        policy = GralpPolicy.from_pretrained(path)
+    train_episodes, held_out = split
+    if args.load:  # a run saved by an earlier --save: evaluate it again, e.g. with other --acting
+        path = f"{args.load}/{name}/seed{seed}"
+        policy = GralpPolicy.from_pretrained(path, dataset_meta=meta)
         cfg = policy.config
         pre, post = make_pre_post_processors(cfg, pretrained_path=path)
     else:
-        torch.manual_seed(args.seed)
+        torch.manual_seed(seed)
         cfg = make_policy_config("gralp", device="cpu", push_to_hub=False, stage1_steps=args.stage1,
                                  stage2_steps=args.stage2, **overrides)
         policy = make_policy(cfg, ds_meta=meta)
         pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
     dataset = LeRobotDataset(args.repo_id, root=args.root)
-    windows = InMemoryWindows(dataset, policy_delta_indices(cfg, dataset))
-    held_out = pre(windows.sample(256, torch.Generator().manual_seed(12345)))
-    last, train_s = {}, float("nan")
+    windows = InMemoryWindows(dataset, policy_delta_indices(cfg, dataset), episodes=train_episodes)
+    last, train_s = {}, {"stage1": float("nan"), "stage2": float("nan")}
     if not args.load:
-        last, train_s = train(name, policy, pre, windows, args)
+        data_gen, last1, train_s["stage1"] = cache.stage1(name, policy, pre, windows, args, seed)
+        last2, train_s["stage2"] = train(name, policy, pre, windows, args, data_gen,
+                                         range(cfg.stage1_steps, cfg.stage1_steps + cfg.stage2_steps))
+        last = {**last1, **last2}
     policy.eval()
     if args.save:
-        out = f"{args.save}/{name}"
-        for part in (policy, pre, post):  # the folder layout lerobot-eval --policy.path reads
-            part.save_pretrained(out)
-        print(f"[{name}] saved to {out}", flush=True)
+        save_run(Path(args.save) / name / f"seed{seed}", policy, pre, post, args, seed, train_episodes)
+    returns, terminal = diagnostics.dataset_returns(policy, windows)
+    frames = torch.nonzero(torch.isin(windows.episode_of, torch.tensor(held_out))).view(-1)
     rows = []
     trained = {key: getattr(cfg, key) for key in ACTING_FIELDS}
     for acting_name, acting in args.acting:
         policy.set_acting(**{**trained, **acting})
-        row = {"variant": f"{name}+{acting_name}" if acting_name else name, "train_s": train_s,
-               "threads": torch.get_num_threads()}
-        row.update(diagnostics.reconstruction_errors(policy, held_out))
-        row.update(diagnostics.critic_summary(policy, held_out))
-        row["td_loss"] = last.get("td_loss", float("nan"))
+        row = {"variant": f"{name}+{acting_name}" if acting_name else name, "seed": seed,
+               "overrides": overrides, "acting": acting, "stage1": cfg.stage1_steps, "stage2": cfg.stage2_steps,
+               "train_s_stage1": train_s["stage1"], "train_s_stage2": train_s["stage2"],
+               "threads": torch.get_num_threads(), "held_out_episodes": held_out}
+        row.update(diagnostics.health_report(policy, pre, windows, frames, returns, terminal, seed=args.diag_seed))
+        row.update({f"train_{k}": v for k, v in last.items() if k != "stage"})
         if args.eval_episodes > 0:
             row.update(evaluate(policy, pre, post, args))
         rows.append(row)
@@ -101,12 +218,15 @@ def evaluate(policy, pre, post, args) -> dict:
     from lerobot.envs.utils import preprocess_observation
 
     from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
+    from lerobot_gralp.protocol import first_seed
 
     env = RobosuiteGymEnv(task=args.task)
+    first = first_seed(args.split)
     successes, lengths = [], []
+    start = time.perf_counter()
     for ep in range(args.eval_episodes):
-        obs, _ = env.reset(seed=100_000 + ep)
-        torch.manual_seed(100_000 + ep)  # CEM's draws: the same per episode whatever ran before
+        obs, _ = env.reset(seed=first + ep)
+        torch.manual_seed(first + ep)  # CEM's draws: the same per episode whatever ran before
         policy.reset()
         done, steps, info = False, 0, {}
         while not done:
@@ -118,13 +238,53 @@ def evaluate(policy, pre, post, args) -> dict:
         successes.append(bool(info.get("is_success", False)))
         lengths.append(steps)
     env.close()
-    return {"success": float(np.mean(successes)), "mean_len": float(np.mean(lengths))}
+    return {"success": float(np.mean(successes)), "mean_len": float(np.mean(lengths)), "eval_split": args.split,
+            "eval_seeds": [first, first + args.eval_episodes - 1], "eval_s": time.perf_counter() - start,
+            "successes": [int(s) for s in successes]}
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+COLUMNS = ("variant", "seed", "success", "mean_len", "q_data_mean", "q_data_max", "mc_return_max", "q_bias_mean",
+           "q_mc_spearman", "q_offsupport_minus_data", "q_cem_minus_data", "decode_mse_posterior",
+           "decode_mse_shuffled", "train_s_stage1", "train_s_stage2")
+
+
+def print_table(rows: list[dict]) -> None:
+    cols = [c for c in COLUMNS if any(c in r for r in rows)]
+
+    def cell(value) -> str:
+        return f"{value:>10.3f}" if isinstance(value, float) else f"{value!s:>10}"
+
+    print("\n" + " | ".join(f"{c[:22]:>10}" for c in cols))
+    for row in rows:
+        print(" | ".join(cell(row.get(c, "")) for c in cols))
+    by_variant: dict[str, list[dict]] = {}
+    for row in rows:
+        by_variant.setdefault(row["variant"], []).append(row)
+    multi = {v: rs for v, rs in by_variant.items() if len(rs) > 1}
+    if multi:
+        print("\nmean +- std over training seeds (per-seed values in the rows above)")
+        for variant, rs in multi.items():
+            parts = []
+            for c in cols[2:]:
+                vals = [r[c] for r in rs if isinstance(r.get(c), float)]
+                if vals:
+                    parts.append(f"{c} {np.mean(vals):.3f} +- {np.std(vals):.3f}")
+            print(f"{variant} (seeds {[r['seed'] for r in rs]}): " + ", ".join(parts))
 
 
 def main() -> None:
     from lerobot.datasets import LeRobotDatasetMetadata
 
     import lerobot_policy_gralp  # noqa: F401  (registers --policy.type=gralp)
+    from lerobot_gralp import protocol
     from lerobot_gralp.configuration_gralp import ACTING_FIELDS
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -140,38 +300,68 @@ def main() -> None:
     parser.add_argument("--stage1", type=int, default=800)
     parser.add_argument("--stage2", type=int, default=600)
     parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (default: 0)")
     parser.add_argument("--eval-episodes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--log-every", type=int, default=200)
+    parser.add_argument("--split", choices=("validation", "test"), default="validation",
+                        help="env seeds of the rollouts: validation (choose settings) or test (report only)")
+    parser.add_argument("--eval-split", type=float, default=protocol.EVAL_SPLIT,
+                        help="share of each task's episodes held out of training, LeRobot's rule "
+                             f"(default {protocol.EVAL_SPLIT}); the health report uses them")
+    parser.add_argument("--diag-seed", type=int, default=0, help="seed of the health report's samples")
+    parser.add_argument("--log-every", type=int, default=250)
     parser.add_argument("--log-keys", nargs="*", default=["diffusion_loss", "kl", "td_loss", "cql_gap", "q_mean",
-                                                          "target_mean", "planner_loss"])
-    parser.add_argument("--json", help="also write the rows to this file")
-    parser.add_argument("--save", metavar="DIR", help="save each trained variant (policy and processors) to "
-                                                       "DIR/NAME, a folder lerobot-eval --policy.path accepts")
-    parser.add_argument("--load", metavar="DIR", help="instead of training, load each --variant NAME from DIR/NAME "
-                                                       "(saved by --save; the variant's JSON is then ignored)")
+                                                          "target_mean", "planner_loss", "grad_norm_critic",
+                                                          "grad_norm_planner"])
+    parser.add_argument("--results", metavar="DIR", help="write each finished run to DIR/<variant>__seed<k>.json "
+                                                          "and skip runs whose file exists")
+    parser.add_argument("--stage1-cache", metavar="DIR", help="keep each trained stage 1 in DIR and reuse it in later "
+                                                               "sweeps with the same data, seed and stage-1 settings")
+    parser.add_argument("--json", help="also write all rows to this file")
+    parser.add_argument("--save", metavar="DIR", help="save each trained run (policy, processors, train_config.json) "
+                                                       "to DIR/NAME/seedK, a folder lerobot-eval --policy.path and "
+                                                       "gralp-diagnose accept")
+    parser.add_argument("--load", metavar="DIR", help="instead of training, load each --variant NAME from "
+                                                       "DIR/NAME/seedK (saved by --save; the variant's JSON is "
+                                                       "then ignored)")
     args = parser.parse_args()
 
     base = json.loads(args.base)
     variants = [v.split("=", 1) for v in args.variant] or [["base", "{}"]]
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    split = protocol.split_episodes(list(meta.episodes["tasks"]), args.eval_split)
+    if not split[1]:
+        parser.error("--eval-split 0 holds no episode out: the health report needs held-out episodes")
+    print(f"{args.repo_id}: training on {len(split[0])} episodes, {len(split[1])} held out {split[1]}", flush=True)
     acting = [v.split("=", 1) for v in args.acting]
     args.acting = [["", {}]] + [[name, json.loads(spec)] for name, spec in acting]
     for name, overrides in args.acting:
         if unknown := sorted(set(overrides) - ACTING_FIELDS):
             parser.error(f"--acting {name} sets {unknown}, not acting-time fields; use one of "
                          f"{sorted(ACTING_FIELDS)} (train-time fields go in --variant)")
-    rows = [row for name, spec in variants for row in train_variant(name, {**base, **json.loads(spec)}, args, meta)]
-
-    cols = [c for c in ("variant", "mse_posterior", "mse_prior", "mse_shuffled", "offset_posterior",
-                        "mse_zero_start", "action_variance", "q_dataset", "q_perturbed", "v", "td_loss", "success",
-                        "mean_len", "train_s") if c in rows[0]]
-    print("\n" + " | ".join(f"{c:>14}" for c in cols))
-    for row in rows:
-        print(" | ".join(f"{row[c]:>14.4f}" if isinstance(row[c], float) else f"{row[c]:>14}" for c in cols))
+    results = Path(args.results) if args.results else None
+    if results:
+        results.mkdir(parents=True, exist_ok=True)
+    data_id = f"{args.repo_id}|{Path(args.root).resolve()}|{args.eval_split}|{args.batch_size}|{torch.get_num_threads()}"
+    cache, rows = Stage1Cache(args.stage1_cache, data_id), []
+    for seed in args.seeds:
+        for name, spec in variants:
+            path = results / f"{name}__seed{seed}.json" if results else None
+            if path is not None and path.exists():
+                print(f"[{name}] seed {seed}: {path} exists, skipped", flush=True)
+                rows.extend(json.loads(path.read_text())["rows"])
+                continue
+            new = run_variant(name, {**base, **json.loads(spec)}, seed, args, meta, cache, split)
+            rows.extend(new)
+            if path is not None:
+                record = {"command": "scripts/sweep.py", "repo_id": args.repo_id, "task": args.task,
+                          "base": base, "git": git_commit(), "rows": new}
+                tmp = path.with_suffix(".tmp")
+                tmp.write_text(json.dumps(record, indent=1))
+                tmp.rename(path)
+                print(f"[{name}] seed {seed}: wrote {path}", flush=True)
+    print_table(rows)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=2)
+        Path(args.json).write_text(json.dumps(rows, indent=2))
 
 
 if __name__ == "__main__":

@@ -315,19 +315,6 @@ def test_configs_are_registered_and_light():
         KitchenEnvConfig(task="hinge")
 
 
-def test_yaml_configs_parse():
-    import draccus
-    from lerobot.configs.eval import EvalPipelineConfig
-
-    pen = draccus.parse(EvalPipelineConfig, config_path=REPO_ROOT / "configs/env/adroit_pen.yaml", args=[])
-    assert isinstance(pen.env, AdroitEnvConfig) and (pen.env.task, pen.env.episode_length) == ("pen", 100)
-    door = draccus.parse(EvalPipelineConfig, config_path=REPO_ROOT / "configs/env/adroit_pen.yaml",
-                         args=["--env.task=door"])
-    assert door.env.episode_length == 200
-    kitchen = draccus.parse(EvalPipelineConfig, config_path=REPO_ROOT / "configs/env/kitchen.yaml", args=[])
-    assert isinstance(kitchen.env, KitchenEnvConfig) and kitchen.env.observation_noise
-
-
 @pytest.mark.parametrize("cfg,shapes", [
     (AdroitEnvConfig(task="pen", render_width=32, render_height=32), {"observation.state": 45}),
     (KitchenEnvConfig(render_width=32, render_height=32),
@@ -422,6 +409,30 @@ def test_gralp_eval_writes_eval_info_video_and_d4rl_score(tmp_path):
     videos = list((out / "videos").rglob("*.mp4"))
     assert len(videos) == 2 and all(v.stat().st_size > 0 for v in videos)
 
+
+def test_gralp_eval_on_kitchen_scores_subtasks(tmp_path):
+    """The real console script with the kitchen config (from the yaml), 2 episodes, batch 2: the return of an
+    episode is its number of completed subtasks, and d4rl_score.json scores it as 100 * subtasks / 4."""
+    out = tmp_path / "eval"
+    cmd = [str(BIN / "gralp-eval"), f"--config_path={REPO_ROOT / 'configs/env/kitchen.yaml'}",
+           "--policy.type=gralp", "--policy.device=cpu", "--env.episode_length=6", "--env.render_width=32",
+           "--env.render_height=32", "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={out}"]
+    proc = subprocess.run(cmd, env=subprocess_env(), capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    info = json.loads((out / "eval_info.json").read_text())
+    score = json.loads((out / "d4rl_score.json").read_text())
+    returns = info["per_task"][0]["metrics"]["sum_rewards"]
+    assert len(returns) == 2 and all(r == int(r) and 0 <= r <= 4 for r in returns)  # subtasks, counted once each
+    assert (score["env"], score["suite"], score["n_episodes"]) == ("kitchen", "kitchen", 2)
+    assert [e["return"] for e in score["per_episode"]] == returns
+    assert [e["subtasks_completed"] for e in score["per_episode"]] == [int(r) for r in returns]
+    assert [e["success"] for e in score["per_episode"]] == info["per_task"][0]["metrics"]["successes"]
+    assert [e["normalized_score"] for e in score["per_episode"]] == pytest.approx([25.0 * r for r in returns])
+    assert score["mean_subtasks_completed"] == pytest.approx(float(np.mean(returns)))
+    assert score["normalized_score"] == pytest.approx(25.0 * float(np.mean(returns)))
+    assert scores.summary_line(score) in proc.stdout
+    assert "D4RL kitchen: normalized score" in proc.stdout and "/ 4 subtasks" in proc.stdout
+    assert len(list((out / "videos").rglob("*.mp4"))) == 2
 
 @pytest.mark.slow
 def test_async_vector_env_matches_sync():

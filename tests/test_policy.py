@@ -87,6 +87,8 @@ def train_steps(policy: GralpPolicy, n: int, seed: int = 0) -> list[dict]:
         ("cem_elite_fraction", 0.0, "cem_elite_fraction must be in (0, 1]"),
         ("awr_temperature", 0.0, "awr_temperature must be > 0"),
         ("beta_schedule", "cubic", "beta_schedule must be one of"),
+        ("critic_layers", 1, "critic_layers must be an integer >= 2"),
+        ("cql_estimator", "max", "cql_estimator must be one of"),
     ],
 )
 def test_config_validation_names_field_and_range(field, value, message):
@@ -159,7 +161,7 @@ def test_stage1_trains_only_the_cdae_and_stage2_freezes_it():
 
 def test_polyak_update_moves_target_only_in_stage2():
     torch.manual_seed(0)
-    cfg = small_config(stage1_steps=1, target_update_tau=0.5)
+    cfg = small_config(stage1_steps=1, target_update_tau=0.1)
     policy = GralpPolicy(cfg)
     before = [p.clone() for p in policy.critic_target.parameters()]
     train_steps(policy, 1)  # stage 1: target untouched
@@ -173,7 +175,7 @@ def test_polyak_update_moves_target_only_in_stage2():
     policy.update()
     for t_new, t_old, online in zip(policy.critic_target.parameters(), target_before, policy.critic.parameters(),
                                     strict=True):
-        torch.testing.assert_close(t_new, 0.5 * t_old + 0.5 * online)
+        torch.testing.assert_close(t_new, 0.9 * t_old + 0.1 * online)
     assert any(not torch.equal(a, b) for a, b in zip(online_before, policy.critic.parameters(), strict=True))
 
 
@@ -253,6 +255,79 @@ def test_dataset_without_rewards_is_refused_for_stage2():
         GralpPolicy(small_config(), dataset_meta=meta)
 
 
+@pytest.mark.parametrize("key", ["observation.state_is_pad", "action_is_pad", "next.reward_is_pad"])
+def test_training_batch_without_padding_masks_is_refused(key):
+    """Without the masks every segment would look valid and no episode would ever end."""
+    policy = GralpPolicy(small_config(stage1_steps=0))
+    batch = make_batch(policy.config)
+    del batch[key]
+    with pytest.raises(KeyError, match=re.escape(f"needs '{key}'")):
+        policy.forward(batch)
+
+
+def test_dataset_without_done_needs_an_explicit_episode_end():
+    from types import SimpleNamespace
+
+    meta = SimpleNamespace(repo_id="local/nodone", total_episodes=2,
+                           features={"observation.state": {}, "action": {}, "next.reward": {}})
+    with pytest.raises(ValueError, match=r"has no 'next.done'.*--policy.episode_end=terminal"):
+        GralpPolicy(small_config(episode_end="auto"), dataset_meta=meta)
+    for explicit in ("terminal", "timeout"):
+        GralpPolicy(small_config(episode_end=explicit), dataset_meta=meta)
+    GralpPolicy(small_config(episode_end="auto", stage2_steps=0), dataset_meta=meta)  # the CDAE alone is fine
+
+
+def test_acting_before_stage2_trained_warns_once(caplog):
+    policy = GralpPolicy(small_config(stage1_steps=2)).eval()
+    with caplog.at_level("WARNING", logger="lerobot_gralp.modeling_gralp"):
+        for t in range(2 * policy.config.horizon):
+            policy.select_action(obs(b=2, seed=t))
+    assert sum("UNTRAINED CRITIC AND PLANNER" in r.message for r in caplog.records) == 1
+    caplog.clear()
+    trained = GralpPolicy(small_config(stage1_steps=2))
+    train_steps(trained, 3)
+    trained.eval()
+    with caplog.at_level("WARNING", logger="lerobot_gralp.modeling_gralp"):
+        trained.select_action(obs(b=2))
+    assert not any("UNTRAINED" in r.message for r in caplog.records)
+
+
+def test_lerobot_train_steps_below_the_two_stages_warn_at_start(caplog):
+    """lerobot-train builds the policy's scheduler preset with --steps before the first step."""
+    cfg = small_config(stage1_steps=5, stage2_steps=5)
+    optimizer = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1e-3)
+    with caplog.at_level("WARNING", logger="lerobot_gralp.optim"):
+        scheduler = cfg.get_scheduler_preset().build(optimizer, num_training_steps=5)
+    assert any("--steps=5 is below" in r.message and "untrained critic" in r.message for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="lerobot_gralp.optim"):
+        cfg.get_scheduler_preset().build(optimizer, num_training_steps=10)
+    assert not caplog.records
+    for _ in range(3):
+        optimizer.step()
+        scheduler.step()
+    assert optimizer.param_groups[0]["lr"] == 1e-3  # constant rates
+
+
+def test_each_parameter_group_is_clipped_by_its_own_norm():
+    """A huge gradient in one group (the planner's) leaves another group's (the critic's) step as Adam alone takes it."""
+    cfg = small_config(grad_clip_norm=1.0)
+    preset = cfg.get_optimizer_preset()
+    assert preset.grad_clip_norm == 0.0 and preset.group_clip_norm == 1.0  # lerobot-train's global clip is off
+    small, big = torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(3))
+    reference = torch.nn.Parameter(torch.zeros(3))
+    opt = preset.build([{"params": [small]}, {"params": [big]}])
+    alone = torch.optim.Adam([reference], lr=preset.lr)
+    for step in range(3):
+        small.grad = torch.tensor([0.1, -0.2, 0.3]) * (step + 1)
+        big.grad = torch.tensor([50.0 * 10 ** step, 0.0, 0.0])  # a global clip would scale `small` differently each step
+        reference.grad = small.grad.clone()
+        opt.step()
+        alone.step()
+        assert big.grad.norm().item() == pytest.approx(1.0)  # clipped to its group's bound
+    torch.testing.assert_close(small.detach(), reference.detach())
+
+
 def test_bad_training_batch_shapes_are_clear_errors():
     policy = GralpPolicy(small_config())
     batch = make_batch(policy.config)
@@ -316,21 +391,36 @@ def test_predict_action_chunk_shape_and_bounds():
 
 @pytest.mark.parametrize("use_cem", [True, False])
 def test_fixed_seed_gives_identical_actions(use_cem):
-    torch.manual_seed(0)
-    policy = GralpPolicy(small_config(use_cem=use_cem)).eval()
+    """Two instances built separately from the same seed act identically for the same action seed."""
+    def build():
+        torch.manual_seed(0)
+        policy = GralpPolicy(small_config(use_cem=use_cem))
+        train_steps(policy, 3)  # FiLM starts at zero: a few steps make the decode depend on z
+        return policy.eval()
 
-    def rollout(seed):
+    def rollout(policy, seed):
         torch.manual_seed(seed)
         policy.reset()
         return torch.stack([policy.select_action(obs(b=2, seed=t)) for t in range(10)])
 
-    torch.testing.assert_close(rollout(1), rollout(1), rtol=0, atol=0)
+    first, second = build(), build()
+    torch.testing.assert_close(rollout(first, 1), rollout(second, 1), rtol=0, atol=0)
+    if use_cem:  # CEM's draws come from the seeded global generator: another seed searches elsewhere
+        assert not torch.equal(rollout(first, 1), rollout(second, 2))
 
 
 def test_decode_is_deterministic():
-    policy = GralpPolicy(small_config()).eval()
-    s, z = torch.randn(3, S + E), torch.randn(3, policy.config.latent_dim)
-    torch.testing.assert_close(policy.cdae.decode(s, z), policy.cdae.decode(s, z), rtol=0, atol=0)
+    """DDIM decoding is a function of (s, z): two separately built instances decode alike, whatever the RNG."""
+    def build():
+        torch.manual_seed(0)
+        return GralpPolicy(small_config()).eval()
+
+    first, second = build(), build()
+    s, z = torch.randn(3, S + E), torch.randn(3, first.config.latent_dim)
+    torch.manual_seed(1)
+    a = first.cdae.decode(s, z)
+    torch.manual_seed(2)
+    torch.testing.assert_close(a, second.cdae.decode(s, z), rtol=0, atol=0)
 
 
 def test_decode_starts_averages_the_chains_of_fixed_starts():
@@ -472,4 +562,3 @@ def test_diagnostics_report_every_error_and_leave_the_decode_noise_unchanged():
     torch.testing.assert_close(policy.cdae.decode_noise, noise, rtol=0, atol=0)
     sens = diagnostics.latent_sensitivity(policy, batch, radii=(0.5, 1.0))
     assert set(sens) == {0.5, 1.0} and all(v > 0 for v in sens.values())
-    assert set(diagnostics.critic_summary(policy, batch)) == {"q_dataset", "q_perturbed", "v"}

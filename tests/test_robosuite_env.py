@@ -214,7 +214,8 @@ def _scripted_policy(vec, task: str):
 
 
 def test_lerobot_evaluator_counts_successes_with_batched_seeded_envs(tmp_path):
-    """LeRobot's own eval loop (rollout/eval_policy) on batch_size 2: success detection, seeds, videos."""
+    """LeRobot's own eval loop (rollout/eval_policy) on batch_size 2: success detection, seeds, videos, and the
+    same episodes (observations and actions per seed) as with batch_size 1."""
     from lerobot.processor import PolicyProcessorPipeline
     from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
     from lerobot.scripts.lerobot_eval import eval_policy
@@ -229,7 +230,8 @@ def test_lerobot_evaluator_counts_successes_with_batched_seeded_envs(tmp_path):
         policy = _scripted_policy(vec, "Lift")
         render = 1 if batch_size == 2 else 0
         info = eval_policy(vec, policy, identity, identity, identity, action_identity, n_episodes=2,
-                           max_episodes_rendered=render, videos_dir=tmp_path / "videos", start_seed=10)
+                           max_episodes_rendered=render, videos_dir=tmp_path / "videos", start_seed=10,
+                           return_episode_data=True)
         vec.close()
         assert policy.checked > 0
         results.append(info)
@@ -239,8 +241,26 @@ def test_lerobot_evaluator_counts_successes_with_batched_seeded_envs(tmp_path):
         assert all(e["success"] and e["max_reward"] == 1.0 for e in info["per_episode"])
     videos = results[0]["video_paths"]
     assert len(videos) == 1 and Path(videos[0]).stat().st_size > 1000
-    # same seeds, same result whatever the batch size
-    assert [e["sum_reward"] for e in results[0]["per_episode"]] == [e["sum_reward"] for e in results[1]["per_episode"]]
+    # same seeds, same episodes whatever the batch size: every observation and action of each seed's episode
+    # (LeRobot's own record of the rollout, cut at the episode's end), which differ between the two seeds
+    batched, single = (_episodes(info) for info in results)
+    assert len(batched) == len(single) == 2
+    assert batched[0]["observation.environment_state"].shape[1] == 10
+    seed10, seed11 = batched
+    assert not np.array_equal(seed10["action"], seed11["action"])  # different lengths or values
+    assert not np.array_equal(seed10["observation.environment_state"][0], seed11["observation.environment_state"][0])
+    for seed, (a, b) in zip((10, 11), zip(batched, single, strict=True), strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"seed {seed}: {key}")
+
+
+def _episodes(info: dict) -> list[dict[str, np.ndarray]]:
+    """The frames of each episode of ``eval_policy(..., return_episode_data=True)``, in episode order."""
+    data = info["episodes"]
+    index = data["episode_index"].numpy()
+    keys = ["action", "observation.state", "observation.environment_state", "next.reward", "next.success"]
+    return [{k: data[k].numpy()[index == ep] for k in keys} for ep in np.unique(index)]
 
 
 def _expert_success(task: str, seeds, noise: float = 0.0) -> float:

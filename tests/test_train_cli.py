@@ -1,9 +1,10 @@
 """End-to-end: the real ``lerobot-train`` console script trains GRALP (found by plugin discovery alone)
-across the stage switch, resumes mid-stage-2 exactly, pushes through LeRobot's Hub path, and the
-checkpoint loads back with ``from_pretrained``."""
+across the stage switch, resumes exactly from a checkpoint of either stage, pushes through LeRobot's Hub
+path, and the checkpoint loads back with ``from_pretrained``."""
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -67,19 +68,46 @@ def test_lerobot_train_discovers_gralp_and_crosses_the_stage_switch(trained):
     assert not torch.equal(weights["critic.q1.0.weight"], weights["critic_target.q1.0.weight"])
 
 
-def test_resume_mid_stage2_reproduces_the_uninterrupted_run(trained, dataset, tmp_path):
-    resumed = tmp_path / "resumed"
-    (resumed / "checkpoints").mkdir(parents=True)
-    shutil.copytree(trained / "checkpoints" / "000004", resumed / "checkpoints" / "000004")
-    (resumed / "checkpoints" / "last").symlink_to("000004")
-    config = resumed / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    log = run([str(BIN / "lerobot-train"), "--resume=true", f"--config_path={config}", f"--output_dir={resumed}"])
-    assert "step:5 " in log and "step:4 " not in log and "stage:2.000" in log
+def _resume(trained: Path, step: int, out: Path) -> str:
+    """Resume ``lerobot-train`` in a fresh ``out`` from the fixture run's checkpoint ``step`` (as after an
+    interruption there) up to the same total steps; the run's log."""
+    name = f"{step:06d}"
+    (out / "checkpoints").mkdir(parents=True)
+    shutil.copytree(trained / "checkpoints" / name, out / "checkpoints" / name)
+    (out / "checkpoints" / "last").symlink_to(name)
+    config = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    return run([str(BIN / "lerobot-train"), "--resume=true", f"--config_path={config}", f"--output_dir={out}"])
+
+
+def _logged_stages(log: str) -> dict[int, float]:
+    """The ``stage`` metric of every training step in a ``lerobot-train`` log (``step:N ... stage:S``)."""
+    return {int(m[1]): float(m[2]) for m in re.finditer(r"step:(\d+) [^\n]*?stage:([0-9.]+)", log)}
+
+
+def _assert_final_weights_equal(trained: Path, resumed: Path) -> None:
     a = load_file(trained / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors")
     b = load_file(resumed / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors")
     assert a.keys() == b.keys()
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+
+
+def test_resume_mid_stage2_reproduces_the_uninterrupted_run(trained, tmp_path):
+    log = _resume(trained, 4, tmp_path / "resumed")
+    assert _logged_stages(log) == {5: 2.0, 6: 2.0}, log[-3000:]
+    _assert_final_weights_equal(trained, tmp_path / "resumed")
+
+
+def test_resume_in_stage1_crosses_the_stage_switch_and_reproduces_the_uninterrupted_run(trained, tmp_path):
+    """Resumed from a stage-1 checkpoint (step 2 of stage1_steps=3), the run finishes stage 1, switches to
+    stage 2 at the same step as the uninterrupted run (the step counter is a checkpointed buffer) and ends
+    with bitwise the same weights."""
+    ckpt = trained / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors"
+    assert int(load_file(ckpt)["train_step"]) == 2
+    log = _resume(trained, 2, tmp_path / "resumed")
+    assert "step:3 " in log and "step:2 " not in log
+    assert _logged_stages(log) == {3: 1.0, 4: 2.0, 5: 2.0, 6: 2.0}, log[-3000:]
+    _assert_final_weights_equal(trained, tmp_path / "resumed")
 
 
 def _load_and_act(path: Path) -> torch.Tensor:

@@ -1,0 +1,203 @@
+#!/usr/bin/env python
+"""Break the method on purpose, one change at a time, and check that the tests notice.
+
+    python scripts/check_mutations.py            # every mutation (about 5 minutes on 2 cores)
+    python scripts/check_mutations.py -k awr     # the mutations whose name contains "awr"
+
+For each mutation below, the repository's package and tests are copied to a scratch folder, one exact piece
+of code is replaced (the replaced text must occur exactly once), and the tests named for it run there against
+the copy (``PYTHONPATH`` puts the copy first). A mutation is *caught* when one of those tests fails; a
+mutation whose tests still pass, or that breaks the import or collection instead of a test, is reported as
+missed and the script exits with status 1. Before the mutations, the same tests must pass on the unchanged
+copy. The list is the one in ``tests/test_method.py``'s docstring, which says which test catches which change.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+METHOD = "tests/test_method.py"
+POLICY = "tests/test_policy.py"
+
+
+@dataclass(frozen=True)
+class Mutation:
+    name: str
+    file: str
+    old: str
+    new: str
+    tests: tuple[str, ...]
+
+
+MUTATIONS = [
+    Mutation("cql_gap_zero", "lerobot_gralp/critics.py",
+             "return (q_proposals - q_data.detach().unsqueeze(-1)).clamp(min=0.0).mean(dim=-1)",
+             "return torch.zeros_like(q_data)",
+             (f"{METHOD}::test_conservative_gap_values_and_gradients", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+    Mutation("cql_gap_dropped_in_wiring", "lerobot_gralp/modeling_gralp.py",
+             "l_q1, td1, gap1 = cql_q_loss(q1, y, gap_1, c.cql_alpha, td_weight)",
+             "l_q1, td1, gap1 = cql_q_loss(q1, y, None, c.cql_alpha, td_weight)",
+             (f"{METHOD}::test_stage2_loss_is_the_papers_equations",)),
+    Mutation("hinge_pushes_the_data_latent", "lerobot_gralp/critics.py",
+             "(q_proposals - q_data.detach().unsqueeze(-1))", "(q_proposals - q_data.unsqueeze(-1))",
+             (f"{METHOD}::test_conservative_gap_values_and_gradients", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+    Mutation("expectile_is_mse", "lerobot_gralp/critics.py",
+             "w = torch.where(u < 0, 1.0 - expectile, expectile)", "w = torch.full_like(u, 0.5)",
+             (f"{METHOD}::test_expectile_loss_weights_the_two_sides", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+    Mutation("q_min_is_max", "lerobot_gralp/critics.py",
+             "return torch.minimum(*self.q(state, z))", "return torch.maximum(*self.q(state, z))",
+             (f"{METHOD}::test_q_min_is_the_elementwise_minimum", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+    Mutation("q_target_from_the_online_critic", "lerobot_gralp/modeling_gralp.py",
+             "q_target = self.critic_target.q_min(s, z)", "q_target = self.critic.q_min(s, z).detach()",
+             (f"{METHOD}::test_stage2_loss_is_the_papers_equations",)),
+    Mutation("awr_weights_one", "lerobot_gralp/planner.py",
+             "return torch.exp(advantage / temperature).clamp(max=clip)", "return torch.ones_like(advantage)",
+             (f"{METHOD}::test_awr_weights_are_exp_advantage_over_temperature",
+              f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+    Mutation("advantage_sign_flipped", "lerobot_gralp/modeling_gralp.py",
+             "advantage = q_target - v.detach()", "advantage = v.detach() - q_target",
+             (f"{METHOD}::test_stage2_loss_is_the_papers_equations",)),
+    Mutation("causal_mask_removed", "lerobot_gralp/planner.py",
+             "blocked = future[None] | is_pad[:, None, :]", "blocked = (future & False)[None] | is_pad[:, None, :]",
+             (f"{METHOD}::test_planner_is_causal_and_ignores_padded_tokens",)),
+    Mutation("kl_zero", "lerobot_gralp/cdae.py",
+             "return kl_divergence(posterior, prior).mean()", "return 0.0 * kl_divergence(posterior, prior).mean()",
+             (f"{METHOD}::test_kl_is_the_closed_form_gaussian_kl", f"{METHOD}::test_only_the_kl_trains_the_prior")),
+    Mutation("kl_dropped_in_wiring", "lerobot_gralp/modeling_gralp.py",
+             "loss = l_diff + c.beta_kl * l_kl", "loss = l_diff + 0.0 * l_kl",
+             (f"{METHOD}::test_only_the_kl_trains_the_prior",)),
+    Mutation("state_dropout_disabled", "lerobot_gralp/cdae.py",
+             "return (torch.rand(n, 1, device=device) >= p_drop).float()", "return torch.ones(n, 1, device=device)",
+             (f"{METHOD}::test_state_dropout_masks_the_decoders_state",)),
+    Mutation("use_state_dropout_ignored", "lerobot_gralp/modeling_gralp.py",
+             "c.state_dropout if c.use_state_dropout else 0.0", "c.state_dropout",
+             (f"{METHOD}::test_state_dropout_masks_the_decoders_state",)),
+    Mutation("dropped_state_reaches_the_decoder", "lerobot_gralp/cdae.py",
+             "state * keep_state, keep_state, z", "state, keep_state, z",
+             (f"{METHOD}::test_state_dropout_masks_the_decoders_state",)),
+    Mutation("polyak_reversed", "lerobot_gralp/critics.py", "t.lerp_(o, tau)", "t.lerp_(o, 1.0 - tau)",
+             (f"{METHOD}::test_polyak_moves_the_target_by_tau", f"{POLICY}::test_polyak_update_moves_target_only_in_stage2")),
+    Mutation("terminal_bootstraps", "lerobot_gralp/critics.py",
+             "bootstrap = (~ends_terminal).to(rewards.dtype)", "bootstrap = torch.ones_like(r_h)",
+             (f"{POLICY}::test_h_step_target_at_episode_ends", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+    Mutation("timeout_not_cut", "lerobot_gralp/critics.py",
+             "n = torch.where(ends_timeout, n_valid - 1, n_valid)", "n = n_valid",
+             (f"{POLICY}::test_h_step_target_at_episode_ends", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+    Mutation("bootstrap_always_gamma_h", "lerobot_gralp/critics.py",
+             "y = r_h + bootstrap * discount ** n.to(rewards.dtype) * v_next",
+             "y = r_h + bootstrap * discount ** horizon * v_next",
+             (f"{POLICY}::test_h_step_target_at_episode_ends", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+    Mutation("cem_returns_the_planner_mean", "lerobot_gralp/cem.py",
+             "best_z = torch.where(improved.unsqueeze(-1), elites[:, 0], best_z)", "best_z = best_z",
+             (f"{METHOD}::test_cem_returns_its_best_candidate",
+              f"{METHOD}::test_acting_decodes_the_cem_latent_or_the_planner_mean")),
+    Mutation("acting_ignores_cems_latent", "lerobot_gralp/modeling_gralp.py",
+             "            z, _ = cem_refine(", "            z, _ = mean, cem_refine(",
+             (f"{METHOD}::test_acting_decodes_the_cem_latent_or_the_planner_mean",)),
+    Mutation("use_cem_ignored", "lerobot_gralp/modeling_gralp.py", "        if c.use_cem:\n", "        if True:\n",
+             (f"{METHOD}::test_acting_decodes_the_cem_latent_or_the_planner_mean",)),
+    Mutation("cem_first_round_without_floor", "lerobot_gralp/cem.py",
+             "    std = std.clamp(min=min_std)  # the planner's std", "    std = std  # the planner's std",
+             (f"{METHOD}::test_cem_first_round_uses_the_std_floor",)),
+    Mutation("ddim_ignores_z", "lerobot_gralp/cdae.py",
+             "eps = self.denoiser(x, k.expand(n * m).to(state.device), state, z, keep)",
+             "eps = self.denoiser(x, k.expand(n * m).to(state.device), state, torch.zeros_like(z), keep)",
+             (f"{METHOD}::test_decode_is_ddim_of_the_denoiser_given_s_and_z",)),
+    Mutation("zforce_unmasked", "lerobot_gralp/cdae.py",
+             "v = v * (~action_is_pad).unsqueeze(-1).to(v.dtype)", "v = v",
+             (f"{METHOD}::test_zforce_ignores_padded_steps",)),
+    Mutation("use_zforce_ignored", "lerobot_gralp/modeling_gralp.py",
+             "if c.use_zforce and c.zforce_weight > 0 and torch.is_grad_enabled():", "if False:",
+             (f"{METHOD}::test_stage1_loss_is_diffusion_plus_kl_plus_zforce",)),
+    Mutation("previous_skill_is_the_cem_latent", "lerobot_gralp/modeling_gralp.py",
+             "if len(self._executed) == self.config.horizon:", "if False:",
+             (f"{POLICY}::test_previous_skill_is_the_posterior_of_the_executed_chunk",)),
+    Mutation("use_cql_ignored", "lerobot_gralp/modeling_gralp.py",
+             "if c.use_cql and c.cql_alpha > 0:", "if c.cql_alpha > 0:",
+             (f"{METHOD}::test_stage2_loss_is_the_papers_equations",)),
+    Mutation("horizon_one_gets_two_frames_of_history", "lerobot_gralp/configuration_gralp.py",
+             "return (self.planner_context - 1) * self.horizon", "return (self.planner_context - 1) * max(self.horizon, 2)",
+             (f"{METHOD}::test_horizon_one_plans_every_step_with_one_step_targets",)),
+    Mutation("rtg_token_not_the_target", "lerobot_gralp/modeling_gralp.py",
+             "plan = self.plan_over_window(w, z, rtg=y if c.use_rtg else None)",
+             "plan = self.plan_over_window(w, z, rtg=torch.zeros_like(y) if c.use_rtg else None)",
+             (f"{METHOD}::test_rtg_token_is_the_target_in_training_and_v_when_acting",)),
+    Mutation("rtg_token_not_v_when_acting", "lerobot_gralp/modeling_gralp.py",
+             'ctx["rtg"][:, -1] = self.critic.v(state)', 'ctx["rtg"][:, -1] = 0.0',
+             (f"{METHOD}::test_rtg_token_is_the_target_in_training_and_v_when_acting",)),
+]
+
+COPIED = ("lerobot_gralp", "lerobot_policy_gralp", "tests", "pyproject.toml")
+
+
+def scratch_copy(dest: Path) -> None:
+    for name in COPIED:
+        src = REPO / name
+        if src.is_dir():
+            shutil.copytree(src, dest / name, ignore=shutil.ignore_patterns("__pycache__", "generated"))
+        else:
+            shutil.copy2(src, dest / name)
+
+
+def run_tests(root: Path, tests: tuple[str, ...]) -> tuple[int, str]:
+    env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests], cwd=root,
+                          env=env, capture_output=True, text=True, timeout=900)
+    return proc.returncode, proc.stdout + proc.stderr
+
+
+def check(mutation: Mutation | None, tests: tuple[str, ...]) -> tuple[str, str]:
+    """('caught' | 'missed' | 'broken' | 'passed', tail of the pytest output) for one mutation (None: unchanged)."""
+    with tempfile.TemporaryDirectory(prefix="gralp_mutant_") as tmp:
+        root = Path(tmp)
+        scratch_copy(root)
+        if mutation is not None:
+            path = root / mutation.file
+            text = path.read_text()
+            if text.count(mutation.old) != 1:
+                return "stale", f"{mutation.file}: the replaced text occurs {text.count(mutation.old)} times"
+            path.write_text(text.replace(mutation.old, mutation.new))
+        where = subprocess.run([sys.executable, "-c", "import lerobot_gralp; print(lerobot_gralp.__file__)"],
+                               cwd=root, env={**os.environ, "PYTHONPATH": str(root)}, capture_output=True, text=True)
+        if not where.stdout.strip().startswith(str(root)):
+            raise RuntimeError(f"the scratch copy is not the one imported: {where.stdout or where.stderr}")
+        rc, log = run_tests(root, tests)
+    last = log.strip().splitlines()[-1] if log.strip() else ""
+    if rc == 0:
+        return ("passed" if mutation is None else "missed"), last
+    if " failed" in last and "error" not in last:
+        return "caught", last
+    return "broken", log[-1500:]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-k", default="", help="only mutations whose name contains this")
+    args = parser.parse_args()
+    chosen = [m for m in MUTATIONS if args.k in m.name]
+    all_tests = tuple(dict.fromkeys(t for m in chosen for t in m.tests))
+    start = time.perf_counter()
+    status, last = check(None, all_tests)
+    print(f"unchanged code: {status} ({last})", flush=True)
+    if status != "passed":
+        return 1
+    missed = 0
+    for m in chosen:
+        status, last = check(m, m.tests)
+        missed += status != "caught"
+        print(f"{m.name:40s} {status:7s} {last}", flush=True)
+    print(f"{len(chosen) - missed} of {len(chosen)} mutations caught in {time.perf_counter() - start:.0f} s")
+    return 1 if missed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

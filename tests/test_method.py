@@ -1,0 +1,451 @@
+"""GRALP's math against values worked out by hand on tiny inputs: each loss, each mechanism, each Table-2 switch.
+
+These tests are written so that an error in the method makes one of them fail. Each change below was made
+to the code on purpose and this module (or the test named) failed; ``scripts/check_mutations.py`` makes
+every change again in a scratch copy of the repository and checks that the named test fails.
+
+| change to the code | caught by |
+|---|---|
+| CQL gap set to 0 (``conservative_gap`` returns zeros, or the wiring drops it) | ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations`` |
+| the hinge estimator lets its gradient reach Q(s, z_D) | ``test_conservative_gap_values_and_gradients`` |
+| expectile replaced by plain MSE | ``test_expectile_loss_weights_the_two_sides``, ``test_stage2_loss_is_the_papers_equations`` |
+| ``q_min`` takes the max of Q1 and Q2 | ``test_q_min_is_the_elementwise_minimum``, ``test_stage2_loss_is_the_papers_equations`` |
+| AWR weights all 1 | ``test_awr_weights_are_exp_advantage_over_temperature``, ``test_stage2_loss_is_the_papers_equations`` |
+| the planner's causal mask removed | ``test_planner_is_causal_and_ignores_padded_tokens`` |
+| the KL term set to 0 | ``test_kl_is_the_closed_form_gaussian_kl``, ``test_only_the_kl_trains_the_prior`` |
+| state dropout disabled | ``test_state_dropout_masks_the_decoders_state`` |
+| Polyak's rate reversed | ``test_polyak_moves_the_target_by_tau`` |
+| a terminal segment that bootstraps | ``test_h_step_target_at_episode_ends`` (test_policy.py), ``test_stage2_loss_is_the_papers_equations`` |
+| a time-out that is not cut one step short | ``test_h_step_target_at_episode_ends`` (test_policy.py), ``test_stage2_loss_is_the_papers_equations`` |
+| CEM returns the planner mean instead of its best candidate | ``test_cem_returns_its_best_candidate``, ``test_acting_decodes_the_cem_latent_or_the_planner_mean`` |
+| CEM's first round without the ``cem_min_std`` floor | ``test_cem_first_round_uses_the_std_floor`` |
+| DDIM decoding that ignores z | ``test_decode_is_ddim_of_the_denoiser_given_s_and_z`` |
+| Z-force's projection not masked by ``action_is_pad`` | ``test_zforce_ignores_padded_steps`` |
+| the previous-skill token taken from the CEM latent | ``test_previous_skill_is_the_posterior_of_the_executed_chunk`` (test_policy.py) |
+| ``use_cql=false`` still adds the conservative term | ``test_stage2_loss_is_the_papers_equations`` |
+| ``use_cem=false`` still runs CEM | ``test_acting_decodes_the_cem_latent_or_the_planner_mean`` |
+| ``use_zforce=true`` adds no Z-force term | ``test_stage1_loss_is_diffusion_plus_kl_plus_zforce`` |
+| ``use_state_dropout`` ignored | ``test_state_dropout_masks_the_decoders_state`` |
+| ``horizon=1`` not one-step | ``test_horizon_one_plans_every_step_with_one_step_targets`` |
+| ``use_rtg=true``: the RTG token not fed the target / V(s) | ``test_rtg_token_is_the_target_in_training_and_v_when_acting`` |
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from test_policy import A, E, S, make_batch, obs, small_config, train_steps
+from torch import nn
+
+from lerobot_gralp import modeling_gralp
+from lerobot_gralp.cdae import kl_loss, zforce_loss
+from lerobot_gralp.cem import cem_refine
+from lerobot_gralp.critics import (
+    LatentCritic,
+    conservative_gap,
+    cql_q_loss,
+    expectile_value_loss,
+    polyak_update,
+)
+from lerobot_gralp.modeling_gralp import GralpPolicy
+from lerobot_gralp.nn_utils import diag_gaussian
+from lerobot_gralp.planner import awr_planner_loss, awr_weights
+
+
+def grad_of(value_fn, *leaves):
+    leaves = [x.detach().clone().requires_grad_(True) for x in leaves]
+    value = value_fn(*leaves)
+    grads = torch.autograd.grad(value.sum(), leaves, allow_unused=True)
+    return value.detach(), [torch.zeros_like(x) if g is None else g for x, g in zip(leaves, grads, strict=True)]
+
+
+# ---- critics: Eq. 8-11 -------------------------------------------------------------------------
+def test_conservative_gap_values_and_gradients():
+    q_data, q_prop, t = torch.tensor([0.4]), torch.tensor([[1.0, 0.2, 0.3]]), 0.1
+    exps = [math.exp(x / t) for x in (1.0, 0.2, 0.3, 0.4)]  # proposals, then z_D
+    lse = t * math.log(sum(exps))
+    p = [e / sum(exps) for e in exps]
+
+    value, (g_data, g_prop) = grad_of(lambda d, m: conservative_gap(d, m, "mean", t), q_data, q_prop)
+    assert value.item() == pytest.approx(1.5 / 3 - 0.4)
+    assert g_data.item() == pytest.approx(-1.0) and g_prop[0].tolist() == pytest.approx([1 / 3] * 3)
+
+    value, (g_data, g_prop) = grad_of(lambda d, m: conservative_gap(d, m, "logsumexp", t), q_data, q_prop)
+    assert value.item() == pytest.approx(lse - 0.4)
+    assert g_data.item() == pytest.approx(p[3] - 1.0)  # the push on the data latent: -(1 - p_D)
+    assert g_prop[0].tolist() == pytest.approx(p[:3])
+
+    value, (g_data, g_prop) = grad_of(lambda d, m: conservative_gap(d, m, "logsumexp_detached", t), q_data, q_prop)
+    assert value.item() == pytest.approx(lse - 0.4)
+    assert g_data.item() == 0.0 and g_prop[0].tolist() == pytest.approx(p[:3])
+
+    # hinge: mean_j max(0, Q_j - Q_D); only proposals above the data latent are pushed, Q_D gets nothing
+    value, (g_data, g_prop) = grad_of(lambda d, m: conservative_gap(d, m, "hinge", t), q_data, q_prop)
+    assert value.item() == pytest.approx((0.6 + 0.0 + 0.0) / 3)
+    assert g_data.item() == 0.0 and g_prop[0].tolist() == pytest.approx([1 / 3, 0.0, 0.0])
+    with pytest.raises(ValueError, match="unknown CQL estimator"):
+        conservative_gap(q_data, q_prop, "max", t)
+
+
+def test_cql_q_loss_is_alpha_gap_plus_half_squared_td():
+    q, y = torch.tensor([1.0, 2.0, 3.0]), torch.tensor([0.0, 0.0, 1.0])
+    gap, weight = torch.tensor([0.5, 1.5, 2.0]), torch.tensor([1.0, 0.0, 1.0])
+    loss, td, gap_mean = cql_q_loss(q, y, gap, alpha=2.0, weight=weight)
+    assert td.item() == pytest.approx(0.5 * (1.0 + 4.0) / 2)
+    assert gap_mean.item() == pytest.approx((0.5 + 2.0) / 2)
+    assert loss.item() == pytest.approx(2.0 * 1.25 + 1.25)
+    loss, _, gap_mean = cql_q_loss(q, y, None, alpha=2.0, weight=weight)
+    assert loss.item() == pytest.approx(1.25) and gap_mean.item() == 0.0
+
+
+def test_expectile_loss_weights_the_two_sides():
+    v, q = torch.zeros(3), torch.tensor([1.0, -2.0, 5.0])
+    loss = expectile_value_loss(v, q, expectile=0.7, weight=torch.tensor([1.0, 1.0, 0.0]))
+    assert loss.item() == pytest.approx((0.7 * 1.0 + 0.3 * 4.0) / 2)  # MSE would give 2.5
+
+
+def test_q_min_is_the_elementwise_minimum():
+    critic = LatentCritic(state_dim=2, latent_dim=1, hidden_dim=4, num_layers=3)
+    critic.q = lambda s, z: (torch.tensor([1.0, 5.0]), torch.tensor([3.0, 2.0]))
+    assert critic.q_min(torch.zeros(2, 2), torch.zeros(2, 1)).tolist() == [1.0, 2.0]
+
+
+def test_critic_paths_have_critic_layers_linear_layers_and_share_the_first():
+    critic = LatentCritic(state_dim=3, latent_dim=2, hidden_dim=8, num_layers=3)
+    linears = {name: sum(isinstance(m, nn.Linear) for m in module.modules())
+               for name, module in (("trunk", critic.trunk), ("q1", critic.q1), ("q2", critic.q2), ("v", critic.v_head))}
+    assert linears == {"trunk": 1, "q1": 2, "q2": 2, "v": 2}  # 3 linear layers from s to each output
+
+
+def test_polyak_moves_the_target_by_tau():
+    target, online = nn.Linear(2, 1), nn.Linear(2, 1)
+    t0, o0 = [p.detach().clone() for p in target.parameters()], [p.detach().clone() for p in online.parameters()]
+    polyak_update(target, online, tau=0.1)
+    for t_new, t_old, o in zip(target.parameters(), t0, o0, strict=True):
+        torch.testing.assert_close(t_new, 0.9 * t_old + 0.1 * o)
+    for o_new, o in zip(online.parameters(), o0, strict=True):
+        torch.testing.assert_close(o_new, o)
+
+
+# ---- planner: Eq. 11-12 ------------------------------------------------------------------------
+def test_awr_weights_are_exp_advantage_over_temperature():
+    w = awr_weights(torch.tensor([0.0, 0.3, -0.3, 10.0]), temperature=0.3, clip=100.0)
+    assert w.tolist() == pytest.approx([1.0, math.e, 1 / math.e, 100.0])
+
+
+def test_awr_planner_loss_is_weighted_nll_plus_kl():
+    plan = diag_gaussian(torch.zeros(2, 1), torch.ones(2, 1))
+    behaviour = diag_gaussian(torch.ones(2, 1), torch.ones(2, 1))
+    z = torch.tensor([[1.0], [0.0]])
+    loss, kl = awr_planner_loss(plan, z, torch.tensor([2.0, 3.0]), behaviour, kl_weight=0.5,
+                                valid=torch.tensor([True, False]))
+    nll = 0.5 * math.log(2 * math.pi) + 0.5  # -log N(1; 0, 1)
+    assert kl.item() == pytest.approx(0.5)  # KL(N(0, 1) || N(1, 1))
+    assert loss.item() == pytest.approx(2.0 * nll + 0.5 * 0.5)
+
+
+def test_planner_is_causal_and_ignores_padded_tokens():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(planner_context=4, planner_dropout=0.0)).eval()
+    planner, dz = policy.planner, policy.config.latent_dim
+    states, prev = torch.randn(2, 4, S + E), torch.randn(2, 4, dz)
+    has_prev, pad = torch.ones(2, 4, dtype=torch.bool), torch.zeros(2, 4, dtype=torch.bool)
+    base = planner(states, prev, has_prev, pad).mean
+    later = states.clone()
+    later[:, 2:] += 5.0  # change the future tokens
+    out = planner(later, prev, has_prev, pad).mean
+    torch.testing.assert_close(out[:, :2], base[:, :2])
+    assert (out[:, 2:] - base[:, 2:]).abs().max() > 1e-3
+    # a padded token is seen by nobody else
+    pad[:, 1] = True
+    changed = states.clone()
+    changed[:, 1] += 5.0
+    a, b = planner(states, prev, has_prev, pad).mean, planner(changed, prev, has_prev, pad).mean
+    torch.testing.assert_close(a[:, [0, 2, 3]], b[:, [0, 2, 3]])
+
+
+# ---- the stage 2 loss, wired: Eq. 8-12 by hand -------------------------------------------------
+def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -> torch.Tensor:
+    """Algorithm 1 lines 13-16 written out from the paper's equations, independently of the policy's code."""
+    c = policy.config
+    h, length = c.horizon, c.planner_context
+    states = torch.cat([batch["observation.state"], batch["observation.environment_state"]], -1)
+    b = states.shape[0]
+    pad = batch["observation.state_is_pad"]
+    s_all = states[:, ::h]  # chunk-boundary states, (B, L + 1, S)
+    s, s_next = s_all[:, :-1], s_all[:, 1:]
+    valid = ~pad[:, ::h][:, :-1]
+    seg_s = states[:, :-1].reshape(b, length, h, -1)
+    seg_a = batch["action"].reshape(b, length, h, -1)
+    seg_pad = batch["action_is_pad"].reshape(b, length, h)
+    with torch.no_grad():
+        z = policy.cdae.posterior(seg_s.flatten(0, 1), seg_a.flatten(0, 1), seg_pad.flatten(0, 1)).mean
+        z = z.view(b, length, -1)
+        prior = policy.cdae.prior(s)
+        target = policy.critic_target
+        v_next = target.v(s_next)
+        q_t = torch.minimum(*target.q(s, z))
+    # Eq. 8 by hand, with the episode-end rules
+    rewards = batch["next.reward"].reshape(b, length, h) * c.reward_scale
+    r_pad = batch["next.reward_is_pad"].reshape(b, length, h)
+    y = torch.zeros(b, length)
+    fit = torch.zeros(b, length)
+    for i in range(b):
+        for j in range(length):
+            n = int((~r_pad[i, j]).sum())
+            ended = j == length - 1 and bool(pad[i, -1])
+            if ended and c.episode_end == "timeout":
+                n -= 1  # cut one step short, bootstrap from the last recorded state
+            bootstrap = 0.0 if (ended and c.episode_end == "terminal") else c.discount ** n * float(v_next[i, j])
+            y[i, j] = sum(c.discount ** k * float(rewards[i, j, k]) for k in range(n)) + bootstrap
+            fit[i, j] = float(valid[i, j]) * float(n > 0)
+    vmask = valid.float()
+    # expectile V (Eq. 11, Algorithm 1 l. 14)
+    v = policy.critic.v(s)
+    u = q_t - v
+    l_v = (torch.where(u > 0, c.expectile, 1 - c.expectile) * u ** 2 * vmask).sum() / vmask.sum()
+    # TD + CQL per Q_i (Eq. 10)
+    q1, q2 = policy.critic.q(s, z)
+    q1_mu, q2_mu = policy.critic.q(s.unsqueeze(2).expand(-1, -1, mu.shape[2], -1), mu)
+    l_q = 0.0
+    for q, q_mu in ((q1, q1_mu), (q2, q2_mu)):
+        l_q = l_q + 0.5 * ((q - y) ** 2 * fit).sum() / fit.sum()
+        if c.use_cql:
+            if c.cql_estimator == "hinge":
+                gap = torch.relu(q_mu - q.detach().unsqueeze(-1)).mean(-1)
+            elif c.cql_estimator == "mean":
+                gap = q_mu.mean(-1) - q
+            else:
+                data = q if c.cql_estimator == "logsumexp" else q.detach()
+                both = torch.cat([q_mu, data.unsqueeze(-1)], -1)
+                gap = c.cql_temperature * torch.log(torch.exp(both / c.cql_temperature).sum(-1)) - data
+            l_q = l_q + c.cql_alpha * (gap * fit).sum() / fit.sum()
+    # AWR planner (Eq. 11-12) with KL to the prior; the proposal head follows the planner
+    prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], 1)
+    has_prev = torch.cat([torch.zeros_like(valid[:, :1]), valid[:, :-1]], 1)
+    plan = policy.planner(s, prev, has_prev, ~valid)
+    weights = torch.exp((q_t - v.detach()) / c.awr_temperature).clamp(max=c.awr_weight_clip)
+    m, sd = plan.mean, plan.stddev
+    nll = (0.5 * ((z - m) / sd) ** 2 + sd.log() + 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def kl(m1, s1, m2, s2):
+        return (torch.log(s2 / s1) + (s1 ** 2 + (m1 - m2) ** 2) / (2 * s2 ** 2) - 0.5).sum(-1)
+
+    l_pi = ((weights * nll + c.planner_kl_weight * kl(m, sd, prior.mean, prior.stddev)) * vmask).sum() / vmask.sum()
+    head = policy.proposal(s)
+    l_prop = (kl(m.detach(), sd.detach(), head.mean, head.stddev) * vmask).sum() / vmask.sum()
+    return l_v + l_q + l_pi + l_prop
+
+
+@pytest.mark.parametrize(("estimator", "use_cql", "episode_end"), [
+    ("hinge", True, "terminal"), ("hinge", True, "timeout"), ("logsumexp", True, "terminal"),
+    ("logsumexp_detached", True, "timeout"), ("mean", True, "terminal"), ("hinge", False, "terminal"),
+])
+def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, episode_end):
+    torch.manual_seed(0)
+    cfg = small_config(stage1_steps=0, planner_dropout=0.0, cql_estimator=estimator, use_cql=use_cql,
+                       episode_end=episode_end, cql_alpha=0.7, expectile=0.8, awr_temperature=0.5)
+    policy = GralpPolicy(cfg)
+    with torch.no_grad():  # a target critic that differs from the online one
+        for p in policy.critic_target.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    batch = make_batch(cfg, b=6, seed=3)
+    z_shape = (6, cfg.planner_context, 2 * cfg.cql_num_samples, cfg.latent_dim)
+    mu = torch.randn(z_shape, generator=torch.Generator().manual_seed(1))
+    monkeypatch.setattr(modeling_gralp, "cql_proposals", lambda *a, **k: mu)  # fixed proposals for both sides
+    policy.train()
+    loss, info = policy.forward(batch)
+    expected = _reference_stage2_loss(policy, batch, mu)
+    torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
+    # the same gradients on the critic: nothing detached or attached where the equations do not say so
+    got = torch.autograd.grad(loss, list(policy.critic.parameters()), allow_unused=True)
+    want = torch.autograd.grad(expected, list(policy.critic.parameters()), allow_unused=True)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-6)
+    assert (info["cql_gap"] != 0.0) is use_cql
+
+
+# ---- stage 1: Eq. 5-7 --------------------------------------------------------------------------
+def test_kl_is_the_closed_form_gaussian_kl():
+    q = diag_gaussian(torch.tensor([[1.0, 0.0]]), torch.tensor([[0.5, 1.0]]))
+    p = diag_gaussian(torch.tensor([[0.0, 0.0]]), torch.tensor([[1.0, 2.0]]))
+    by_hand = (math.log(1 / 0.5) + (0.25 + 1.0) / 2 - 0.5) + (math.log(2.0) + 1.0 / 8 - 0.5)
+    assert kl_loss(q, p).item() == pytest.approx(by_hand)
+
+
+def test_only_the_kl_trains_the_prior():
+    for beta, expect_grad in ((0.005, True), (0.0, False)):
+        torch.manual_seed(0)
+        policy = GralpPolicy(small_config(beta_kl=beta)).train()
+        loss, _ = policy.forward(make_batch(policy.config))
+        loss.backward()
+        prior_grad = sum(float(p.grad.abs().sum()) for p in policy.cdae.prior.parameters() if p.grad is not None)
+        assert (prior_grad > 0) is expect_grad
+
+
+def test_stage1_loss_is_diffusion_plus_kl_plus_zforce():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(zforce_weight=0.3, beta_kl=0.2)).train()
+    _, info = policy.forward(make_batch(policy.config))
+    assert info["zforce_loss"] != 0.0
+    assert info["stage1_loss"] == pytest.approx(info["diffusion_loss"] + 0.2 * info["kl"] + 0.3 * info["zforce_loss"],
+                                                rel=1e-5)
+
+
+@pytest.mark.parametrize(("use", "expected_share"), [(True, 0.5), (False, 0.0)])
+def test_state_dropout_masks_the_decoders_state(monkeypatch, use, expected_share):
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(state_dropout=0.5, use_state_dropout=use, use_zforce=False)).train()
+    seen = []
+    original = policy.cdae.denoiser.forward
+
+    def recording(noisy, k, state, z, keep):
+        seen.append(keep.detach().clone())
+        return original(noisy, k, state, z, keep)
+
+    monkeypatch.setattr(policy.cdae.denoiser, "forward", recording)
+    policy.forward(make_batch(policy.config, b=128))
+    keep = torch.cat(seen)
+    assert len(keep) > 200
+    assert float((keep == 0).float().mean()) == pytest.approx(expected_share, abs=0.07)
+    # a dropped state does not reach the decoder: the output is the same for any state
+    den = policy.cdae.denoiser
+    for block in den.blocks:  # FiLM starts at zero: give it weights so the conditioning matters
+        nn.init.normal_(block.film.weight, std=0.5)
+    x, k, z = torch.randn(2, policy.config.horizon, A), torch.tensor([3, 3]), torch.randn(2, policy.config.latent_dim)
+    dropped = torch.zeros(2, 1)
+    s1, s2 = torch.randn(2, S + E), torch.randn(2, S + E)
+    torch.testing.assert_close(original(x, k, s1, z, dropped), original(x, k, s2, z, dropped))
+    assert (original(x, k, s1, z, torch.ones(2, 1)) - original(x, k, s2, z, torch.ones(2, 1))).abs().max() > 1e-4
+
+
+def test_zforce_ignores_padded_steps():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config())
+    for block in policy.cdae.denoiser.blocks:
+        nn.init.normal_(block.film.weight, std=0.5)
+    n, h = 4, policy.config.horizon
+    args = (policy.cdae, torch.rand(n, h, A) * 2 - 1, torch.randn(n, S + E), torch.randn(n, policy.config.latent_dim),
+            torch.ones(n, 1), 1e-3)
+    _, norm_all_padded = zforce_loss(*args, action_is_pad=torch.ones(n, h, dtype=torch.bool))
+    _, norm_none_padded = zforce_loss(*args, action_is_pad=torch.zeros(n, h, dtype=torch.bool))
+    assert norm_all_padded.item() == 0.0 and norm_none_padded.item() > 0.0
+
+
+# ---- acting ------------------------------------------------------------------------------------
+def test_decode_is_ddim_of_the_denoiser_given_s_and_z():
+    """Deterministic DDIM (eta = 0) written out: x0 = (x - sqrt(1 - abar) eps) / sqrt(abar), clipped to [-1, 1];
+    x <- sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps, with abar = 1 after the last step."""
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(num_train_timesteps=20, num_inference_steps=4))
+    cdae = policy.cdae
+    for block in cdae.denoiser.blocks:
+        nn.init.normal_(block.film.weight, std=0.5)
+    s, z = torch.randn(3, S + E), torch.randn(3, policy.config.latent_dim)
+    abar = cdae.scheduler.alphas_cumprod
+    steps = [19, 14, 9, 4]  # "trailing" spacing of 4 out of 20 steps
+    x = cdae.decode_noise[0].expand(3, -1, -1)
+    with torch.no_grad():
+        for i, k in enumerate(steps):
+            eps = cdae.denoiser(x, torch.full((3,), k), s, z, torch.ones(3, 1))
+            x0 = ((x - (1 - abar[k]).sqrt() * eps) / abar[k].sqrt()).clamp(-1, 1)
+            a_prev = abar[steps[i + 1]] if i + 1 < len(steps) else torch.tensor(1.0)
+            x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
+    torch.testing.assert_close(cdae.decode(s, z), x, rtol=1e-5, atol=1e-6)
+    assert (cdae.decode(s, z) - cdae.decode(s, z + 1.0)).abs().max() > 1e-3
+
+
+def test_cem_returns_its_best_candidate():
+    seen = []
+
+    def score(c):  # peaked far from the start; the planner mean scores badly
+        seen.append(c)
+        return -((c - 3.0) ** 2).sum(-1)
+
+    best, best_score = cem_refine(score, torch.zeros(1, 2), torch.ones(1, 2), iterations=3, population=32,
+                                  elite_fraction=0.25, min_std=0.05)
+    candidates = torch.cat([c.view(-1, 2) for c in seen])
+    top = score(candidates.unsqueeze(0)).max()
+    assert best_score.item() == pytest.approx(top.item()) and best_score.item() > -18.0  # the mean scores -18
+    torch.testing.assert_close(score(best.unsqueeze(1)).squeeze(1), best_score)
+
+
+def test_cem_first_round_uses_the_std_floor():
+    seen = []
+
+    def score(c):
+        seen.append(c)
+        return torch.zeros(c.shape[:2])
+
+    torch.manual_seed(0)
+    cem_refine(score, torch.zeros(1, 3), torch.full((1, 3), 1e-4), iterations=1, population=4000,
+               elite_fraction=0.1, min_std=0.5)
+    first_round = seen[1][0]  # seen[0] is the planner mean itself
+    assert first_round.std(dim=0).tolist() == pytest.approx([0.5] * 3, rel=0.05)
+
+
+@pytest.mark.parametrize("use_cem", [True, False])
+def test_acting_decodes_the_cem_latent_or_the_planner_mean(monkeypatch, use_cem):
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(use_cem=use_cem, cem_min_std=0.5)).eval()
+    target = torch.full((policy.config.latent_dim,), 2.0)
+    monkeypatch.setattr(policy.critic, "q_min", lambda s, z: -((z - target) ** 2).sum(-1))
+    decoded = []
+    original = policy.cdae.decode
+    monkeypatch.setattr(policy.cdae, "decode", lambda s, z, **k: decoded.append(z) or original(s, z, **k))
+    planned = []
+    original_planner = policy.planner.forward
+    monkeypatch.setattr(policy.planner, "forward", lambda *a, **k: planned.append(original_planner(*a, **k)) or planned[-1])
+    policy.predict_action_chunk(obs(b=2))
+    mean = planned[0].mean[:, -1]
+    if use_cem:
+        assert ((decoded[0] - target) ** 2).sum(-1).max() < ((mean - target) ** 2).sum(-1).min()
+    else:
+        torch.testing.assert_close(decoded[0], mean, rtol=0, atol=0)
+
+
+def test_horizon_one_plans_every_step_with_one_step_targets(monkeypatch):
+    torch.manual_seed(0)
+    cfg = small_config(horizon=1, planner_context=2, stage1_steps=0)
+    policy = GralpPolicy(cfg)
+    assert cfg.observation_delta_indices == [-1, 0, 1] and cfg.action_delta_indices == [-1, 0]
+    batch = make_batch(cfg, b=4)
+    w = policy._window(batch)
+    y, _ = policy.h_step_targets(w, batch)
+    v_next = policy.critic_target.v(w.boundary[:, 1:])
+    n = (~batch["next.reward_is_pad"]).float().view(4, 2)  # 1 reward per segment, 0 past the episode end
+    bootstrap = torch.ones(4, 2)
+    bootstrap[:, -1] = (~batch["observation.state_is_pad"][:, -1]).float()  # episode_end="terminal"
+    expect = batch["next.reward"].view(4, 2) * n + cfg.discount ** n * v_next * bootstrap
+    torch.testing.assert_close(y.detach(), expect.detach())
+    policy.eval()
+    calls = []
+    original = policy.predict_action_chunk
+    monkeypatch.setattr(policy, "predict_action_chunk", lambda b, **k: calls.append(1) or original(b, **k))
+    for t in range(3):
+        assert policy.select_action(obs(b=2, seed=t)).shape == (2, A)
+    assert len(calls) == 3
+
+
+def test_rtg_token_is_the_target_in_training_and_v_when_acting(monkeypatch):
+    torch.manual_seed(0)
+    cfg = small_config(use_rtg=True, stage1_steps=0, planner_dropout=0.0)
+    policy = GralpPolicy(cfg)
+    seen = []
+    original = policy.planner.forward
+    monkeypatch.setattr(policy.planner, "forward", lambda *a, rtg=None: seen.append(rtg) or original(*a, rtg=rtg))
+    batch = make_batch(cfg)
+    policy.train()
+    loss, _ = policy.forward(batch)
+    y, _ = policy.h_step_targets(policy._window(batch), batch)
+    torch.testing.assert_close(seen[0], y)
+    loss.backward()
+    assert policy.planner.rtg_emb.weight.grad.abs().sum() > 0
+    policy.eval()
+    o = obs(b=2)
+    policy.predict_action_chunk(o)
+    state = torch.cat([o["observation.state"], o["observation.environment_state"]], -1)
+    torch.testing.assert_close(seen[-1][:, -1], policy.critic.v(state))
+    train_steps(policy, 1)  # and it trains end to end
