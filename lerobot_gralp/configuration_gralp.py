@@ -23,7 +23,7 @@ ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_e
 #: Fields that stage 1 never reads (critics, planner, CEM, their schedule): models that differ only in these
 #: can share one trained CDAE (``scripts/sweep.py`` does).
 STAGE2_FIELDS = ACTING_FIELDS | frozenset({
-    "critic_hidden_dim", "critic_layers", "discount", "expectile", "cql_alpha", "cql_estimator", "cql_temperature",
+    "critic_hidden_dim", "critic_layers", "discount", "expectile", "value_target", "cql_alpha", "cql_estimator", "cql_temperature",
     "cql_num_samples", "cql_noise_std", "target_update_tau", "reward_scale", "episode_end", "planner_layers",
     "planner_heads", "planner_dim", "planner_dropout", "use_rtg", "awr_temperature", "awr_weight_clip",
     "planner_kl_weight", "use_cql", "stage2_steps", "critic_lr", "planner_lr",
@@ -89,6 +89,10 @@ class GralpConfig(PreTrainedConfig):
         discount: gamma; the H-step target is y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (Eq. 8).
         expectile: tau of the expectile regression of V towards min(Q1, Q2) (Eq. 11, Algorithm 1 l.14). Ours:
             0.7, IQL's value for manipulation (the authors' code regresses V with MSE, i.e. 0.5).
+        value_target: what V(s) is expectile-regressed towards (Eq. 11, Algorithm 1 l.14). ``"q"``: min(Q1, Q2)
+            of the target critic at the data latent, as IQL. ``"y"``: the H-step target y = R + gamma^H V(s_{t+H})
+            itself, the quantity Eq. 9 defines Q(s, z) as; in a deterministic simulator the two have the same
+            expectile, but with ``"y"`` whatever the conservative term does to Q never enters the bootstrap.
         cql_alpha: alpha of the latent CQL penalty E_mu[Q] - E_D[Q] (Eq. 10). Authors' code: 2 (with the mean
             estimator); ours: 1 with the soft maximum.
         cql_estimator: how E_mu[Q] is estimated from the proposal samples. ``"logsumexp"`` (ours, default):
@@ -192,12 +196,13 @@ class GralpConfig(PreTrainedConfig):
     critic_layers: int = 3
     discount: float = 0.99
     expectile: float = 0.7
-    cql_alpha: float = 1.0
-    cql_estimator: Literal["hinge", "logsumexp", "logsumexp_detached", "mean"] = "logsumexp"
-    cql_temperature: float = 0.1
+    value_target: Literal["q", "y"] = "q"
+    cql_alpha: float = 0.3
+    cql_estimator: Literal["hinge", "hinge_value", "logsumexp", "logsumexp_detached", "mean"] = "logsumexp"
+    cql_temperature: float = 0.02
     cql_num_samples: int = 4
     cql_noise_std: float = 0.5
-    target_update_tau: float = 0.005
+    target_update_tau: float = 0.05
     reward_scale: float = 1.0
     episode_end: Literal["auto", "terminal", "timeout"] = "auto"
     drop_n_last_frames: int = 0
@@ -274,6 +279,7 @@ class GralpConfig(PreTrainedConfig):
         _check(self.awr_weight_clip >= 1.0, "awr_weight_clip", ">= 1", self.awr_weight_clip)
         _check(self.planner_dim % self.planner_heads == 0, "planner_dim",
                f"divisible by planner_heads ({self.planner_heads})", self.planner_dim)
+        _check(self.value_target in ("q", "y"), "value_target", "'q' or 'y'", self.value_target)
         _check(self.episode_end in ("auto", "terminal", "timeout"), "episode_end",
                "one of 'auto', 'terminal', 'timeout'", self.episode_end)
         _check(isinstance(self.stage1_steps, int) and self.stage1_steps >= 0, "stage1_steps",

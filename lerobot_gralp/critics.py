@@ -107,10 +107,12 @@ def cql_proposals(z_data: Tensor, prior: Independent, proposal: Independent, n: 
     return torch.cat([perturbed, sample_n(prior, n), sample_n(proposal, n)], dim=-2).detach()
 
 
-def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temperature: float) -> Tensor:
-    """The bracket of Eq. 10, E_mu[Q(s, z)] - Q(s, z_D), per sample, in one of four estimators.
+def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temperature: float,
+                     v_state: Tensor | None = None) -> Tensor:
+    """The bracket of Eq. 10, E_mu[Q(s, z)] - Q(s, z_D), per sample, in one of five estimators.
 
-    q_data: (...), q_proposals: (..., M) -> (...). alpha times this is added to the TD loss
+    q_data: (...), q_proposals: (..., M), v_state: (...) V(s) (``"hinge_value"`` only) -> (...). alpha times
+    this is added to the TD loss
     (:func:`cql_q_loss`). What each estimator does to Q on the data (z_D), where the TD term pulls Q back with
     gradient (Q - y):
 
@@ -128,11 +130,20 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
       gradient at all, so the TD fit alone sets it and its fixed point is the target y. The push stops once
       every proposal is at or below the data, so at that point the penalty also stops dragging Q(s, z_D)
       down through the network's generalisation.
+    * ``"hinge_value"``: mean_j max(0, Q(s, z_j) - V(s)) with V(s) detached (the target critic's): the reference
+      is the state's value, an upper expectile of the data's Q at s, instead of the sample's own z_D. A proposal
+      is pushed down only while it scores above what the data reaches from s, so a better in-support latent
+      than this sample's is not pushed down to this sample's value; Q(s, z_D) again gets no conservative
+      gradient.
     """
     if estimator == "mean":
         return q_proposals.mean(dim=-1) - q_data
     if estimator == "hinge":
         return (q_proposals - q_data.detach().unsqueeze(-1)).clamp(min=0.0).mean(dim=-1)
+    if estimator == "hinge_value":
+        if v_state is None:
+            raise ValueError("the 'hinge_value' CQL estimator needs v_state, the state's value V(s)")
+        return (q_proposals - v_state.detach().unsqueeze(-1)).clamp(min=0.0).mean(dim=-1)
     if estimator in ("logsumexp", "logsumexp_detached"):
         data = q_data if estimator == "logsumexp" else q_data.detach()
         both = torch.cat([q_proposals, data.unsqueeze(-1)], dim=-1)
@@ -141,7 +152,7 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
 
 
 #: The estimators :func:`conservative_gap` knows.
-CQL_ESTIMATORS = ("hinge", "logsumexp", "logsumexp_detached", "mean")
+CQL_ESTIMATORS = ("hinge", "hinge_value", "logsumexp", "logsumexp_detached", "mean")
 
 
 def cql_q_loss(q_data: Tensor, y: Tensor, gap: Tensor | None, alpha: float, weight: Tensor

@@ -280,9 +280,12 @@ class GralpPolicy(PreTrainedPolicy):
             td_weight = valid * informative
             q_target = self.critic_target.q_min(s, z)
 
-        # V: expectile regression towards min Q (Eq. 11)
+        # V: expectile regression (Eq. 11) towards min Q of the target critic, or towards the H-step target itself
         v = self.critic.v(s)
-        l_v = expectile_value_loss(v, q_target, c.expectile, valid)
+        if c.value_target == "q":
+            l_v = expectile_value_loss(v, q_target, c.expectile, valid)
+        else:
+            l_v = expectile_value_loss(v, y, c.expectile, td_weight)
 
         # Q1, Q2: H-step TD (Eq. 8) + latent CQL (Eq. 10)
         q1, q2 = self.critic.q(s, z)
@@ -290,8 +293,9 @@ class GralpPolicy(PreTrainedPolicy):
         if c.use_cql and c.cql_alpha > 0:
             mu = cql_proposals(z, behaviour, detached(proposal), c.cql_num_samples, c.cql_noise_std)
             q1_mu, q2_mu = self.critic.q(s.unsqueeze(2).expand(-1, -1, mu.shape[2], -1), mu)
-            gap_1 = conservative_gap(q1, q1_mu, c.cql_estimator, c.cql_temperature)
-            gap_2 = conservative_gap(q2, q2_mu, c.cql_estimator, c.cql_temperature)
+            v_state = self.critic_target.v(s).detach()
+            gap_1 = conservative_gap(q1, q1_mu, c.cql_estimator, c.cql_temperature, v_state)
+            gap_2 = conservative_gap(q2, q2_mu, c.cql_estimator, c.cql_temperature, v_state)
         else:  # "W/O CQL" ablation: plain TD
             gap_1 = gap_2 = None
         l_q1, td1, gap1 = cql_q_loss(q1, y, gap_1, c.cql_alpha, td_weight)

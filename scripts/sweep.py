@@ -49,6 +49,10 @@ import numpy as np
 import torch
 
 GROUPS = ("cdae", "critic", "planner")
+#: GralpConfig fields every row records with their resolved values, so a table stays readable when defaults change.
+RECORDED_FIELDS = ("horizon", "planner_context", "cql_estimator", "cql_alpha", "cql_temperature", "use_cql",
+                   "value_target", "expectile", "target_update_tau", "grad_clip_norm", "awr_temperature",
+                   "use_cem", "decode_starts", "use_zforce", "use_state_dropout")
 
 
 def group_grad_norms(policy) -> dict[str, float]:
@@ -202,7 +206,9 @@ def run_variant(name: str, overrides: dict, seed: int, args, meta, cache: Stage1
     for acting_name, acting in args.acting:
         policy.set_acting(**{**trained, **acting})
         row = {"variant": f"{name}+{acting_name}" if acting_name else name, "seed": seed,
-               "overrides": overrides, "acting": acting, "stage1": cfg.stage1_steps, "stage2": cfg.stage2_steps,
+               "overrides": overrides, "acting": acting, "config": {k: getattr(cfg, k) for k in RECORDED_FIELDS},
+               "clip": "global" if cfg.get_optimizer_preset().grad_clip_norm > 0 else "per-group",
+               "stage1": cfg.stage1_steps, "stage2": cfg.stage2_steps,
                "train_s_stage1": train_s["stage1"], "train_s_stage2": train_s["stage2"],
                "threads": torch.get_num_threads(), "held_out_episodes": held_out}
         row.update(diagnostics.health_report(policy, pre, windows, frames, returns, terminal, seed=args.diag_seed))

@@ -91,8 +91,8 @@ def checkpoint(tmp_path_factory):
                              stage2_steps=2, **small)
     policy = make_policy(cfg, ds_meta=meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    windows = InMemoryWindows(LeRobotDataset("local/synthetic", root=root), policy_delta_indices(cfg, meta),
-                              episodes=list(range(6)))
+    dataset = LeRobotDataset("local/synthetic", root=root)
+    windows = InMemoryWindows(dataset, policy_delta_indices(cfg, dataset), episodes=list(range(6)))
     opt = torch.optim.Adam(policy.get_optim_params())
     for _ in range(4):
         loss, _ = policy.forward(pre(windows.sample(16, torch.Generator().manual_seed(0))))

@@ -204,8 +204,8 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
     vmask = valid.float()
     # expectile V (Eq. 11, Algorithm 1 l. 14)
     v = policy.critic.v(s)
-    u = q_t - v
-    l_v = (torch.where(u > 0, c.expectile, 1 - c.expectile) * u ** 2 * vmask).sum() / vmask.sum()
+    u, v_weight = (q_t - v, vmask) if c.value_target == "q" else (y - v, fit)
+    l_v = (torch.where(u > 0, c.expectile, 1 - c.expectile) * u ** 2 * v_weight).sum() / v_weight.sum()
     # TD + CQL per Q_i (Eq. 10)
     q1, q2 = policy.critic.q(s, z)
     q1_mu, q2_mu = policy.critic.q(s.unsqueeze(2).expand(-1, -1, mu.shape[2], -1), mu)
@@ -215,6 +215,8 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
         if c.use_cql:
             if c.cql_estimator == "hinge":
                 gap = torch.relu(q_mu - q.detach().unsqueeze(-1)).mean(-1)
+            elif c.cql_estimator == "hinge_value":
+                gap = torch.relu(q_mu - target.v(s).unsqueeze(-1)).mean(-1)
             elif c.cql_estimator == "mean":
                 gap = q_mu.mean(-1) - q
             else:
@@ -239,14 +241,16 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
     return l_v + l_q + l_pi + l_prop
 
 
-@pytest.mark.parametrize(("estimator", "use_cql", "episode_end"), [
-    ("hinge", True, "terminal"), ("hinge", True, "timeout"), ("logsumexp", True, "terminal"),
-    ("logsumexp_detached", True, "timeout"), ("mean", True, "terminal"), ("hinge", False, "terminal"),
+@pytest.mark.parametrize(("estimator", "use_cql", "episode_end", "value_target"), [
+    ("hinge", True, "terminal", "q"), ("hinge", True, "timeout", "y"), ("logsumexp", True, "terminal", "q"),
+    ("logsumexp_detached", True, "timeout", "q"), ("mean", True, "terminal", "y"), ("hinge", False, "terminal", "q"),
+    ("hinge_value", True, "timeout", "y"), ("logsumexp", True, "timeout", "y"),
 ])
-def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, episode_end):
+def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, episode_end, value_target):
     torch.manual_seed(0)
     cfg = small_config(stage1_steps=0, planner_dropout=0.0, cql_estimator=estimator, use_cql=use_cql,
-                       episode_end=episode_end, cql_alpha=0.7, expectile=0.8, awr_temperature=0.5)
+                       episode_end=episode_end, cql_alpha=0.7, expectile=0.8, awr_temperature=0.5,
+                       value_target=value_target)
     policy = GralpPolicy(cfg)
     with torch.no_grad():  # a target critic that differs from the online one
         for p in policy.critic_target.parameters():
