@@ -77,7 +77,8 @@ def diagnose_main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="gralp-diagnose", description=diagnose_main.__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("checkpoint", help="a pretrained_model folder (lerobot-train) or scripts/sweep.py --save DIR/NAME")
+    parser.add_argument("checkpoint",
+                        help="a pretrained_model folder (lerobot-train) or scripts/sweep.py --save DIR/NAME/seedK")
     parser.add_argument("--repo-id", required=True, help="dataset repo id")
     parser.add_argument("--root", required=True, help="dataset folder")
     parser.add_argument("--episodes", type=int, default=None, metavar="N",

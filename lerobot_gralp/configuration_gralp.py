@@ -23,10 +23,10 @@ ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_e
 #: Fields that stage 1 never reads (critics, planner, CEM, their schedule): models that differ only in these
 #: can share one trained CDAE (``scripts/sweep.py`` does).
 STAGE2_FIELDS = ACTING_FIELDS | frozenset({
-    "critic_hidden_dim", "critic_layers", "discount", "expectile", "value_target", "cql_alpha", "cql_estimator", "cql_temperature",
-    "cql_num_samples", "cql_noise_std", "target_update_tau", "reward_scale", "episode_end", "planner_layers",
-    "planner_heads", "planner_dim", "planner_dropout", "use_rtg", "awr_temperature", "awr_weight_clip",
-    "planner_kl_weight", "use_cql", "stage2_steps", "critic_lr", "planner_lr",
+    "critic_hidden_dim", "critic_layers", "discount", "expectile", "value_target", "cql_alpha", "cql_estimator",
+    "cql_temperature", "cql_num_samples", "cql_noise_std", "target_update_tau", "reward_scale", "episode_end",
+    "planner_layers", "planner_heads", "planner_dim", "planner_dropout", "use_rtg", "awr_temperature",
+    "awr_weight_clip", "planner_kl_weight", "use_cql", "stage2_steps", "critic_lr", "planner_lr",
 })
 
 
@@ -89,23 +89,32 @@ class GralpConfig(PreTrainedConfig):
         discount: gamma; the H-step target is y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (Eq. 8).
         expectile: tau of the expectile regression of V towards min(Q1, Q2) (Eq. 11, Algorithm 1 l.14). Ours:
             0.7, IQL's value for manipulation (the authors' code regresses V with MSE, i.e. 0.5).
-        value_target: what V(s) is expectile-regressed towards (Eq. 11, Algorithm 1 l.14). ``"q"``: min(Q1, Q2)
-            of the target critic at the data latent, as IQL. ``"y"``: the H-step target y = R + gamma^H V(s_{t+H})
-            itself, the quantity Eq. 9 defines Q(s, z) as; in a deterministic simulator the two have the same
-            expectile, but with ``"y"`` whatever the conservative term does to Q never enters the bootstrap.
+        value_target: what V(s) is expectile-regressed towards (Eq. 11, Algorithm 1 l.14). ``"q"`` (default):
+            min(Q1, Q2) of the target critic at the data latent, as IQL. ``"y"``: the H-step target
+            y = R + gamma^H V(s_{t+H}) itself, the quantity Eq. 9 defines Q(s, z) as: the conservative term's
+            effect on Q then never enters the bootstrap, but the expectile is taken of a noisier quantity, and on
+            mixed-quality data V came out optimistic (docs/method.md, "The conservative critic").
         cql_alpha: alpha of the latent CQL penalty E_mu[Q] - E_D[Q] (Eq. 10). Authors' code: 2 (with the mean
-            estimator); ours: 1 with the soft maximum.
-        cql_estimator: how E_mu[Q] is estimated from the proposal samples. ``"logsumexp"`` (ours, default):
-            CQL(H)'s soft maximum over the proposals and the dataset latent, which keeps Q bounded;
-            ``"mean"``: the literal average of Eq. 10, which pushes Q(s, z_D) up by alpha at every backup
-            and lets Q drift (see ``critics.conservative_gap``).
-        cql_temperature: temperature T of the soft maximum, in units of Q (i.e. of reward_scale * reward).
+            estimator); ours: 0.3 with the soft maximum at T = 0.02, chosen on validation data so that Q on
+            held-out data stays a calibrated return while off-support latents score below it (docs/method.md,
+            "The conservative critic"). Each backup lifts Q(s, z_D) by up to alpha (1 - p_D) and V carries that
+            into the next target, so the excess can compound by up to 1 / (1 - gamma^H).
+        cql_estimator: how E_mu[Q] is estimated from the proposal samples (``critics.conservative_gap``).
+            ``"logsumexp"`` (default): CQL(H)'s soft maximum over the proposals and the dataset latent.
+            ``"mean"``: the literal average of Eq. 10, which pushes Q(s, z_D) up by alpha at every backup.
+            ``"logsumexp_detached"``, ``"hinge"``, ``"hinge_value"``: the gap over the proposals only (Q(s, z_D)
+            detached), measured to drag Q on the data far below its return; kept for the comparison.
+        cql_temperature: temperature T of the soft maximum, in units of Q (i.e. of reward_scale * reward). The push
+            on Q(s, z_D) fades once z_D beats the proposals by about T ln(M (1 - p_D) / p_D): at T = 0.1 that is
+            half the return range of 0/1 rewards, at 0.02 (ours) a tenth.
         cql_num_samples: latents drawn per state from each of the three proposal sources of mu(z):
             Gaussian perturbations of the encoder latent, samples of the state prior p(z|s) (local
             variations of dataset skills at s) and samples of the proposal head.
         cql_noise_std: std of the Gaussian perturbations of encoder latents (ours: 0.5, about the spread of
             the posterior latents on the RoboSuite data).
-        target_update_tau: Polyak rate of the target critic, applied in ``update()``.
+        target_update_tau: Polyak rate of the target critic, applied in ``update()``. Ours: 0.05 (IQL's 0.005
+            lags ~200 steps per H-step backup: at the quickstart budgets values had not propagated to the start
+            of the episodes, docs/method.md); for runs of 100k steps and more a smaller rate is also fine.
         reward_scale: multiplies ``next.reward`` before it enters the targets.
         episode_end: how a segment that runs past the last frame of its episode is bootstrapped.
             ``"auto"`` reads from the dataset whether each episode ended in a terminal state

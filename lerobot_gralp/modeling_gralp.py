@@ -271,7 +271,7 @@ class GralpPolicy(PreTrainedPolicy):
     def _stage2_loss(self, w: Window, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         c = self.config
         valid = w.valid.float()
-        s, s_next = w.boundary[:, :-1], w.boundary[:, 1:]  # (B, L, S)
+        s = w.boundary[:, :-1]  # (B, L, S) segment start states
 
         with torch.no_grad():  # the CDAE is frozen; D_z is encoded on the fly
             z = self.encode_window(w)

@@ -27,6 +27,27 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 METHOD = "tests/test_method.py"
 POLICY = "tests/test_policy.py"
+ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN = f"{METHOD}::test_acting_decodes_the_cem_latent_or_the_planner_mean"
+AWR_WEIGHTS_ARE_EXP_ADVANTAGE_OVER_TEMPERATURE = f"{METHOD}::test_awr_weights_are_exp_advantage_over_temperature"
+CEM_FIRST_ROUND_USES_THE_STD_FLOOR = f"{METHOD}::test_cem_first_round_uses_the_std_floor"
+CEM_RETURNS_ITS_BEST_CANDIDATE = f"{METHOD}::test_cem_returns_its_best_candidate"
+CONSERVATIVE_GAP_VALUES_AND_GRADIENTS = f"{METHOD}::test_conservative_gap_values_and_gradients"
+DECODE_IS_DDIM_OF_THE_DENOISER_GIVEN_S_AND_Z = f"{METHOD}::test_decode_is_ddim_of_the_denoiser_given_s_and_z"
+EXPECTILE_LOSS_WEIGHTS_THE_TWO_SIDES = f"{METHOD}::test_expectile_loss_weights_the_two_sides"
+H_STEP_TARGET_AT_EPISODE_ENDS = f"{POLICY}::test_h_step_target_at_episode_ends"
+HORIZON_ONE = f"{METHOD}::test_horizon_one_plans_every_step_with_one_step_targets"
+KL_IS_THE_CLOSED_FORM_GAUSSIAN_KL = f"{METHOD}::test_kl_is_the_closed_form_gaussian_kl"
+ONLY_THE_KL_TRAINS_THE_PRIOR = f"{METHOD}::test_only_the_kl_trains_the_prior"
+PLANNER_IS_CAUSAL_AND_IGNORES_PADDED_TOKENS = f"{METHOD}::test_planner_is_causal_and_ignores_padded_tokens"
+POLYAK_MOVES_THE_TARGET_BY_TAU = f"{METHOD}::test_polyak_moves_the_target_by_tau"
+POLYAK_UPDATE_MOVES_TARGET_ONLY_IN_STAGE2 = f"{POLICY}::test_polyak_update_moves_target_only_in_stage2"
+PREVIOUS_SKILL = f"{POLICY}::test_previous_skill_is_the_posterior_of_the_executed_chunk"
+Q_MIN_IS_THE_ELEMENTWISE_MINIMUM = f"{METHOD}::test_q_min_is_the_elementwise_minimum"
+RTG_TOKEN = f"{METHOD}::test_rtg_token_is_the_target_in_training_and_v_when_acting"
+STAGE1_LOSS_IS_DIFFUSION_PLUS_KL_PLUS_ZFORCE = f"{METHOD}::test_stage1_loss_is_diffusion_plus_kl_plus_zforce"
+STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS = f"{METHOD}::test_stage2_loss_is_the_papers_equations"
+STATE_DROPOUT_MASKS_THE_DECODERS_STATE = f"{METHOD}::test_state_dropout_masks_the_decoders_state"
+ZFORCE_IGNORES_PADDED_STEPS = f"{METHOD}::test_zforce_ignores_padded_steps"
 
 
 @dataclass(frozen=True)
@@ -42,98 +63,99 @@ MUTATIONS = [
     Mutation("cql_gap_zero", "lerobot_gralp/critics.py",
              "return (q_proposals - q_data.detach().unsqueeze(-1)).clamp(min=0.0).mean(dim=-1)",
              "return torch.zeros_like(q_data)",
-             (f"{METHOD}::test_conservative_gap_values_and_gradients", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+             (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("cql_gap_dropped_in_wiring", "lerobot_gralp/modeling_gralp.py",
              "l_q1, td1, gap1 = cql_q_loss(q1, y, gap_1, c.cql_alpha, td_weight)",
              "l_q1, td1, gap1 = cql_q_loss(q1, y, None, c.cql_alpha, td_weight)",
-             (f"{METHOD}::test_stage2_loss_is_the_papers_equations",)),
+             (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
     Mutation("hinge_pushes_the_data_latent", "lerobot_gralp/critics.py",
              "(q_proposals - q_data.detach().unsqueeze(-1))", "(q_proposals - q_data.unsqueeze(-1))",
-             (f"{METHOD}::test_conservative_gap_values_and_gradients", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+             (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("expectile_is_mse", "lerobot_gralp/critics.py",
              "w = torch.where(u < 0, 1.0 - expectile, expectile)", "w = torch.full_like(u, 0.5)",
-             (f"{METHOD}::test_expectile_loss_weights_the_two_sides", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+             (EXPECTILE_LOSS_WEIGHTS_THE_TWO_SIDES, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("q_min_is_max", "lerobot_gralp/critics.py",
              "return torch.minimum(*self.q(state, z))", "return torch.maximum(*self.q(state, z))",
-             (f"{METHOD}::test_q_min_is_the_elementwise_minimum", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+             (Q_MIN_IS_THE_ELEMENTWISE_MINIMUM, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("q_target_from_the_online_critic", "lerobot_gralp/modeling_gralp.py",
              "q_target = self.critic_target.q_min(s, z)", "q_target = self.critic.q_min(s, z).detach()",
-             (f"{METHOD}::test_stage2_loss_is_the_papers_equations",)),
+             (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
     Mutation("awr_weights_one", "lerobot_gralp/planner.py",
              "return torch.exp(advantage / temperature).clamp(max=clip)", "return torch.ones_like(advantage)",
-             (f"{METHOD}::test_awr_weights_are_exp_advantage_over_temperature",
-              f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+             (AWR_WEIGHTS_ARE_EXP_ADVANTAGE_OVER_TEMPERATURE,
+              STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("advantage_sign_flipped", "lerobot_gralp/modeling_gralp.py",
              "advantage = q_target - v.detach()", "advantage = v.detach() - q_target",
-             (f"{METHOD}::test_stage2_loss_is_the_papers_equations",)),
+             (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
     Mutation("causal_mask_removed", "lerobot_gralp/planner.py",
              "blocked = future[None] | is_pad[:, None, :]", "blocked = (future & False)[None] | is_pad[:, None, :]",
-             (f"{METHOD}::test_planner_is_causal_and_ignores_padded_tokens",)),
+             (PLANNER_IS_CAUSAL_AND_IGNORES_PADDED_TOKENS,)),
     Mutation("kl_zero", "lerobot_gralp/cdae.py",
              "return kl_divergence(posterior, prior).mean()", "return 0.0 * kl_divergence(posterior, prior).mean()",
-             (f"{METHOD}::test_kl_is_the_closed_form_gaussian_kl", f"{METHOD}::test_only_the_kl_trains_the_prior")),
+             (KL_IS_THE_CLOSED_FORM_GAUSSIAN_KL, ONLY_THE_KL_TRAINS_THE_PRIOR)),
     Mutation("kl_dropped_in_wiring", "lerobot_gralp/modeling_gralp.py",
              "loss = l_diff + c.beta_kl * l_kl", "loss = l_diff + 0.0 * l_kl",
-             (f"{METHOD}::test_only_the_kl_trains_the_prior",)),
+             (ONLY_THE_KL_TRAINS_THE_PRIOR,)),
     Mutation("state_dropout_disabled", "lerobot_gralp/cdae.py",
              "return (torch.rand(n, 1, device=device) >= p_drop).float()", "return torch.ones(n, 1, device=device)",
-             (f"{METHOD}::test_state_dropout_masks_the_decoders_state",)),
+             (STATE_DROPOUT_MASKS_THE_DECODERS_STATE,)),
     Mutation("use_state_dropout_ignored", "lerobot_gralp/modeling_gralp.py",
              "c.state_dropout if c.use_state_dropout else 0.0", "c.state_dropout",
-             (f"{METHOD}::test_state_dropout_masks_the_decoders_state",)),
+             (STATE_DROPOUT_MASKS_THE_DECODERS_STATE,)),
     Mutation("dropped_state_reaches_the_decoder", "lerobot_gralp/cdae.py",
              "state * keep_state, keep_state, z", "state, keep_state, z",
-             (f"{METHOD}::test_state_dropout_masks_the_decoders_state",)),
+             (STATE_DROPOUT_MASKS_THE_DECODERS_STATE,)),
     Mutation("polyak_reversed", "lerobot_gralp/critics.py", "t.lerp_(o, tau)", "t.lerp_(o, 1.0 - tau)",
-             (f"{METHOD}::test_polyak_moves_the_target_by_tau", f"{POLICY}::test_polyak_update_moves_target_only_in_stage2")),
+             (POLYAK_MOVES_THE_TARGET_BY_TAU, POLYAK_UPDATE_MOVES_TARGET_ONLY_IN_STAGE2)),
     Mutation("terminal_bootstraps", "lerobot_gralp/critics.py",
              "bootstrap = (~ends_terminal).to(rewards.dtype)", "bootstrap = torch.ones_like(r_h)",
-             (f"{POLICY}::test_h_step_target_at_episode_ends", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+             (H_STEP_TARGET_AT_EPISODE_ENDS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("timeout_not_cut", "lerobot_gralp/critics.py",
              "n = torch.where(ends_timeout, n_valid - 1, n_valid)", "n = n_valid",
-             (f"{POLICY}::test_h_step_target_at_episode_ends", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+             (H_STEP_TARGET_AT_EPISODE_ENDS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("bootstrap_always_gamma_h", "lerobot_gralp/critics.py",
              "y = r_h + bootstrap * discount ** n.to(rewards.dtype) * v_next",
              "y = r_h + bootstrap * discount ** horizon * v_next",
-             (f"{POLICY}::test_h_step_target_at_episode_ends", f"{METHOD}::test_stage2_loss_is_the_papers_equations")),
+             (H_STEP_TARGET_AT_EPISODE_ENDS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("cem_returns_the_planner_mean", "lerobot_gralp/cem.py",
              "best_z = torch.where(improved.unsqueeze(-1), elites[:, 0], best_z)", "best_z = best_z",
-             (f"{METHOD}::test_cem_returns_its_best_candidate",
-              f"{METHOD}::test_acting_decodes_the_cem_latent_or_the_planner_mean")),
+             (CEM_RETURNS_ITS_BEST_CANDIDATE,
+              ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN)),
     Mutation("acting_ignores_cems_latent", "lerobot_gralp/modeling_gralp.py",
              "            z, _ = cem_refine(", "            z, _ = mean, cem_refine(",
-             (f"{METHOD}::test_acting_decodes_the_cem_latent_or_the_planner_mean",)),
+             (ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN,)),
     Mutation("use_cem_ignored", "lerobot_gralp/modeling_gralp.py", "        if c.use_cem:\n", "        if True:\n",
-             (f"{METHOD}::test_acting_decodes_the_cem_latent_or_the_planner_mean",)),
+             (ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN,)),
     Mutation("cem_first_round_without_floor", "lerobot_gralp/cem.py",
              "    std = std.clamp(min=min_std)  # the planner's std", "    std = std  # the planner's std",
-             (f"{METHOD}::test_cem_first_round_uses_the_std_floor",)),
+             (CEM_FIRST_ROUND_USES_THE_STD_FLOOR,)),
     Mutation("ddim_ignores_z", "lerobot_gralp/cdae.py",
              "eps = self.denoiser(x, k.expand(n * m).to(state.device), state, z, keep)",
              "eps = self.denoiser(x, k.expand(n * m).to(state.device), state, torch.zeros_like(z), keep)",
-             (f"{METHOD}::test_decode_is_ddim_of_the_denoiser_given_s_and_z",)),
+             (DECODE_IS_DDIM_OF_THE_DENOISER_GIVEN_S_AND_Z,)),
     Mutation("zforce_unmasked", "lerobot_gralp/cdae.py",
              "v = v * (~action_is_pad).unsqueeze(-1).to(v.dtype)", "v = v",
-             (f"{METHOD}::test_zforce_ignores_padded_steps",)),
+             (ZFORCE_IGNORES_PADDED_STEPS,)),
     Mutation("use_zforce_ignored", "lerobot_gralp/modeling_gralp.py",
              "if c.use_zforce and c.zforce_weight > 0 and torch.is_grad_enabled():", "if False:",
-             (f"{METHOD}::test_stage1_loss_is_diffusion_plus_kl_plus_zforce",)),
+             (STAGE1_LOSS_IS_DIFFUSION_PLUS_KL_PLUS_ZFORCE,)),
     Mutation("previous_skill_is_the_cem_latent", "lerobot_gralp/modeling_gralp.py",
              "if len(self._executed) == self.config.horizon:", "if False:",
-             (f"{POLICY}::test_previous_skill_is_the_posterior_of_the_executed_chunk",)),
+             (PREVIOUS_SKILL,)),
     Mutation("use_cql_ignored", "lerobot_gralp/modeling_gralp.py",
              "if c.use_cql and c.cql_alpha > 0:", "if c.cql_alpha > 0:",
-             (f"{METHOD}::test_stage2_loss_is_the_papers_equations",)),
+             (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
     Mutation("horizon_one_gets_two_frames_of_history", "lerobot_gralp/configuration_gralp.py",
-             "return (self.planner_context - 1) * self.horizon", "return (self.planner_context - 1) * max(self.horizon, 2)",
-             (f"{METHOD}::test_horizon_one_plans_every_step_with_one_step_targets",)),
+             "return (self.planner_context - 1) * self.horizon",
+             "return (self.planner_context - 1) * max(self.horizon, 2)",
+             (HORIZON_ONE,)),
     Mutation("rtg_token_not_the_target", "lerobot_gralp/modeling_gralp.py",
              "plan = self.plan_over_window(w, z, rtg=y if c.use_rtg else None)",
              "plan = self.plan_over_window(w, z, rtg=torch.zeros_like(y) if c.use_rtg else None)",
-             (f"{METHOD}::test_rtg_token_is_the_target_in_training_and_v_when_acting",)),
+             (RTG_TOKEN,)),
     Mutation("rtg_token_not_v_when_acting", "lerobot_gralp/modeling_gralp.py",
              'ctx["rtg"][:, -1] = self.critic.v(state)', 'ctx["rtg"][:, -1] = 0.0',
-             (f"{METHOD}::test_rtg_token_is_the_target_in_training_and_v_when_acting",)),
+             (RTG_TOKEN,)),
 ]
 
 COPIED = ("lerobot_gralp", "lerobot_policy_gralp", "tests", "pyproject.toml")

@@ -43,8 +43,8 @@ def settings_cell(row: dict) -> str:
     extra = [f"expectile {c['expectile']:g}"] if c["expectile"] != 0.7 else []
     extra += [f"{c['decode_starts']} starts"] if c["decode_starts"] != 1 else []
     extra += ["no CEM"] if not c["use_cem"] else []
-    return ", ".join([cql, f"V on {c['value_target']}", f"tau={c['target_update_tau']:g}", f"{row.get('clip', '?')} clip",
-                      *extra])
+    clip = f"{row.get('clip', '?')} clip"
+    return ", ".join([cql, f"V on {c['value_target']}", f"tau={c['target_update_tau']:g}", clip, *extra])
 
 
 def fmt(key: str, value: float) -> str:
@@ -65,7 +65,7 @@ def main() -> None:
     parser.add_argument("--keys", nargs="+", default=list(DEFAULT_KEYS))
     parser.add_argument("--per-seed", action="store_true")
     parser.add_argument("--settings", action="store_true",
-                        help="add a column with each variant's GralpConfig overrides (the sweep's --base and --variant)")
+                        help="add a column with each run's critic settings (estimator, alpha, T, V target, tau, clip)")
     args = parser.parse_args()
     rows = load_rows(args.folders)
     if not rows:

@@ -347,7 +347,8 @@ def main() -> None:
     results = Path(args.results) if args.results else None
     if results:
         results.mkdir(parents=True, exist_ok=True)
-    data_id = f"{args.repo_id}|{Path(args.root).resolve()}|{args.eval_split}|{args.batch_size}|{torch.get_num_threads()}"
+    data_id = "|".join(str(x) for x in (args.repo_id, Path(args.root).resolve(), args.eval_split, args.batch_size,
+                                         torch.get_num_threads()))
     cache, rows = Stage1Cache(args.stage1_cache, data_id), []
     for seed in args.seeds:
         for name, spec in variants:

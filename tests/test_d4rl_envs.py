@@ -391,21 +391,28 @@ def test_score_file_from_eval_info(tmp_path):
     assert scores.main([str(tmp_path / "nowhere"), "--env", "pen"]) == 2
 
 
-def test_gralp_eval_writes_eval_info_video_and_d4rl_score(tmp_path):
-    """The real console script: LeRobot's eval with the adroit config (from the yaml), 2 episodes, batch 2."""
-    out = tmp_path / "eval"
-    cmd = [str(BIN / "gralp-eval"), f"--config_path={REPO_ROOT / 'configs/env/adroit_pen.yaml'}",
-           "--policy.type=gralp", "--policy.device=cpu", "--env.episode_length=8", "--env.render_width=48",
-           "--env.render_height=48", "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={out}"]
+def _gralp_eval_untrained(yaml_name: str, out: Path, episode_length: int, size: int):
+    """Run the real ``gralp-eval`` console script with an env yaml and an untrained GRALP, 2 episodes in a batch
+    of 2; returns (stdout, eval_info.json, d4rl_score.json, per-episode returns from eval_info)."""
+    cmd = [str(BIN / "gralp-eval"), f"--config_path={REPO_ROOT / 'configs' / 'env' / yaml_name}",
+           "--policy.type=gralp", "--policy.device=cpu", f"--env.episode_length={episode_length}",
+           f"--env.render_width={size}", f"--env.render_height={size}", "--eval.n_episodes=2", "--eval.batch_size=2",
+           f"--output_dir={out}"]
     proc = subprocess.run(cmd, env=subprocess_env(), capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     info = json.loads((out / "eval_info.json").read_text())
     score = json.loads((out / "d4rl_score.json").read_text())
-    returns = info["per_task"][0]["metrics"]["sum_rewards"]
+    return proc.stdout, info, score, info["per_task"][0]["metrics"]["sum_rewards"]
+
+
+def test_gralp_eval_writes_eval_info_video_and_d4rl_score(tmp_path):
+    """The real console script: LeRobot's eval with the adroit config (from the yaml), 2 episodes, batch 2."""
+    out = tmp_path / "eval"
+    stdout, info, score, returns = _gralp_eval_untrained("adroit_pen.yaml", out, episode_length=8, size=48)
     assert score["env"] == "pen" and score["n_episodes"] == 2
     assert [e["return"] for e in score["per_episode"]] == pytest.approx(returns)
     assert score["normalized_score"] == pytest.approx(float(np.mean(scores.normalized_score("pen", returns))))
-    assert "D4RL pen: normalized score" in proc.stdout
+    assert "D4RL pen: normalized score" in stdout
     videos = list((out / "videos").rglob("*.mp4"))
     assert len(videos) == 2 and all(v.stat().st_size > 0 for v in videos)
 
@@ -414,14 +421,7 @@ def test_gralp_eval_on_kitchen_scores_subtasks(tmp_path):
     """The real console script with the kitchen config (from the yaml), 2 episodes, batch 2: the return of an
     episode is its number of completed subtasks, and d4rl_score.json scores it as 100 * subtasks / 4."""
     out = tmp_path / "eval"
-    cmd = [str(BIN / "gralp-eval"), f"--config_path={REPO_ROOT / 'configs/env/kitchen.yaml'}",
-           "--policy.type=gralp", "--policy.device=cpu", "--env.episode_length=6", "--env.render_width=32",
-           "--env.render_height=32", "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={out}"]
-    proc = subprocess.run(cmd, env=subprocess_env(), capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    info = json.loads((out / "eval_info.json").read_text())
-    score = json.loads((out / "d4rl_score.json").read_text())
-    returns = info["per_task"][0]["metrics"]["sum_rewards"]
+    stdout, info, score, returns = _gralp_eval_untrained("kitchen.yaml", out, episode_length=6, size=32)
     assert len(returns) == 2 and all(r == int(r) and 0 <= r <= 4 for r in returns)  # subtasks, counted once each
     assert (score["env"], score["suite"], score["n_episodes"]) == ("kitchen", "kitchen", 2)
     assert [e["return"] for e in score["per_episode"]] == returns
@@ -430,9 +430,10 @@ def test_gralp_eval_on_kitchen_scores_subtasks(tmp_path):
     assert [e["normalized_score"] for e in score["per_episode"]] == pytest.approx([25.0 * r for r in returns])
     assert score["mean_subtasks_completed"] == pytest.approx(float(np.mean(returns)))
     assert score["normalized_score"] == pytest.approx(25.0 * float(np.mean(returns)))
-    assert scores.summary_line(score) in proc.stdout
-    assert "D4RL kitchen: normalized score" in proc.stdout and "/ 4 subtasks" in proc.stdout
+    assert scores.summary_line(score) in stdout
+    assert "D4RL kitchen: normalized score" in stdout and "/ 4 subtasks" in stdout
     assert len(list((out / "videos").rglob("*.mp4"))) == 2
+
 
 @pytest.mark.slow
 def test_async_vector_env_matches_sync():

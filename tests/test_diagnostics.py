@@ -69,7 +69,8 @@ def test_held_out_episodes_from_the_training_record():
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    """A tiny GRALP trained 4 steps on synthetic data, saved as lerobot-train saves it, with 2 of 8 episodes held out."""
+    """A tiny GRALP trained 4 steps on synthetic data, saved as lerobot-train saves it, with 2 of 8 episodes held
+    out."""
     from lerobot.configs.default import DatasetConfig
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata

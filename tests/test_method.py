@@ -1,33 +1,64 @@
 """GRALP's math against values worked out by hand on tiny inputs: each loss, each mechanism, each Table-2 switch.
 
 These tests are written so that an error in the method makes one of them fail. Each change below was made
-to the code on purpose and this module (or the test named) failed; ``scripts/check_mutations.py`` makes
-every change again in a scratch copy of the repository and checks that the named test fails.
+to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
+change again in a scratch copy of the repository and checks that its tests fail (30 of 30 caught).
+``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
-| change to the code | caught by |
-|---|---|
-| CQL gap set to 0 (``conservative_gap`` returns zeros, or the wiring drops it) | ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations`` |
-| the hinge estimator lets its gradient reach Q(s, z_D) | ``test_conservative_gap_values_and_gradients`` |
-| expectile replaced by plain MSE | ``test_expectile_loss_weights_the_two_sides``, ``test_stage2_loss_is_the_papers_equations`` |
-| ``q_min`` takes the max of Q1 and Q2 | ``test_q_min_is_the_elementwise_minimum``, ``test_stage2_loss_is_the_papers_equations`` |
-| AWR weights all 1 | ``test_awr_weights_are_exp_advantage_over_temperature``, ``test_stage2_loss_is_the_papers_equations`` |
-| the planner's causal mask removed | ``test_planner_is_causal_and_ignores_padded_tokens`` |
-| the KL term set to 0 | ``test_kl_is_the_closed_form_gaussian_kl``, ``test_only_the_kl_trains_the_prior`` |
-| state dropout disabled | ``test_state_dropout_masks_the_decoders_state`` |
-| Polyak's rate reversed | ``test_polyak_moves_the_target_by_tau`` |
-| a terminal segment that bootstraps | ``test_h_step_target_at_episode_ends`` (test_policy.py), ``test_stage2_loss_is_the_papers_equations`` |
-| a time-out that is not cut one step short | ``test_h_step_target_at_episode_ends`` (test_policy.py), ``test_stage2_loss_is_the_papers_equations`` |
-| CEM returns the planner mean instead of its best candidate | ``test_cem_returns_its_best_candidate``, ``test_acting_decodes_the_cem_latent_or_the_planner_mean`` |
-| CEM's first round without the ``cem_min_std`` floor | ``test_cem_first_round_uses_the_std_floor`` |
-| DDIM decoding that ignores z | ``test_decode_is_ddim_of_the_denoiser_given_s_and_z`` |
-| Z-force's projection not masked by ``action_is_pad`` | ``test_zforce_ignores_padded_steps`` |
-| the previous-skill token taken from the CEM latent | ``test_previous_skill_is_the_posterior_of_the_executed_chunk`` (test_policy.py) |
-| ``use_cql=false`` still adds the conservative term | ``test_stage2_loss_is_the_papers_equations`` |
-| ``use_cem=false`` still runs CEM | ``test_acting_decodes_the_cem_latent_or_the_planner_mean`` |
-| ``use_zforce=true`` adds no Z-force term | ``test_stage1_loss_is_diffusion_plus_kl_plus_zforce`` |
-| ``use_state_dropout`` ignored | ``test_state_dropout_masks_the_decoders_state`` |
-| ``horizon=1`` not one-step | ``test_horizon_one_plans_every_step_with_one_step_targets`` |
-| ``use_rtg=true``: the RTG token not fed the target / V(s) | ``test_rtg_token_is_the_target_in_training_and_v_when_acting`` |
+Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
+
+- ``cql_gap_zero``, the CQL gap set to 0: ``test_conservative_gap_values_and_gradients``,
+  ``test_stage2_loss_is_the_papers_equations``
+- ``cql_gap_dropped_in_wiring``, the stage-2 loss drops the CQL gap: ``test_stage2_loss_is_the_papers_equations``
+- ``hinge_pushes_the_data_latent``, the hinge estimator lets its gradient reach Q(s, z_D):
+  ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations``
+- ``expectile_is_mse``, expectile replaced by plain MSE: ``test_expectile_loss_weights_the_two_sides``,
+  ``test_stage2_loss_is_the_papers_equations``
+- ``q_min_is_max``, ``q_min`` takes the max of Q1 and Q2: ``test_q_min_is_the_elementwise_minimum``,
+  ``test_stage2_loss_is_the_papers_equations``
+- ``q_target_from_the_online_critic``, V and the advantages read the online critic instead of the target:
+  ``test_stage2_loss_is_the_papers_equations``
+- ``awr_weights_one``, AWR weights all 1: ``test_awr_weights_are_exp_advantage_over_temperature``,
+  ``test_stage2_loss_is_the_papers_equations``
+- ``advantage_sign_flipped``, the advantage's sign flipped: ``test_stage2_loss_is_the_papers_equations``
+- ``causal_mask_removed``, the planner's causal mask removed: ``test_planner_is_causal_and_ignores_padded_tokens``
+- ``kl_zero``, the KL term set to 0: ``test_kl_is_the_closed_form_gaussian_kl``,
+  ``test_only_the_kl_trains_the_prior``
+- ``kl_dropped_in_wiring``, the stage-1 loss drops the KL: ``test_only_the_kl_trains_the_prior``
+- ``state_dropout_disabled``, state dropout disabled: ``test_state_dropout_masks_the_decoders_state``
+- ``use_state_dropout_ignored``, ``use_state_dropout=false`` ignored:
+  ``test_state_dropout_masks_the_decoders_state``
+- ``dropped_state_reaches_the_decoder``, a dropped state still reaches the decoder:
+  ``test_state_dropout_masks_the_decoders_state``
+- ``polyak_reversed``, Polyak's rate reversed: ``test_polyak_moves_the_target_by_tau``,
+  ``test_polyak_update_moves_target_only_in_stage2`` (test_policy.py)
+- ``terminal_bootstraps``, a terminal segment that bootstraps: ``test_h_step_target_at_episode_ends``
+  (test_policy.py), ``test_stage2_loss_is_the_papers_equations``
+- ``timeout_not_cut``, a time-out that is not cut one step short: ``test_h_step_target_at_episode_ends``
+  (test_policy.py), ``test_stage2_loss_is_the_papers_equations``
+- ``bootstrap_always_gamma_h``, the bootstrap discounted by gamma^H even where the segment is cut:
+  ``test_h_step_target_at_episode_ends`` (test_policy.py), ``test_stage2_loss_is_the_papers_equations``
+- ``cem_returns_the_planner_mean``, CEM returns the planner mean instead of its best candidate:
+  ``test_cem_returns_its_best_candidate``, ``test_acting_decodes_the_cem_latent_or_the_planner_mean``
+- ``acting_ignores_cems_latent``, acting decodes the planner mean although CEM ran:
+  ``test_acting_decodes_the_cem_latent_or_the_planner_mean``
+- ``use_cem_ignored``, ``use_cem=false`` still runs CEM: ``test_acting_decodes_the_cem_latent_or_the_planner_mean``
+- ``cem_first_round_without_floor``, CEM's first round without the ``cem_min_std`` floor:
+  ``test_cem_first_round_uses_the_std_floor``
+- ``ddim_ignores_z``, DDIM decoding that ignores z: ``test_decode_is_ddim_of_the_denoiser_given_s_and_z``
+- ``zforce_unmasked``, Z-force's projection not masked by ``action_is_pad``: ``test_zforce_ignores_padded_steps``
+- ``use_zforce_ignored``, ``use_zforce=true`` adds no Z-force term:
+  ``test_stage1_loss_is_diffusion_plus_kl_plus_zforce``
+- ``previous_skill_is_the_cem_latent``, the planner's previous-skill token taken from the CEM latent:
+  ``test_previous_skill_is_the_posterior_of_the_executed_chunk`` (test_policy.py)
+- ``use_cql_ignored``, ``use_cql=false`` still adds the conservative term:
+  ``test_stage2_loss_is_the_papers_equations``
+- ``horizon_one_gets_two_frames_of_history``, ``horizon=1`` windows not one step per segment:
+  ``test_horizon_one_plans_every_step_with_one_step_targets``
+- ``rtg_token_not_the_target``, ``use_rtg=true``: the training RTG token is not the target y:
+  ``test_rtg_token_is_the_target_in_training_and_v_when_acting``
+- ``rtg_token_not_v_when_acting``, ``use_rtg=true``: the acting RTG token is not V(s):
+  ``test_rtg_token_is_the_target_in_training_and_v_when_acting``
 """
 
 from __future__ import annotations
@@ -115,7 +146,8 @@ def test_q_min_is_the_elementwise_minimum():
 def test_critic_paths_have_critic_layers_linear_layers_and_share_the_first():
     critic = LatentCritic(state_dim=3, latent_dim=2, hidden_dim=8, num_layers=3)
     linears = {name: sum(isinstance(m, nn.Linear) for m in module.modules())
-               for name, module in (("trunk", critic.trunk), ("q1", critic.q1), ("q2", critic.q2), ("v", critic.v_head))}
+               for name, module in (("trunk", critic.trunk), ("q1", critic.q1), ("q2", critic.q2),
+                                    ("v", critic.v_head))}
     assert linears == {"trunk": 1, "q1": 2, "q2": 2, "v": 2}  # 3 linear layers from s to each output
 
 
@@ -401,7 +433,8 @@ def test_acting_decodes_the_cem_latent_or_the_planner_mean(monkeypatch, use_cem)
     monkeypatch.setattr(policy.cdae, "decode", lambda s, z, **k: decoded.append(z) or original(s, z, **k))
     planned = []
     original_planner = policy.planner.forward
-    monkeypatch.setattr(policy.planner, "forward", lambda *a, **k: planned.append(original_planner(*a, **k)) or planned[-1])
+    monkeypatch.setattr(policy.planner, "forward",
+                        lambda *a, **k: planned.append(original_planner(*a, **k)) or planned[-1])
     policy.predict_action_chunk(obs(b=2))
     mean = planned[0].mean[:, -1]
     if use_cem:
@@ -453,3 +486,20 @@ def test_rtg_token_is_the_target_in_training_and_v_when_acting(monkeypatch):
     state = torch.cat([o["observation.state"], o["observation.environment_state"]], -1)
     torch.testing.assert_close(seen[-1][:, -1], policy.critic.v(state))
     train_steps(policy, 1)  # and it trains end to end
+
+
+def test_every_mutation_is_listed_here():
+    import importlib.util
+    import sys
+
+    from conftest import REPO_ROOT
+
+    spec = importlib.util.spec_from_file_location("check_mutations", REPO_ROOT / "scripts" / "check_mutations.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["check_mutations"] = module
+    spec.loader.exec_module(module)
+    for mutation in module.MUTATIONS:
+        assert f"``{mutation.name}``" in __doc__, mutation.name
+        for test in mutation.tests:
+            assert f"``{test.split('::')[1]}``" in __doc__, test
+    assert __doc__.count("\n- ``") == len(module.MUTATIONS)

@@ -310,7 +310,8 @@ def test_lerobot_train_steps_below_the_two_stages_warn_at_start(caplog):
 
 
 def test_each_parameter_group_is_clipped_by_its_own_norm():
-    """A huge gradient in one group (the planner's) leaves another group's (the critic's) step as Adam alone takes it."""
+    """A huge gradient in one group (the planner's) leaves another group's (the critic's) step as Adam alone
+    would take it."""
     cfg = small_config(grad_clip_norm=1.0)
     preset = cfg.get_optimizer_preset()
     assert preset.grad_clip_norm == 0.0 and preset.group_clip_norm == 1.0  # lerobot-train's global clip is off
@@ -320,7 +321,8 @@ def test_each_parameter_group_is_clipped_by_its_own_norm():
     alone = torch.optim.Adam([reference], lr=preset.lr)
     for step in range(3):
         small.grad = torch.tensor([0.1, -0.2, 0.3]) * (step + 1)
-        big.grad = torch.tensor([50.0 * 10 ** step, 0.0, 0.0])  # a global clip would scale `small` differently each step
+        # a global clip would scale `small` by a different factor at each step
+        big.grad = torch.tensor([50.0 * 10 ** step, 0.0, 0.0])
         reference.grad = small.grad.clone()
         opt.step()
         alone.step()
