@@ -27,6 +27,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 METHOD = "tests/test_method.py"
 POLICY = "tests/test_policy.py"
+ZFORCE_ABLATION = f"{POLICY}::test_zforce_has_gradient_wrt_decoder_and_ablation_switches_it_off"
 ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN = f"{METHOD}::test_acting_decodes_the_cem_latent_or_the_planner_mean"
 AWR_WEIGHTS_ARE_EXP_ADVANTAGE_OVER_TEMPERATURE = f"{METHOD}::test_awr_weights_are_exp_advantage_over_temperature"
 CEM_FIRST_ROUND_USES_THE_STD_FLOOR = f"{METHOD}::test_cem_first_round_uses_the_std_floor"
@@ -139,6 +140,10 @@ MUTATIONS = [
     Mutation("use_zforce_ignored", "lerobot_gralp/modeling_gralp.py",
              "if c.use_zforce and c.zforce_weight > 0 and torch.is_grad_enabled():", "if False:",
              (STAGE1_LOSS_IS_DIFFUSION_PLUS_KL_PLUS_ZFORCE,)),
+    Mutation("use_zforce_false_ignored", "lerobot_gralp/modeling_gralp.py",
+             "if c.use_zforce and c.zforce_weight > 0 and torch.is_grad_enabled():",
+             "if c.zforce_weight > 0 and torch.is_grad_enabled():",
+             (ZFORCE_ABLATION,)),
     Mutation("previous_skill_is_the_cem_latent", "lerobot_gralp/modeling_gralp.py",
              "if len(self._executed) == self.config.horizon:", "if False:",
              (PREVIOUS_SKILL,)),

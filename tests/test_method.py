@@ -2,7 +2,7 @@
 
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
-change again in a scratch copy of the repository and checks that its tests fail (30 of 30 caught).
+change again in a scratch copy of the repository and checks that its tests fail (31 of 31 caught).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
@@ -49,6 +49,8 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``zforce_unmasked``, Z-force's projection not masked by ``action_is_pad``: ``test_zforce_ignores_padded_steps``
 - ``use_zforce_ignored``, ``use_zforce=true`` adds no Z-force term:
   ``test_stage1_loss_is_diffusion_plus_kl_plus_zforce``
+- ``use_zforce_false_ignored``, ``use_zforce=false`` still adds the Z-force term:
+  ``test_zforce_has_gradient_wrt_decoder_and_ablation_switches_it_off`` (test_policy.py)
 - ``previous_skill_is_the_cem_latent``, the planner's previous-skill token taken from the CEM latent:
   ``test_previous_skill_is_the_posterior_of_the_executed_chunk`` (test_policy.py)
 - ``use_cql_ignored``, ``use_cql=false`` still adds the conservative term:
