@@ -4,6 +4,7 @@
     python scripts/results_table.py results/test_lift_clean results/test_lift_mixed        # one row per variant
     python scripts/results_table.py results/critic2_lift_scripted --per-seed                 # one row per run
     python scripts/results_table.py results/critic2_lift_scripted --keys success q_bias_mean
+    python scripts/results_table.py results/critic_lift_clean results/critic2_lift_scripted --settings  # + "run"
 
 Per variant (the default), each column is the mean +- std over the variant's training seeds followed by the
 per-seed values in brackets; success is in percent of the evaluated episodes, with their split (validation or
@@ -21,6 +22,7 @@ import numpy as np
 DEFAULT_KEYS = ("success", "q_data_mean", "q_data_max", "mc_return_max", "q_bias_mean", "q_mc_spearman",
                 "q_offsupport_minus_data", "decode_mse_posterior", "decode_mse_shuffled")
 PERCENT = {"success"}
+WHOLE = {"mean_len", "train_s_stage1", "train_s_stage2", "eval_s"}  # steps and seconds
 
 
 def load_rows(folders: list[str]) -> list[dict]:
@@ -48,7 +50,9 @@ def settings_cell(row: dict) -> str:
 
 
 def fmt(key: str, value: float) -> str:
-    return f"{100 * value:.0f}%" if key in PERCENT else f"{value:.2f}"
+    if key in PERCENT:
+        return f"{100 * value:.0f}%"
+    return f"{value:.0f}" if key in WHOLE else f"{value:.2f}"
 
 
 def episodes_cell(rows: list[dict]) -> str:
@@ -71,17 +75,20 @@ def main() -> None:
     if not rows:
         raise SystemExit(f"no runs in {args.folders}")
     keys = [k for k in args.keys if any(isinstance(r.get(k), float) for r in rows)]
-    head = ["data", "variant", *(["settings"] if args.settings else []), "seeds", "episodes", *keys]
+    by_folder = len(args.folders) > 1  # several folders: say which one each row comes from
+    head = [*(["run"] if by_folder else []), "data", "variant", *(["settings"] if args.settings else []),
+            "seeds", "episodes", *keys]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     groups: dict[tuple[str, str], list[dict]] = {}
     for row in rows:
+        key = (row["_folder"], row["_data"], row["variant"], row["_settings"])
         if args.per_seed:
-            groups[(row["_data"], row["variant"], row["_settings"], row["seed"])] = [row]
+            groups[(*key, row["seed"])] = [row]
         else:
-            groups.setdefault((row["_data"], row["variant"], row["_settings"]), []).append(row)
+            groups.setdefault(key, []).append(row)
     for key, group in groups.items():
-        cells = [key[0], key[1], *([key[2]] if args.settings else []),
+        cells = [*([key[0]] if by_folder else []), key[1], key[2], *([key[3]] if args.settings else []),
                  ",".join(str(r["seed"]) for r in group), episodes_cell(group)]
         for k in keys:
             vals = [r[k] for r in group if isinstance(r.get(k), float) and r[k] == r[k]]

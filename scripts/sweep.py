@@ -42,7 +42,7 @@ import copy
 import json
 import subprocess
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +69,7 @@ def train(name: str, policy, pre, windows, args, data_gen: torch.Generator, step
     """Training steps ``steps`` as lerobot-train runs them (forward, backward, LeRobot's global clip if the preset
     asks for one, the preset's optimizer step, update()); returns the mean of each logged value over the last
     ``--log-every`` steps and the seconds taken."""
-    preset = policy.config.get_optimizer_preset()
+    preset = optimizer_preset(policy.config, args)
     optimizer = preset.build(policy.get_optim_params())
     start = time.perf_counter()
     policy.train()
@@ -91,6 +91,15 @@ def train(name: str, policy, pre, windows, args, data_gen: torch.Generator, step
             if step + 1 < steps.stop:
                 recent = {}
     return {k: float(np.mean(v)) for k, v in recent.items()}, time.perf_counter() - start
+
+
+def optimizer_preset(cfg, args):
+    """GRALP's preset (per-group clip), or with ``--global-clip`` LeRobot's clip over all parameters at once,
+    as GRALP trained before lerobot_gralp/optim.py (to reproduce those runs)."""
+    preset = cfg.get_optimizer_preset()
+    if args.global_clip:
+        preset = replace(preset, grad_clip_norm=cfg.grad_clip_norm, group_clip_norm=0.0)
+    return preset
 
 
 class Stage1Cache:
@@ -207,11 +216,13 @@ def run_variant(name: str, overrides: dict, seed: int, args, meta, cache: Stage1
         policy.set_acting(**{**trained, **acting})
         row = {"variant": f"{name}+{acting_name}" if acting_name else name, "seed": seed,
                "overrides": overrides, "acting": acting, "config": {k: getattr(cfg, k) for k in RECORDED_FIELDS},
-               "clip": "global" if cfg.get_optimizer_preset().grad_clip_norm > 0 else "per-group",
+               "clip": "global" if optimizer_preset(cfg, args).grad_clip_norm > 0 else "per-group",
                "stage1": cfg.stage1_steps, "stage2": cfg.stage2_steps,
                "train_s_stage1": train_s["stage1"], "train_s_stage2": train_s["stage2"],
                "threads": torch.get_num_threads(), "held_out_episodes": held_out}
-        row.update(diagnostics.health_report(policy, pre, windows, frames, returns, terminal, seed=args.diag_seed))
+        if held_out:  # the health report is of held-out episodes only (--eval-split 0 holds none out)
+            row.update(diagnostics.health_report(policy, pre, windows, frames, returns, terminal,
+                                                 seed=args.diag_seed))
         row.update({f"train_{k}": v for k, v in last.items() if k != "stage"})
         if args.eval_episodes > 0:
             row.update(evaluate(policy, pre, post, args))
@@ -314,6 +325,9 @@ def main() -> None:
                         help="share of each task's episodes held out of training, LeRobot's rule "
                              f"(default {protocol.EVAL_SPLIT}); the health report uses them")
     parser.add_argument("--diag-seed", type=int, default=0, help="seed of the health report's samples")
+    parser.add_argument("--global-clip", action="store_true",
+                        help="clip the gradient norm over all parameters at once (LeRobot's clip, GRALP's before "
+                             "lerobot_gralp/optim.py) instead of per parameter group")
     parser.add_argument("--log-every", type=int, default=250)
     parser.add_argument("--log-keys", nargs="*", default=["diffusion_loss", "kl", "td_loss", "cql_gap", "q_mean",
                                                           "target_mean", "planner_loss", "grad_norm_critic",
@@ -336,7 +350,7 @@ def main() -> None:
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
     split = protocol.split_episodes(list(meta.episodes["tasks"]), args.eval_split)
     if not split[1]:
-        parser.error("--eval-split 0 holds no episode out: the health report needs held-out episodes")
+        print(f"--eval-split {args.eval_split} holds no episode out: no health report (it is of held-out episodes)")
     print(f"{args.repo_id}: training on {len(split[0])} episodes, {len(split[1])} held out {split[1]}", flush=True)
     acting = [v.split("=", 1) for v in args.acting]
     args.acting = [["", {}]] + [[name, json.loads(spec)] for name, spec in acting]
