@@ -67,9 +67,10 @@ class GralpConfig(PreTrainedConfig):
         decode_starts: number M of fixed N(0, I) starting points whose deterministic DDIM decodes are averaged
             into one chunk (ours; the paper only asks for a deterministic decode). 1 (default) decodes from a
             single fixed draw. Where z does not pin the chunk down (noisy data), one draw adds the same
-            offset to every chunk; averaging M chains shrinks it, at M times the decode cost. On noisy or
-            mixed-quality data use 32 (measured in docs/method.md); it can be changed at evaluation time
-            (``lerobot-eval --policy.decode_starts=32``) as the starts are fixed draws, not weights.
+            offset to every chunk; averaging M chains shrinks it, at M times the decode cost (measured in
+            docs/method.md: a closer decode of noisy data, no measured gain in success). It can be changed at
+            evaluation time (``lerobot-eval --policy.decode_starts=32``) as the starts are fixed draws, not
+            weights.
         beta_schedule: ``diffusers`` beta schedule name. Authors' code: cosine
             (``squaredcos_cap_v2``).
         state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3). The paper gives

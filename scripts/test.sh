@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Run the test suite in the project venv (created and installed on first use).
-#   scripts/test.sh                 default suite (fast tests, about 4 minutes on 2 CPU cores)
+#   scripts/test.sh                 default suite (fast tests, about 6 minutes on 2 CPU cores)
 #   scripts/test.sh -m slow         the slow end-to-end tests (about 2 minutes)
 #   scripts/test.sh -m ""           everything
 # Extra arguments go to pytest. Exits non-zero when no test was collected.
