@@ -3,7 +3,7 @@
 # (both stages, 10% of the episodes held out) -> lerobot-eval in RoboSuite on test seeds -> gralp-diagnose
 # on the held-out episodes. Creates/reuses the project venv first.
 #
-#   scripts/quickstart.sh                   Lift, sized for a 2-core laptop CPU (19 minutes measured, see README)
+#   scripts/quickstart.sh                   Lift, sized for a 2-core laptop CPU (17 minutes measured, see README)
 #   scripts/quickstart.sh --task PickPlaceCan
 #   scripts/quickstart.sh --long            4x the training steps
 #   scripts/quickstart.sh --out DIR         where data, checkpoints and eval results go (default runs/quickstart)
