@@ -9,6 +9,8 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 
 - ``cql_gap_zero``, the CQL gap set to 0: ``test_conservative_gap_values_and_gradients``,
   ``test_stage2_loss_is_the_papers_equations``
+- ``soft_maximum_gap_zero``, the default estimator's (the soft maximum's) gap set to 0:
+  ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations``
 - ``cql_gap_dropped_in_wiring``, the stage-2 loss drops the CQL gap: ``test_stage2_loss_is_the_papers_equations``
 - ``hinge_pushes_the_data_latent``, the hinge estimator lets its gradient reach Q(s, z_D):
   ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations``
