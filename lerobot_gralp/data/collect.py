@@ -1,11 +1,14 @@
 """``gralp-collect robosuite``: scripted RoboSuite demonstrations straight into a LeRobotDataset.
 
     gralp-collect robosuite --task Lift --episodes 50 --repo-id local/lift-scripted --root OUT \\
-        [--seed 0] [--noise STD] [--keep-failures] [--images] [--raw-hdf5 DEMO.hdf5] [--horizon H] [--dense-reward]
+        [--seed 0] [--noise STD] [--keep-failures] [--varied] [--images] [--raw-hdf5 DEMO.hdf5] [--horizon H]
+        [--dense-reward]
 
 The experts (:mod:`lerobot_gralp.data.scripted`) act through the same gym env that ``lerobot-eval`` uses
 (:class:`lerobot_gralp.envs.robosuite_env.RobosuiteGymEnv`), so observation layout, action scaling, reward and
-success detection are shared with evaluation. Attempt ``i`` is seeded with ``seed + i``. ``--episodes N``
+success detection are shared with evaluation. ``--varied`` draws a style per episode (two strategies, speed,
+hover height, pauses: :mod:`lerobot_gralp.data.scripted`), recorded per episode in ``meta/gralp.json``
+(``stats.styles``). Attempt ``i`` is seeded with ``seed + i``. ``--episodes N``
 is the number of episodes written: failed attempts are dropped and retried with the next seed (at most
 ``--max-attempts`` attempts, default 10 N), unless ``--keep-failures`` keeps every attempt (then exactly N
 attempts are made). Episodes end at success (``next.done`` True) or at the horizon (``next.done`` False);
@@ -54,6 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the first attempt (attempt i: seed + i)")
     parser.add_argument("--noise", type=float, default=0.0, metavar="STD",
                         help="std of Gaussian noise on the 6 arm action dims (default 0: clean expert)")
+    parser.add_argument("--varied", action="store_true",
+                        help="demos that look like several operators: per episode one of two strategies (from above, "
+                             "or via a waypoint beside the object with the gripper turned), a random speed and hover "
+                             "height, and short pauses")
     parser.add_argument("--keep-failures", action="store_true",
                         help="keep unsuccessful episodes (default: only successes are written)")
     parser.add_argument("--max-attempts", type=int, default=None,
@@ -84,6 +91,7 @@ class CollectionStats:
     seconds: float = 0.0
     seeds: list[int] = field(default_factory=list)  # of the written episodes
     success: list[bool] = field(default_factory=list)  # of the written episodes
+    styles: list[dict] = field(default_factory=list)  # of the written episodes, with --varied
 
     @property
     def success_rate(self) -> float:
@@ -213,6 +221,8 @@ def collect_episodes(
         kept += 1
         stats.seeds.append(attempt_seed)
         stats.success.append(bool(success))
+        if expert.varied:
+            stats.styles.append(expert.style.to_dict())
         yield rc.build_episode(
             rollout["observations"], rollout["actions"], rollout["rewards"], rollout["successes"],
             terminal=success, task=task_text, source_id=f"seed {attempt_seed}",
@@ -253,7 +263,7 @@ def run(args: argparse.Namespace) -> DatasetSummary:
         raw_env_wrapper=recorder.wrap if recorder else None,
     )
     _ = env.robosuite_env  # build the simulator now, so the speed reported is the collection speed
-    expert = make_expert(task, noise=args.noise)
+    expert = make_expert(task, noise=args.noise, varied=getattr(args, "varied", False))
     stats = CollectionStats(task=task)
     raw_tmp = raw_path.parent / f".{raw_path.name}.partial-{os.getpid()}" if raw_path else None
 
@@ -280,6 +290,7 @@ def run(args: argparse.Namespace) -> DatasetSummary:
         "control_freq": env.control_freq,
         "horizon": horizon,
         "noise": args.noise,
+        "varied": bool(getattr(args, "varied", False)),
         "dense_reward": bool(args.dense_reward),
         "keep_failures": bool(args.keep_failures),
         "raw_hdf5": str(raw_path) if raw_path else None,

@@ -15,12 +15,22 @@ needs the gripper away from the can).
 Experts read the *raw* RoboSuite observation of the gym env (``RobosuiteGymEnv.raw_observation``), which is
 computed from the same state as the policy observation, and act through the same env wrapper as the
 policies they teach. ``noise`` adds Gaussian noise to the 6 arm dimensions (the "mixed quality" data).
+
+``varied=True`` makes demonstrations that look like several human operators rather than one script
+(``gralp-collect --varied``): each episode draws a :class:`Style` from the expert's random stream,
+
+* a strategy: ``top`` (straight above the object, grasp at the starting heading, as the clean script) or
+  ``side`` (first to a waypoint 8-10 cm beside the object, to its left or right, then above it, and grasp with
+  the gripper turned a quarter turn), so at the same state the data hold distinct, multi-modal actions;
+* a speed (the position gain scaled by 0.5-1.0) and a hover height;
+* short pauses: with probability 3% per step the arm holds still for 3-8 steps (gripper unchanged).
 """
 
 from __future__ import annotations
 
 import abc
 from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -62,23 +72,61 @@ def _down_at_yaw(yaw: float) -> np.ndarray:
     return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
 
 
+@dataclass(frozen=True)
+class Style:
+    """How one demonstration moves (``varied`` experts draw one per episode; the default is the clean script)."""
+
+    strategy: str = "top"  # "top": straight above the object; "side": via a waypoint beside it, gripper turned
+    speed: float = 1.0  # scale of the position gain
+    hover: float | None = None  # height above the object before descending (None: the expert's HOVER)
+    via_y: float = 0.0  # "side": the waypoint's offset from the object along world y (m)
+    yaw_offset: float = 0.0  # grasp heading relative to the starting heading (rad)
+    pause_prob: float = 0.0  # chance per step of starting a pause
+    pause_steps: tuple[int, int] = (3, 8)  # length of a pause, inclusive range
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def draw_style(rng: np.random.Generator, hover_range: tuple[float, float]) -> Style:
+    """A varied demonstration's style (see the module docstring), from ``rng`` only."""
+    strategy = "side" if rng.random() < 0.5 else "top"
+    speed = float(rng.uniform(0.5, 1.0))
+    hover = float(rng.uniform(*hover_range))
+    if strategy == "top":
+        return Style("top", speed, hover, pause_prob=0.03)
+    via_y = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.10))
+    return Style("side", speed, hover, via_y=via_y, yaw_offset=np.pi / 2, pause_prob=0.03)
+
+
 class ScriptedExpert(abc.ABC):
     """A phase state machine; :meth:`act` maps (raw RoboSuite obs, RoboSuite env) to a 7-dim action."""
 
     #: phases in order; the expert moves through them monotonically
     phases: tuple[str, ...] = ()
+    #: height above the object before descending, and the range a varied style draws it from
+    HOVER: float = 0.08
+    HOVER_RANGE: tuple[float, float] = (0.06, 0.12)
+    #: the object position key in the raw RoboSuite observation
+    OBJECT_KEY: str = ""
 
-    def __init__(self, noise: float = 0.0, rng: np.random.Generator | None = None):
+    def __init__(self, noise: float = 0.0, rng: np.random.Generator | None = None, varied: bool = False):
         self.noise = float(noise)
+        self.varied = bool(varied)
         self.rng = rng if rng is not None else np.random.default_rng()
         self.reset()
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
         if rng is not None:
             self.rng = rng
-        self.phase = self.phases[0]
+        self.style = draw_style(self.rng, self.HOVER_RANGE) if self.varied else Style()
+        self.hover = self.HOVER if self.style.hover is None else self.style.hover
+        self.phase = "via" if self.style.strategy == "side" else self.phases[0]
         self._phase_steps = 0
+        self._pause_left = 0
+        self._last_gripper = OPEN
         self._target_rot: np.ndarray | None = None
+        self._via: np.ndarray | None = None
 
     def _advance(self, phase: str) -> None:
         self.phase, self._phase_steps = phase, 0
@@ -86,18 +134,36 @@ class ScriptedExpert(abc.ABC):
     def _move(self, obs: Mapping[str, np.ndarray], target: np.ndarray, gripper: float) -> np.ndarray:
         eef_pos = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         rot = _quat_xyzw_to_matrix(obs["robot0_eef_quat"])
-        if self._target_rot is None:  # keep the starting heading, pointing straight down
-            self._target_rot = _down_at_yaw(np.arctan2(rot[1, 0], rot[0, 0]))
+        if self._target_rot is None:  # keep the starting heading (+ the style's turn), pointing straight down
+            self._target_rot = _down_at_yaw(np.arctan2(rot[1, 0], rot[0, 0]) + self.style.yaw_offset)
         action = np.zeros(7)
-        action[:3] = POS_GAIN * (np.asarray(target, dtype=np.float64) - eef_pos)
+        action[:3] = POS_GAIN * self.style.speed * (np.asarray(target, dtype=np.float64) - eef_pos)
         action[3:6] = ROT_GAIN * _rotvec(self._target_rot @ rot.T)
         action[6] = gripper
         return action
 
+    def _via_point(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The "side" strategy's first phase: a waypoint beside the object, above its hover height."""
+        obj = np.asarray(obs[self.OBJECT_KEY], dtype=np.float64)
+        if self._via is None:
+            self._via = obj + [0.0, self.style.via_y, self.hover + 0.04]
+        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        if np.linalg.norm(self._via - eef) < 0.02 or self._phase_steps > 50:
+            self._advance(self.phases[0])
+        return self._move(obs, self._via, OPEN)
+
     def act(self, obs: Mapping[str, np.ndarray], env) -> np.ndarray:
         """The next action (float32, clipped to [-1, 1]); ``env`` is the raw RoboSuite env."""
-        action = self._policy(obs, env)
-        self._phase_steps += 1
+        if self._pause_left == 0 and self.style.pause_prob > 0 and self.rng.random() < self.style.pause_prob:
+            self._pause_left = int(self.rng.integers(self.style.pause_steps[0], self.style.pause_steps[1] + 1))
+        if self._pause_left > 0:  # hold still; the phase clock does not run
+            self._pause_left -= 1
+            action = np.zeros(7)
+            action[6] = self._last_gripper
+        else:
+            action = self._via_point(obs) if self.phase == "via" else self._policy(obs, env)
+            self._phase_steps += 1
+            self._last_gripper = float(action[6])
         if self.noise > 0:
             action[:6] += self.rng.normal(0.0, self.noise, size=6)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
@@ -110,7 +176,9 @@ class LiftExpert(ScriptedExpert):
     """Lift the cube: above (8 cm) -> descend -> close -> lift 15 cm; back to "above" if the cube is lost."""
 
     phases = ("above", "descend", "grasp", "lift")
+    OBJECT_KEY = "cube_pos"
     HOVER = 0.08
+    HOVER_RANGE = (0.06, 0.12)
     GRASP_DEPTH = -0.005  # eef target below the cube centre: fingers around the cube's middle
     LIFT = 0.15
     LOST = 0.04  # eef-cube distance beyond which a grasp has failed
@@ -120,7 +188,7 @@ class LiftExpert(ScriptedExpert):
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         xy_err = np.linalg.norm(cube[:2] - eef[:2])
         if self.phase == "above":
-            target = cube + [0.0, 0.0, self.HOVER]
+            target = cube + [0.0, 0.0, self.hover]
             if (xy_err < ALIGN_XY and abs(target[2] - eef[2]) < 0.02) or self._phase_steps > 60:
                 self._advance("descend")
             return self._move(obs, target, OPEN)
@@ -137,7 +205,7 @@ class LiftExpert(ScriptedExpert):
             return self._move(obs, cube + [0.0, 0.0, self.GRASP_DEPTH], CLOSE)
         if np.linalg.norm(cube - eef) > self.LOST:  # missed or dropped: try again
             self._advance("above")
-            return self._move(obs, cube + [0.0, 0.0, self.HOVER], OPEN)
+            return self._move(obs, cube + [0.0, 0.0, self.hover], OPEN)
         target = np.array([cube[0], cube[1], env.model.mujoco_arena.table_offset[2] + self.LIFT])
         return self._move(obs, target, CLOSE)
 
@@ -149,7 +217,9 @@ class PickPlaceCanExpert(ScriptedExpert):
     """
 
     phases = ("above", "descend", "grasp", "lift", "carry", "lower", "release", "retreat")
+    OBJECT_KEY = "Can_pos"
     HOVER = 0.10
+    HOVER_RANGE = (0.08, 0.14)
     GRASP_DEPTH = 0.0
     CARRY = 0.20  # carrying height above bin 2's base
     PLACE = 0.10  # release height above bin 2's base
@@ -171,7 +241,7 @@ class PickPlaceCanExpert(ScriptedExpert):
         if self.phase in ("lift", "carry", "lower") and not holding:
             self._advance("above")
         if self.phase == "above":
-            target = can + [0.0, 0.0, self.HOVER]
+            target = can + [0.0, 0.0, self.hover]
             if (xy_err < ALIGN_XY and abs(target[2] - eef[2]) < 0.02) or self._phase_steps > 60:
                 self._advance("descend")
             return self._move(obs, target, OPEN)
@@ -210,10 +280,11 @@ class PickPlaceCanExpert(ScriptedExpert):
 EXPERTS: dict[str, type[ScriptedExpert]] = {"Lift": LiftExpert, "PickPlaceCan": PickPlaceCanExpert}
 
 
-def make_expert(task: str, noise: float = 0.0, rng: np.random.Generator | None = None) -> ScriptedExpert:
+def make_expert(task: str, noise: float = 0.0, rng: np.random.Generator | None = None,
+                varied: bool = False) -> ScriptedExpert:
     if task not in EXPERTS:
         raise ValueError(f"no scripted expert for RoboSuite task '{task}'; available: {sorted(EXPERTS)}")
-    return EXPERTS[task](noise=noise, rng=rng)
+    return EXPERTS[task](noise=noise, rng=rng, varied=varied)
 
 
 def run_episode(

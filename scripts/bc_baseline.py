@@ -1,0 +1,161 @@
+#!/usr/bin/env python
+"""The plain behaviour-cloning reference row of docs/RESULTS.md: an MLP from state to action, robomimic's BC.
+
+    python scripts/bc_baseline.py --data lift-clean --seeds 0 1 2        # datasets of scripts/benchmark_tasks.py
+
+What a practitioner tries first on low-dimensional state (robomimic's ``bc`` with its low-dim defaults: an MLP
+with two hidden layers of 1024 ReLU units, Adam at lr 1e-4, batch 100, mean-squared error on the action), trained
+in this process on the same features every benchmark method reads (``observation.state`` and
+``observation.environment_state``, normalized by the dataset's mean and std) and on the same training
+episodes (``--dataset.eval_split=0.1``: the last 10% held out). ``--checkpoints`` evenly spaced checkpoints are
+each rolled out on validation episodes (env seeds 100000 + i) in the env lerobot-eval builds for
+``--env.type=robosuite``, with lerobot-eval's observation mapping; the best one (ties: the later step) is rolled
+out on test episodes (200000 + i). The record goes to ``results/bench_<data>/bc__seed<k>.json`` in the row
+format of ``scripts/benchmark_tasks.py`` and ``scripts/results_table.py``; a finished record is not run again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "scripts"))
+sys.path.insert(0, str(REPO))
+
+from benchmark_tasks import DATASETS, build_data, git_commit, machine  # noqa: E402
+
+FEATURES = ("observation.state", "observation.environment_state")
+
+
+def load_frames(root: Path, episodes: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(observations, actions) of ``episodes``: the two state features concatenated, and the actions."""
+    import pandas as pd
+
+    frames = pd.concat([pd.read_parquet(p) for p in sorted((root / "data").rglob("*.parquet"))])
+    frames = frames[frames["episode_index"].isin(episodes)]
+    obs = np.concatenate([np.stack(frames[k].to_numpy()) for k in FEATURES], axis=1).astype(np.float32)
+    return obs, np.stack(frames["action"].to_numpy()).astype(np.float32)
+
+
+class BC(nn.Module):
+    """robomimic's low-dim BC actor: normalized state -> MLP (1024, 1024, ReLU) -> action."""
+
+    def __init__(self, obs_mean: np.ndarray, obs_std: np.ndarray, action_dim: int, hidden: int = 1024):
+        super().__init__()
+        self.register_buffer("mean", torch.as_tensor(obs_mean))
+        self.register_buffer("std", torch.as_tensor(np.maximum(obs_std, 1e-6)))
+        self.net = nn.Sequential(nn.Linear(len(obs_mean), hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, action_dim))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net((obs - self.mean) / self.std)
+
+
+@torch.no_grad()
+def rollout(model: BC, task: str, first_seed: int, episodes: int) -> dict:
+    """Success per episode in ``RobosuiteGymEnv`` (lerobot-eval's env), episode i reset with ``first_seed + i``."""
+    from lerobot.envs.utils import preprocess_observation
+
+    from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
+
+    env = RobosuiteGymEnv(task=task)
+    successes, start = [], time.perf_counter()
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=first_seed + ep)
+        done, info = False, {}
+        while not done:
+            batch = preprocess_observation(obs)  # env keys -> policy keys, as lerobot-eval maps them
+            state = torch.cat([batch[k].float().reshape(1, -1) for k in FEATURES], dim=1)
+            action = model(state)[0].clamp(-1.0, 1.0).numpy()
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+        successes.append(int(bool(info.get("is_success", False))))
+    env.close()
+    return {"successes": successes, "success": float(np.mean(successes)), "eval_s": time.perf_counter() - start,
+            "seeds": [first_seed, first_seed + episodes - 1]}
+
+
+def run(args, data: str, seed: int) -> None:
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    from lerobot_gralp import protocol
+
+    spec = DATASETS[data]
+    path = Path(args.results) / f"bench_{data}" / f"bc__seed{seed}.json"
+    if path.exists():
+        print(f"{path} exists: skipped")
+        return
+    root = build_data(args, data)
+    meta = LeRobotDatasetMetadata(spec.repo_id(data), root=root)
+    train_eps, _ = protocol.split_episodes(list(meta.episodes["tasks"]), protocol.EVAL_SPLIT)
+    obs, actions = load_frames(root, train_eps)
+    torch.manual_seed(seed)
+    model = BC(obs.mean(0), obs.std(0), actions.shape[1])
+    optim = torch.optim.Adam(model.parameters(), lr=args.lr)
+    obs_t, act_t = torch.as_tensor(obs), torch.as_tensor(actions)
+    gen = torch.Generator().manual_seed(seed)
+    every = args.steps // args.checkpoints
+    snapshots, start, losses = {}, time.perf_counter(), []
+    for step in range(1, args.steps + 1):
+        idx = torch.randint(len(obs_t), (args.batch_size,), generator=gen)
+        loss = nn.functional.mse_loss(model(obs_t[idx]), act_t[idx])
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        losses.append(float(loss))
+        if step % every == 0:
+            snapshots[step] = copy.deepcopy(model.state_dict())
+            print(f"[{data} bc seed {seed}] step {step} loss {np.mean(losses[-every:]):.4f}", flush=True)
+    train_s = time.perf_counter() - start
+    validation = {}
+    for step, state in snapshots.items():
+        model.load_state_dict(state)
+        validation[step] = rollout(model, spec.task, protocol.VALIDATION_SEED, args.val_episodes)
+        print(f"[{data} bc seed {seed}] step {step}: validation {validation[step]['success']:.2f}", flush=True)
+    chosen = max(validation, key=lambda s: (validation[s]["success"], s))
+    model.load_state_dict(snapshots[chosen])
+    test = rollout(model, spec.task, protocol.TEST_SEED, args.test_episodes)
+    print(f"[{data} bc seed {seed}] step {chosen} chosen: test {test['success']:.2f}", flush=True)
+    row = {"variant": "bc", "seed": seed, "steps": args.steps, "train_s": train_s, "chosen_step": float(chosen),
+           "validation": {str(s): v for s, v in validation.items()}, "validation_success": validation[chosen]["success"],
+           "success": test["success"], "successes": test["successes"], "eval_split": "test",
+           "eval_seeds": test["seeds"], "eval_s": test["eval_s"], "train_episodes": len(train_eps),
+           "train_frames": len(obs), "hidden": 1024, "lr": args.lr, "batch_size": args.batch_size}
+    record = {"command": "scripts/bc_baseline.py " + " ".join(sys.argv[1:]), "data": data, "repo_id": spec.repo_id(data),
+              "task": spec.task, "git": git_commit(), "machine": machine(), "rows": [row]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.with_suffix(".tmp").write_text(json.dumps(record, indent=1))
+    path.with_suffix(".tmp").rename(path)
+    print(f"wrote {path}", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", nargs="+", required=True, choices=sorted(DATASETS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=10000)
+    parser.add_argument("--checkpoints", type=int, default=4)
+    parser.add_argument("--batch-size", type=int, default=100)
+    parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--val-episodes", type=int, default=20)
+    parser.add_argument("--test-episodes", type=int, default=50)
+    parser.add_argument("--data-dir", default=str(REPO / "runs" / "bench_data"))
+    parser.add_argument("--results", default=str(REPO / "results"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    for seed in args.seeds:
+        for data in args.data:
+            run(args, data, seed)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,311 @@
+#!/usr/bin/env python
+"""The RoboSuite benchmark of docs/RESULTS.md: datasets, methods and one (dataset, method, seed) run each.
+
+    python scripts/benchmark_tasks.py data lift-clean can-clean lift-mixed lift-mixed-success   # build datasets
+    python scripts/benchmark_tasks.py run --data lift-clean --method act --seeds 0 1 2         # train + evaluate
+    python scripts/benchmark_tasks.py list                                                      # what exists
+    python scripts/results_table.py results/bench_lift-clean --keys success chosen_step train_s
+
+Datasets (``DATASETS``) are made by ``gralp-collect`` with fixed seeds; ``*-mixed`` merges 25 clean and 100
+noisy episodes with failures kept (``lerobot-edit-dataset --operation.type merge``), ``*-mixed-success`` keeps
+only the successful episodes of it (``--operation.type delete_episodes``), the filtered-imitation baseline.
+
+A run trains with ``lerobot-train`` (the method's flags in ``METHODS``, ``--seed`` = the training seed,
+``--dataset.eval_split=0.1`` for every method so that all train on the same episodes), saving
+``checkpoints`` evenly spaced checkpoints. Each checkpoint is evaluated with ``lerobot-eval --env.type=robosuite``
+on validation episodes (env seeds 100000 + i, ``--val-episodes``); the best one (ties: the later step) is then
+evaluated on test episodes (200000 + i, ``--test-episodes``). Nothing is chosen on test episodes. The record,
+``results/bench_<data>/<method>__seed<k>.json``, has the command lines, git commit, machine, training seconds,
+per-episode validation successes of every checkpoint, the step chosen and the per-episode test successes,
+in the row format ``scripts/results_table.py`` reads. A finished record is not run again; a run interrupted
+after training re-uses the trained checkpoints (delete ``--work/<data>/<method>/seed<k>`` to retrain).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+BIN = Path(sys.executable).parent
+sys.path.insert(0, str(REPO))
+
+
+@dataclass(frozen=True)
+class Data:
+    """A benchmark dataset: how it is made (``gralp-collect`` arguments, or parts merged / filtered)."""
+
+    task: str
+    collect: tuple[str, ...] = ()  # gralp-collect robosuite arguments (besides --root / --repo-id)
+    merge: tuple[str, ...] = ()  # names of datasets merged into this one
+    successes_of: str = ""  # the successful episodes of this dataset
+
+    def repo_id(self, name: str) -> str:
+        return f"local/{name}"
+
+
+DATASETS: dict[str, Data] = {
+    "lift-clean": Data("Lift", ("--task", "Lift", "--episodes", "50", "--seed", "0")),
+    "can-clean": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--seed", "0")),
+    "lift-clean25": Data("Lift", ("--task", "Lift", "--episodes", "25", "--seed", "1000")),
+    "lift-noisy": Data("Lift", ("--task", "Lift", "--episodes", "100", "--noise", "0.5", "--keep-failures",
+                                "--seed", "0")),
+    "lift-mixed": Data("Lift", merge=("lift-clean25", "lift-noisy")),
+    "lift-mixed-success": Data("Lift", successes_of="lift-mixed"),
+    "can-clean25": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "25", "--seed", "1000")),
+    "can-noisy": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--noise", "0.3",
+                                       "--keep-failures", "--seed", "0")),
+    "can-mixed": Data("PickPlaceCan", merge=("can-clean25", "can-noisy")),
+    "can-mixed-success": Data("PickPlaceCan", successes_of="can-mixed"),
+    "lift-varied": Data("Lift", ("--task", "Lift", "--episodes", "50", "--varied", "--seed", "0")),
+    "can-varied": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--varied", "--seed", "0")),
+}
+
+
+@dataclass(frozen=True)
+class Method:
+    """A policy as lerobot-train trains it: its flags and its step budget per task."""
+
+    flags: tuple[str, ...]
+    steps: dict[str, int] = field(default_factory=dict)  # per task
+    checkpoints: int = 4
+    batch_size: int = 64
+
+    def train_flags(self, steps: int) -> list[str]:
+        """The flags for a run of ``steps`` steps ({half} / {rest}: GRALP's stage-1 / stage-2 steps)."""
+        return [f.format(half=steps // 2, rest=steps - steps // 2) for f in self.flags]
+
+
+#: CPU-sized LeRobot baselines (their defaults are sized for a GPU: ACT 100-step chunks; diffusion 249M parameters
+#: and 100 DDPM steps). Step budgets give each at least the training wall-clock of GRALP's lerobot-train run on
+#: the same task on this machine (measured: docs/RESULTS.md "Benchmark").
+METHODS: dict[str, Method] = {
+    "gralp": Method(("--config_path=configs/policy/gralp_quickstart.yaml", "--policy.stage1_steps={half}",
+                     "--policy.stage2_steps={rest}"), {"Lift": 3000, "PickPlaceCan": 5000}),
+    "act": Method(("--policy.type=act", "--policy.chunk_size=20", "--policy.n_action_steps=10",
+                   "--policy.dim_model=256", "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2",
+                   "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4"),
+                  {"Lift": 2000, "PickPlaceCan": 3200}),
+    "diffusion": Method(("--policy.type=diffusion", "--policy.horizon=16", "--policy.n_action_steps=8",
+                         "--policy.down_dims=[64,128,256]", "--policy.noise_scheduler_type=DDIM",
+                         "--policy.num_inference_steps=10"),
+                        {"Lift": 3000, "PickPlaceCan": 5000}),
+}
+
+ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1",
+       "WANDB_MODE": "disabled", "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+
+
+def sh(cmd: list[str], log: Path | None = None) -> float:
+    """Run ``cmd`` (output to ``log`` when given); returns its wall-clock seconds; raises on failure."""
+    start = time.perf_counter()
+    env = {**os.environ, **ENV}
+    if log is None:
+        subprocess.run(cmd, check=True, env=env, cwd=REPO)
+    else:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "w") as out:
+            proc = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+        if proc.returncode:
+            tail = log.read_text(errors="replace")[-3000:]
+            raise SystemExit(f"{' '.join(cmd[:2])} failed (exit {proc.returncode}), log {log}:\n{tail}")
+    return time.perf_counter() - start
+
+
+def data_root(args, name: str) -> Path:
+    return Path(args.data_dir) / name
+
+
+def build_data(args, name: str) -> Path:
+    """Make dataset ``name`` (and what it is made from) unless it exists."""
+    spec, root = DATASETS[name], data_root(args, name)
+    if (root / "meta" / "info.json").exists():
+        return root
+    if spec.collect:
+        sh([str(BIN / "gralp-collect"), "robosuite", *spec.collect, "--root", str(root), "--repo-id",
+            spec.repo_id(name)])
+    elif spec.merge:
+        parts = [build_data(args, p) for p in spec.merge]
+        sh([str(BIN / "lerobot-edit-dataset"), "--new_repo_id", spec.repo_id(name), "--new_root", str(root),
+            "--operation.type", "merge", "--operation.repo_ids", str([DATASETS[p].repo_id(p) for p in spec.merge]),
+            "--operation.roots", str([str(p) for p in parts])])
+    else:
+        source = build_data(args, spec.successes_of)
+        failed = failed_episodes(source)
+        sh([str(BIN / "lerobot-edit-dataset"), "--repo_id", DATASETS[spec.successes_of].repo_id(spec.successes_of),
+            "--root", str(source), "--new_repo_id", spec.repo_id(name), "--new_root", str(root),
+            "--operation.type", "delete_episodes", "--operation.episode_indices", str(failed)])
+        print(f"{name}: {spec.successes_of} without its {len(failed)} failed episodes {failed}")
+    return root
+
+
+def failed_episodes(root: Path) -> list[int]:
+    """Episodes of the dataset at ``root`` in which ``next.success`` is never true."""
+    import pandas as pd
+
+    frames = pd.concat([pd.read_parquet(p, columns=["episode_index", "next.success"])
+                        for p in sorted((root / "data").rglob("*.parquet"))])
+    succeeded = frames.groupby("episode_index")["next.success"].any()
+    return [int(ep) for ep, ok in succeeded.items() if not ok]
+
+
+#: lerobot-eval itself (its ``main``: plugins, env, policy, processors, ``eval_policy_all``, eval_info.json), with
+#: the rendering of the first 10 episodes to mp4 turned off: that rendering triples the time of a RoboSuite
+#: evaluation on this CPU (measured: 45 s vs 15 s for 5 Lift episodes) and changes no success.
+LEROBOT_EVAL_NO_VIDEO = """
+import sys
+import lerobot.scripts.lerobot_eval as le
+render = le.eval_policy_all
+def eval_policy_all(*args, **kwargs):
+    return render(*args, **{**kwargs, "max_episodes_rendered": 0, "videos_dir": None})
+le.eval_policy_all = eval_policy_all
+sys.argv[0] = "lerobot-eval"
+le.main()
+"""
+
+
+def evaluate(args, ckpt: Path, task: str, first_seed: int, episodes: int, out: Path, videos: bool = False) -> dict:
+    """``lerobot-eval`` of ``ckpt`` on ``episodes`` episodes seeded ``first_seed + i``: per-episode successes
+    (with ``videos``, the plain lerobot-eval CLI, which also renders the first 10 episodes)."""
+    info_path = out / "eval_info.json"
+    if not info_path.exists():
+        if out.exists():
+            shutil.rmtree(out)
+        out.mkdir(parents=True)  # lerobot-eval makes it only when it writes videos
+        cli = [str(BIN / "lerobot-eval")] if videos else [sys.executable, "-c", LEROBOT_EVAL_NO_VIDEO]
+        seconds = sh([*cli, f"--policy.path={ckpt}", "--env.type=robosuite", f"--env.task={task}",
+                      f"--eval.n_episodes={episodes}", f"--eval.batch_size={args.eval_batch}",
+                      "--eval.use_async_envs=false", f"--seed={first_seed}", f"--output_dir={out}"],
+                     log=out.parent / f"{out.name}.log")
+        (out / "seconds").write_text(f"{seconds:.1f}")
+    info = json.loads(info_path.read_text())
+    episodes_info = info["per_task"][0]["metrics"] if "per_task" in info else None
+    successes = [int(s) for s in episodes_info["successes"]] if episodes_info else \
+        [int(e["success"]) for e in info["per_episode"]]
+    seconds = float((out / "seconds").read_text()) if (out / "seconds").exists() else float("nan")
+    return {"successes": successes, "success": sum(successes) / len(successes), "eval_s": seconds,
+            "seeds": [first_seed, first_seed + episodes - 1]}
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def machine() -> str:
+    cores = os.cpu_count()
+    try:
+        import torch
+
+        gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    except ImportError:
+        gpu = "?"
+    return f"{platform.machine()} {cores} cores, {gpu}, OMP_NUM_THREADS={ENV['OMP_NUM_THREADS']}"
+
+
+def run_one(args, data: str, method_name: str, seed: int) -> Path:
+    from lerobot_gralp import protocol
+
+    spec, method = DATASETS[data], METHODS[method_name]
+    record_path = Path(args.results) / f"bench_{data}" / f"{method_name}__seed{seed}.json"
+    if record_path.exists():
+        print(f"{record_path} exists: skipped")
+        return record_path
+    root = build_data(args, data)
+    work = Path(args.work) / data / method_name / f"seed{seed}"
+    steps = method.steps[spec.task] if args.steps is None else args.steps
+    save_freq = steps // method.checkpoints
+    train_cmd = [str(BIN / "lerobot-train"), f"--dataset.repo_id={spec.repo_id(data)}", f"--dataset.root={root}",
+                 f"--dataset.eval_split={protocol.EVAL_SPLIT}", *method.train_flags(steps),
+                 f"--steps={steps}", f"--save_freq={save_freq}", f"--batch_size={method.batch_size}",
+                 "--num_workers=1", f"--seed={seed}", "--policy.device=cpu", "--policy.push_to_hub=false",
+                 "--wandb.enable=false", "--log_freq=100", f"--output_dir={work / 'train'}"]
+    done_flag = work / "train_seconds"
+    if not done_flag.exists():
+        if (work / "train").exists():
+            shutil.rmtree(work / "train")
+        print(f"[{data} {method_name} seed {seed}] training {steps} steps -> {work / 'train'}", flush=True)
+        done_flag.parent.mkdir(parents=True, exist_ok=True)
+        seconds = sh(train_cmd, log=work / "train.log")
+        done_flag.write_text(f"{seconds:.1f}")
+    train_s = float(done_flag.read_text())
+    ckpts = sorted((int(p.name), p / "pretrained_model") for p in (work / "train" / "checkpoints").iterdir()
+                   if p.name.isdigit())
+    validation = {}
+    for step, ckpt in ckpts:
+        validation[step] = evaluate(args, ckpt, spec.task, protocol.VALIDATION_SEED, args.val_episodes,
+                                    work / f"val_{step}")
+        print(f"[{data} {method_name} seed {seed}] step {step}: validation {validation[step]['success']:.2f}",
+              flush=True)
+    chosen = max(validation, key=lambda s: (validation[s]["success"], s))
+    test = evaluate(args, dict(ckpts)[chosen], spec.task, protocol.TEST_SEED, args.test_episodes, work / "test",
+                    videos=args.videos)
+    print(f"[{data} {method_name} seed {seed}] step {chosen} chosen: test {test['success']:.2f}", flush=True)
+    row = {"variant": method_name, "seed": seed, "steps": steps, "train_s": train_s, "chosen_step": float(chosen),
+           "validation": {str(s): v for s, v in validation.items()},
+           "validation_success": validation[chosen]["success"],
+           "success": test["success"], "successes": test["successes"], "eval_split": "test",
+           "eval_seeds": test["seeds"], "eval_s": test["eval_s"]}
+    record = {"command": "scripts/benchmark_tasks.py " + " ".join(sys.argv[1:]), "data": data,
+              "repo_id": spec.repo_id(data), "task": spec.task, "git": git_commit(), "machine": machine(),
+              "train_command": " ".join(train_cmd[1:]), "rows": [row]}
+    record_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = record_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    tmp.rename(record_path)
+    print(f"wrote {record_path}", flush=True)
+    if not args.keep_checkpoints:  # keep the chosen one only
+        for step, ckpt in ckpts:
+            if step != chosen:
+                shutil.rmtree(ckpt.parent, ignore_errors=True)
+    return record_path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data-dir", default=str(REPO / "runs" / "bench_data"))
+    parser.add_argument("--work", default=str(REPO / "runs" / "bench"))
+    parser.add_argument("--results", default=str(REPO / "results"))
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p_data = sub.add_parser("data", help="build datasets")
+    p_data.add_argument("names", nargs="+", choices=sorted(DATASETS))
+    p_run = sub.add_parser("run", help="train and evaluate (dataset, method, seed) runs")
+    p_run.add_argument("--data", nargs="+", required=True, choices=sorted(DATASETS))
+    p_run.add_argument("--method", nargs="+", required=True, choices=sorted(METHODS))
+    p_run.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p_run.add_argument("--steps", type=int, default=None, help="override the method's step budget")
+    p_run.add_argument("--val-episodes", type=int, default=20)
+    p_run.add_argument("--test-episodes", type=int, default=50)
+    p_run.add_argument("--eval-batch", type=int, default=5)
+    p_run.add_argument("--keep-checkpoints", action="store_true")
+    p_run.add_argument("--videos", action="store_true", help="render the test run's first 10 episodes (slower)")
+    sub.add_parser("list", help="datasets and methods")
+    args = parser.parse_args()
+    if args.cmd == "list":
+        for name, spec in DATASETS.items():
+            print(f"{name:20s} {spec.task:13s} {'built' if (data_root(args, name) / 'meta').exists() else '-'}")
+        for name, method in METHODS.items():
+            print(f"{name:20s} {method.steps} {' '.join(method.flags)}")
+    elif args.cmd == "data":
+        for name in args.names:
+            print(f"{name}: {build_data(args, name)}")
+    else:
+        for seed in args.seeds:
+            for data in args.data:
+                for method in args.method:
+                    run_one(args, data, method, seed)
+
+
+if __name__ == "__main__":
+    main()
