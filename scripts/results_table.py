@@ -9,12 +9,24 @@
 Per variant (the default), each column is the mean +- std over the variant's training seeds followed by the
 per-seed values in brackets; success is in percent of the evaluated episodes, with their split (validation or
 test) and count in the ``episodes`` column. ``--per-seed`` prints one row per (variant, seed) instead.
+
+Every generated table of a document is preceded by a marker line holding this script's arguments,
+``<!-- results_table: results/test_lift_clean --keys success mean_len -->``:
+
+    python scripts/results_table.py --check docs/RESULTS.md   # exit 1 (and a diff) if a table and results/ disagree
+    python scripts/results_table.py --write docs/RESULTS.md   # regenerate every marked table in place
+
+``--check`` needs no training (CI runs it, ``tests/test_results_doc.py``).
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
+import re
+import shlex
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -63,14 +75,23 @@ def episodes_cell(rows: list[dict]) -> str:
     return f"{'/'.join(sorted(s for s in splits if s))} x {'/'.join(map(str, n))}"
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("folders", nargs="+")
-    parser.add_argument("--keys", nargs="+", default=list(DEFAULT_KEYS))
-    parser.add_argument("--per-seed", action="store_true")
-    parser.add_argument("--settings", action="store_true",
-                        help="add a column with each run's critic settings (estimator, alpha, T, V target, tau, clip)")
-    args = parser.parse_args()
+MARKER = re.compile(r"^<!-- results_table: (.*) -->$")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("folders", nargs="*")
+    p.add_argument("--keys", nargs="+", default=list(DEFAULT_KEYS))
+    p.add_argument("--per-seed", action="store_true")
+    p.add_argument("--settings", action="store_true",
+                   help="add a column with each run's critic settings (estimator, alpha, T, V target, tau, clip)")
+    p.add_argument("--check", metavar="DOC", help="compare every marked table of DOC with results/; exit 1 on a difference")
+    p.add_argument("--write", metavar="DOC", help="regenerate every marked table of DOC in place")
+    return p
+
+
+def table(args: argparse.Namespace) -> list[str]:
+    """The markdown table (lines) of the runs in ``args.folders``."""
     rows = load_rows(args.folders)
     if not rows:
         raise SystemExit(f"no runs in {args.folders}")
@@ -78,9 +99,8 @@ def main() -> None:
     by_folder = len(args.folders) > 1  # several folders: say which one each row comes from
     head = [*(["run"] if by_folder else []), "data", "variant", *(["settings"] if args.settings else []),
             "seeds", "episodes", *keys]
-    print("| " + " | ".join(head) + " |")
-    print("|" + "---|" * len(head))
-    groups: dict[tuple[str, str], list[dict]] = {}
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    groups: dict[tuple, list[dict]] = {}
     for row in rows:
         key = (row["_folder"], row["_data"], row["variant"], row["_settings"])
         if args.per_seed:
@@ -99,7 +119,45 @@ def main() -> None:
             else:
                 per_seed = ", ".join(fmt(k, v) for v in vals)
                 cells.append(f"{fmt(k, float(np.mean(vals)))} +- {fmt(k, float(np.std(vals)))} ({per_seed})")
-        print("| " + " | ".join(cells) + " |")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def regenerate(doc: Path) -> tuple[list[str], list[str]]:
+    """(the document's lines, the lines with every marked table regenerated from results/)."""
+    old = doc.read_text().splitlines()
+    new, i = [], 0
+    while i < len(old):
+        new.append(old[i])
+        if match := MARKER.match(old[i]):
+            i += 1
+            while i < len(old) and old[i].startswith("|"):  # the table below the marker
+                i += 1
+            new.extend(table(parser().parse_args(shlex.split(match.group(1)))))
+            continue
+        i += 1
+    return old, new
+
+
+def main() -> None:
+    args = parser().parse_args()
+    doc = args.check or args.write
+    if doc:
+        old, new = regenerate(Path(doc))
+        markers = sum(bool(MARKER.match(line)) for line in old)
+        if args.write:
+            Path(doc).write_text("\n".join(new) + "\n")
+            print(f"{doc}: {markers} tables regenerated")
+            return
+        diff = list(difflib.unified_diff(old, new, f"{doc}", "from results/", lineterm=""))
+        if diff:
+            print("\n".join(diff))
+            sys.exit(f"{doc}: tables disagree with results/ (regenerate: scripts/results_table.py --write {doc})")
+        print(f"{doc}: {markers} tables agree with results/")
+        return
+    if not args.folders:
+        parser().error("give result folders, --check DOC or --write DOC")
+    print("\n".join(table(args)))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,30 @@
+"""docs/RESULTS.md's tables are what results/ holds (scripts/results_table.py --check), and the check can fail."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+SCRIPT = REPO / "scripts" / "results_table.py"
+
+
+def check(doc: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SCRIPT), "--check", str(doc)], capture_output=True, text=True,
+                          cwd=REPO)
+
+
+def test_results_doc_agrees_with_recorded_runs():
+    out = check(REPO / "docs" / "RESULTS.md")
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_check_fails_on_a_changed_number_and_write_repairs_it(tmp_path):
+    doc = (REPO / "docs" / "RESULTS.md").read_text()
+    assert "75% +- 17% (80%, 94%, 52%)" in doc
+    bad = tmp_path / "RESULTS.md"
+    bad.write_text(doc.replace("75% +- 17% (80%, 94%, 52%)", "85% +- 17% (80%, 94%, 52%)", 1))
+    out = check(bad)
+    assert out.returncode != 0 and "+| test_lift_clean" in out.stdout
+    subprocess.run([sys.executable, str(SCRIPT), "--write", str(bad)], check=True, capture_output=True, cwd=REPO)
+    assert bad.read_text() == doc
+    assert check(bad).returncode == 0
