@@ -12,9 +12,9 @@ only the successful episodes of it (``--operation.type delete_episodes``), the f
 
 A run trains with ``lerobot-train`` (the method's flags in ``METHODS``, ``--seed`` = the training seed,
 ``--dataset.eval_split=0.1`` for every method so that all train on the same episodes), saving
-``checkpoints`` evenly spaced checkpoints. Each checkpoint is evaluated with ``lerobot-eval --env.type=robosuite``
-on validation episodes (env seeds 100000 + i, ``--val-episodes``); the best one (ties: the later step) is then
-evaluated on test episodes (200000 + i, ``--test-episodes``). Nothing is chosen on test episodes. The record,
+``checkpoints`` evenly spaced checkpoints (GRALP: 8, of which the 4 in stage 2 are candidates). Each candidate
+is evaluated with ``lerobot-eval --env.type=robosuite`` on validation episodes (env seeds 100000 + i,
+``--val-episodes``); the best one (ties: the later step) is then evaluated on test episodes (200000 + i, ``--test-episodes``). Nothing is chosen on test episodes. The record,
 ``results/bench_<data>/<method>__seed<k>.json``, has the command lines, git commit, machine, training seconds,
 per-episode validation successes of every checkpoint, the step chosen and the per-episode test successes,
 in the row format ``scripts/results_table.py`` reads. A finished record is not run again; a run interrupted
@@ -78,6 +78,9 @@ class Method:
     steps: dict[str, int] = field(default_factory=dict)  # per task
     checkpoints: int = 4
     batch_size: int = 64
+    #: share of the run before which checkpoints are not candidates (GRALP: its first half is stage 1, where the
+    #: critic and planner are untrained)
+    candidates_from: float = 0.0
 
     def train_flags(self, steps: int) -> list[str]:
         """The flags for a run of ``steps`` steps ({half} / {rest}: GRALP's stage-1 / stage-2 steps)."""
@@ -89,7 +92,8 @@ class Method:
 #: the same task on this machine (measured: docs/RESULTS.md "Benchmark").
 METHODS: dict[str, Method] = {
     "gralp": Method(("--config_path=configs/policy/gralp_quickstart.yaml", "--policy.stage1_steps={half}",
-                     "--policy.stage2_steps={rest}"), {"Lift": 3000, "PickPlaceCan": 5000}),
+                     "--policy.stage2_steps={rest}"), {"Lift": 3000, "PickPlaceCan": 5000},
+                    checkpoints=8, candidates_from=0.5),
     "act": Method(("--policy.type=act", "--policy.chunk_size=20", "--policy.n_action_steps=10",
                    "--policy.dim_model=256", "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2",
                    "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4"),
@@ -241,7 +245,7 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
         done_flag.write_text(f"{seconds:.1f}")
     train_s = float(done_flag.read_text())
     ckpts = sorted((int(p.name), p / "pretrained_model") for p in (work / "train" / "checkpoints").iterdir()
-                   if p.name.isdigit())
+                   if p.name.isdigit() and int(p.name) > method.candidates_from * steps)
     validation = {}
     for step, ckpt in ckpts:
         validation[step] = evaluate(args, ckpt, spec.task, protocol.VALIDATION_SEED, args.val_episodes,
@@ -266,9 +270,9 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
     tmp.rename(record_path)
     print(f"wrote {record_path}", flush=True)
     if not args.keep_checkpoints:  # keep the chosen one only
-        for step, ckpt in ckpts:
-            if step != chosen:
-                shutil.rmtree(ckpt.parent, ignore_errors=True)
+        for ckpt in (work / "train" / "checkpoints").iterdir():
+            if ckpt.name.isdigit() and int(ckpt.name) != chosen:
+                shutil.rmtree(ckpt, ignore_errors=True)
     return record_path
 
 
