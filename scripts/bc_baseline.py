@@ -111,7 +111,7 @@ def run(args, data: str, seed: int) -> None:
         optim.zero_grad()
         loss.backward()
         optim.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
         if step % every == 0:
             snapshots[step] = copy.deepcopy(model.state_dict())
             print(f"[{data} bc seed {seed}] step {step} loss {np.mean(losses[-every:]):.4f}", flush=True)
@@ -126,12 +126,14 @@ def run(args, data: str, seed: int) -> None:
     test = rollout(model, spec.task, protocol.TEST_SEED, args.test_episodes)
     print(f"[{data} bc seed {seed}] step {chosen} chosen: test {test['success']:.2f}", flush=True)
     row = {"variant": "bc", "seed": seed, "steps": args.steps, "train_s": train_s, "chosen_step": float(chosen),
-           "validation": {str(s): v for s, v in validation.items()}, "validation_success": validation[chosen]["success"],
+           "validation": {str(s): v for s, v in validation.items()},
+           "validation_success": validation[chosen]["success"],
            "success": test["success"], "successes": test["successes"], "eval_split": "test",
            "eval_seeds": test["seeds"], "eval_s": test["eval_s"], "train_episodes": len(train_eps),
            "train_frames": len(obs), "hidden": 1024, "lr": args.lr, "batch_size": args.batch_size}
-    record = {"command": "scripts/bc_baseline.py " + " ".join(sys.argv[1:]), "data": data, "repo_id": spec.repo_id(data),
-              "task": spec.task, "git": git_commit(), "machine": machine(), "rows": [row]}
+    record = {"command": "scripts/bc_baseline.py " + " ".join(sys.argv[1:]), "data": data,
+              "repo_id": spec.repo_id(data), "task": spec.task, "git": git_commit(), "machine": machine(),
+              "rows": [row]}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.with_suffix(".tmp").write_text(json.dumps(record, indent=1))
     path.with_suffix(".tmp").rename(path)

@@ -14,7 +14,8 @@ A run trains with ``lerobot-train`` (the method's flags in ``METHODS``, ``--seed
 ``--dataset.eval_split=0.1`` for every method so that all train on the same episodes), saving
 ``checkpoints`` evenly spaced checkpoints (GRALP: 8, of which the 4 in stage 2 are candidates). Each candidate
 is evaluated with ``lerobot-eval --env.type=robosuite`` on validation episodes (env seeds 100000 + i,
-``--val-episodes``); the best one (ties: the later step) is then evaluated on test episodes (200000 + i, ``--test-episodes``). Nothing is chosen on test episodes. The record,
+``--val-episodes``); the best one (ties: the later step) is then evaluated on test episodes (200000 + i,
+``--test-episodes``). Nothing is chosen on test episodes. The record,
 ``results/bench_<data>/<method>__seed<k>.json``, has the command lines, git commit, machine, training seconds,
 per-episode validation successes of every checkpoint, the step chosen and the per-episode test successes,
 in the row format ``scripts/results_table.py`` reads. A finished record is not run again; a run interrupted

@@ -85,7 +85,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--per-seed", action="store_true")
     p.add_argument("--settings", action="store_true",
                    help="add a column with each run's critic settings (estimator, alpha, T, V target, tau, clip)")
-    p.add_argument("--check", metavar="DOC", help="compare every marked table of DOC with results/; exit 1 on a difference")
+    p.add_argument("--check", metavar="DOC",
+                   help="compare every marked table of DOC with results/; exit 1 on a difference")
     p.add_argument("--write", metavar="DOC", help="regenerate every marked table of DOC in place")
     return p
 
