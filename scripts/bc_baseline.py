@@ -10,7 +10,7 @@ in this process on the same features every benchmark method reads (``observation
 episodes (``--dataset.eval_split=0.1``: the last 10% held out). ``--checkpoints`` evenly spaced checkpoints are
 each rolled out on validation episodes (env seeds 100000 + i) in the env lerobot-eval builds for
 ``--env.type=robosuite``, with lerobot-eval's observation mapping; the best one (ties: the later step) is rolled
-out on test episodes (200000 + i). The record goes to ``results/bench_<data>/bc__seed<k>.json`` in the row
+out on test episodes (200000 + i). The record goes to ``results/bench_<data>/<name>__seed<k>.json`` in the row
 format of ``scripts/benchmark_tasks.py`` and ``scripts/results_table.py``; a finished record is not run again.
 """
 
@@ -90,7 +90,7 @@ def run(args, data: str, seed: int) -> None:
     from lerobot_gralp import protocol
 
     spec = DATASETS[data]
-    path = Path(args.results) / f"bench_{data}" / f"bc__seed{seed}.json"
+    path = Path(args.results) / f"bench_{data}" / f"{args.name}__seed{seed}.json"
     if path.exists():
         print(f"{path} exists: skipped")
         return
@@ -114,18 +114,18 @@ def run(args, data: str, seed: int) -> None:
         losses.append(loss.item())
         if step % every == 0:
             snapshots[step] = copy.deepcopy(model.state_dict())
-            print(f"[{data} bc seed {seed}] step {step} loss {np.mean(losses[-every:]):.4f}", flush=True)
+            print(f"[{data} {args.name} seed {seed}] step {step} loss {np.mean(losses[-every:]):.4f}", flush=True)
     train_s = time.perf_counter() - start
     validation = {}
     for step, state in snapshots.items():
         model.load_state_dict(state)
         validation[step] = rollout(model, spec.task, protocol.VALIDATION_SEED, args.val_episodes)
-        print(f"[{data} bc seed {seed}] step {step}: validation {validation[step]['success']:.2f}", flush=True)
+        print(f"[{data} {args.name} seed {seed}] step {step}: validation {validation[step]['success']:.2f}", flush=True)
     chosen = max(validation, key=lambda s: (validation[s]["success"], s))
     model.load_state_dict(snapshots[chosen])
     test = rollout(model, spec.task, protocol.TEST_SEED, args.test_episodes)
-    print(f"[{data} bc seed {seed}] step {chosen} chosen: test {test['success']:.2f}", flush=True)
-    row = {"variant": "bc", "seed": seed, "steps": args.steps, "train_s": train_s, "chosen_step": float(chosen),
+    print(f"[{data} {args.name} seed {seed}] step {chosen} chosen: test {test['success']:.2f}", flush=True)
+    row = {"variant": args.name, "seed": seed, "steps": args.steps, "train_s": train_s, "chosen_step": float(chosen),
            "validation": {str(s): v for s, v in validation.items()},
            "validation_success": validation[chosen]["success"],
            "success": test["success"], "successes": test["successes"], "eval_split": "test",
@@ -144,6 +144,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", nargs="+", required=True, choices=sorted(DATASETS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--name", default="bc", help="the method's name in the record (bc__seed<k>.json)")
     parser.add_argument("--steps", type=int, default=10000)
     parser.add_argument("--checkpoints", type=int, default=4)
     parser.add_argument("--batch-size", type=int, default=100)

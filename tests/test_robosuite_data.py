@@ -442,6 +442,23 @@ def test_collector_noise_is_seeded(tmp_path):
     assert arm_diff.mean() > 0.05 and np.array_equal(a["observation.state"][0], clean["observation.state"][0])
 
 
+def test_collector_varied_records_each_episode_style(tmp_path):
+    """--varied: one style per attempt, drawn from its seed and recorded per episode; the same seed repeats it."""
+    from lerobot_gralp.data.scripted import LiftExpert, draw_style
+
+    base = ["robosuite", "--task", "Lift", "--episodes", "2", "--seed", "4", "--keep-failures", "--horizon", "40",
+            "--varied", "--repo-id", "local/test"]
+    for name in ("a", "b"):
+        assert collect_main([*base, "--root", str(tmp_path / name)]) == 0
+    meta = read_gralp_meta(tmp_path / "a")
+    assert meta["varied"] is True
+    expected = [draw_style(np.random.default_rng(s), LiftExpert.HOVER_RANGE).to_dict() for s in (4, 5)]
+    assert json.loads(json.dumps(expected)) == meta["stats"]["styles"]
+    _, a = load(tmp_path / "a")
+    _, b = load(tmp_path / "b")
+    np.testing.assert_array_equal(a["action"], b["action"])
+
+
 def test_images_collected_and_replayed_as_video(tmp_path):
     """--images: 84x84 agentview frames stored as video by the collector and by the replay converter."""
     raw = tmp_path / "demo.hdf5"

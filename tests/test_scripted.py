@@ -77,5 +77,8 @@ def test_varied_reset_draws_a_style_per_episode():
         expert.reset(rng=np.random.default_rng(seed))
         assert expert.style == draw_style(np.random.default_rng(seed), LiftExpert.HOVER_RANGE)
         assert expert.phase == ("via" if expert.style.strategy == "side" else "above")
+        style = expert.style
+        expert.reset()  # the same episode again (run_episode resets what the collector reset): same style
+        assert expert.style == style
         seen.add(expert.style.strategy)
     assert seen == {"top", "side"}

@@ -117,9 +117,12 @@ class ScriptedExpert(abc.ABC):
         self.reset()
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
-        if rng is not None:
-            self.rng = rng
-        self.style = draw_style(self.rng, self.HOVER_RANGE) if self.varied else Style()
+        """Start an episode. A varied expert draws its style from ``rng`` (a new episode's stream); without
+        one it keeps the style it has (``run_episode`` resets an expert the collector has just reset)."""
+        if rng is not None or not hasattr(self, "style"):
+            if rng is not None:
+                self.rng = rng
+            self.style = draw_style(self.rng, self.HOVER_RANGE) if self.varied else Style()
         self.hover = self.HOVER if self.style.hover is None else self.style.hover
         self.phase = "via" if self.style.strategy == "side" else self.phases[0]
         self._phase_steps = 0
