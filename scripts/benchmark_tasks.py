@@ -62,7 +62,7 @@ DATASETS: dict[str, Data] = {
     "lift-mixed": Data("Lift", merge=("lift-clean25", "lift-noisy")),
     "lift-mixed-success": Data("Lift", successes_of="lift-mixed"),
     "can-clean25": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "25", "--seed", "1000")),
-    "can-noisy": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--noise", "0.3",
+    "can-noisy": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--noise", "0.4",
                                        "--keep-failures", "--seed", "0")),
     "can-mixed": Data("PickPlaceCan", merge=("can-clean25", "can-noisy")),
     "can-mixed-success": Data("PickPlaceCan", successes_of="can-mixed"),
