@@ -1,8 +1,11 @@
-"""docs/RESULTS.md's tables are what results/ holds (scripts/results_table.py --check), and the check can fail."""
+"""The tables of docs/RESULTS.md and the README are what results/ holds (scripts/results_table.py --check), and
+the check can fail."""
 
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "scripts" / "results_table.py"
@@ -13,9 +16,11 @@ def check(doc: Path) -> subprocess.CompletedProcess:
                           cwd=REPO)
 
 
-def test_results_doc_agrees_with_recorded_runs():
-    out = check(REPO / "docs" / "RESULTS.md")
+@pytest.mark.parametrize("doc", ["docs/RESULTS.md", "README.md"])
+def test_results_doc_agrees_with_recorded_runs(doc):
+    out = check(REPO / doc)
     assert out.returncode == 0, out.stdout + out.stderr
+    assert "0 tables" not in out.stdout
 
 
 def test_check_fails_on_a_changed_number_and_write_repairs_it(tmp_path):
