@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
-from benchmark_tasks import DATASETS, build_data, git_commit, machine  # noqa: E402
+from benchmark_tasks import DATASETS, build_data, choose, git_commit, machine  # noqa: E402
 
 FEATURES = ("observation.state", "observation.environment_state")
 
@@ -121,7 +121,7 @@ def run(args, data: str, seed: int) -> None:
         model.load_state_dict(state)
         validation[step] = rollout(model, spec.task, protocol.VALIDATION_SEED, args.val_episodes)
         print(f"[{data} {args.name} seed {seed}] step {step}: validation {validation[step]['success']:.2f}", flush=True)
-    chosen = max(validation, key=lambda s: (validation[s]["success"], s))
+    chosen = choose(validation)
     model.load_state_dict(snapshots[chosen])
     test = rollout(model, spec.task, protocol.TEST_SEED, args.test_episodes)
     print(f"[{data} {args.name} seed {seed}] step {chosen} chosen: test {test['success']:.2f}", flush=True)

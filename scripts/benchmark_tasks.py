@@ -219,6 +219,16 @@ def machine() -> str:
     return f"{platform.machine()} {cores} cores, {gpu}, OMP_NUM_THREADS={ENV['OMP_NUM_THREADS']}"
 
 
+def candidates(saved: list[int], method: Method, steps: int) -> list[int]:
+    """The saved checkpoint steps a run chooses among: those after ``method.candidates_from`` of its steps."""
+    return sorted(step for step in saved if step > method.candidates_from * steps)
+
+
+def choose(validation: dict[int, dict]) -> int:
+    """The checkpoint with the highest validation success; a tie goes to the later step."""
+    return max(validation, key=lambda step: (validation[step]["success"], step))
+
+
 def run_one(args, data: str, method_name: str, seed: int) -> Path:
     from lerobot_gralp import protocol
 
@@ -245,15 +255,16 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
         seconds = sh(train_cmd, log=work / "train.log")
         done_flag.write_text(f"{seconds:.1f}")
     train_s = float(done_flag.read_text())
-    ckpts = sorted((int(p.name), p / "pretrained_model") for p in (work / "train" / "checkpoints").iterdir()
-                   if p.name.isdigit() and int(p.name) > method.candidates_from * steps)
+    saved = {int(p.name): p / "pretrained_model" for p in (work / "train" / "checkpoints").iterdir()
+             if p.name.isdigit()}
+    ckpts = [(step, saved[step]) for step in candidates(list(saved), method, steps)]
     validation = {}
     for step, ckpt in ckpts:
         validation[step] = evaluate(args, ckpt, spec.task, protocol.VALIDATION_SEED, args.val_episodes,
                                     work / f"val_{step}")
         print(f"[{data} {method_name} seed {seed}] step {step}: validation {validation[step]['success']:.2f}",
               flush=True)
-    chosen = max(validation, key=lambda s: (validation[s]["success"], s))
+    chosen = choose(validation)
     test = evaluate(args, dict(ckpts)[chosen], spec.task, protocol.TEST_SEED, args.test_episodes, work / "test",
                     videos=args.videos)
     print(f"[{data} {method_name} seed {seed}] step {chosen} chosen: test {test['success']:.2f}", flush=True)
