@@ -6,11 +6,12 @@
 What a practitioner tries first on low-dimensional state (robomimic's ``bc`` with its low-dim defaults: an MLP
 with two hidden layers of 1024 ReLU units, Adam at lr 1e-4, batch 100, mean-squared error on the action), trained
 in this process on the same features every benchmark method reads (``observation.state`` and
-``observation.environment_state``, normalized by the dataset's mean and std) and on the same training
-episodes (``--dataset.eval_split=0.1``: the last 10% held out). ``--checkpoints`` evenly spaced checkpoints are
-each rolled out on validation episodes (env seeds 100000 + i) in the env lerobot-eval builds for
-``--env.type=robosuite``, with lerobot-eval's observation mapping; the best one (ties: the later step) is rolled
-out on test episodes (200000 + i). The record goes to ``results/bench_<data>/<name>__seed<k>.json`` in the row
+``observation.environment_state``, standardized by the training frames' mean and std) and on the same training
+episodes (``--dataset.eval_split=0.1``: the last 10% held out); ``--normalize none`` feeds the features raw, as
+robomimic does by default (``hdf5_normalize_obs = False``; some state dims vary by 5e-4 in this data, which
+standardization magnifies). ``--checkpoints`` evenly spaced checkpoints are each rolled out on validation
+episodes (env seeds 100000 + i) in the env lerobot-eval builds for ``--env.type=robosuite``, with lerobot-eval's
+observation mapping; the best one (ties: the later step) is rolled out on test episodes (200000 + i). The record goes to ``results/bench_<data>/<name>__seed<k>.json`` in the row
 format of ``scripts/benchmark_tasks.py`` and ``scripts/results_table.py``; a finished record is not run again.
 """
 
@@ -47,9 +48,10 @@ def load_frames(root: Path, episodes: list[int]) -> tuple[np.ndarray, np.ndarray
 
 
 class BC(nn.Module):
-    """robomimic's low-dim BC actor: normalized state -> MLP (1024, 1024, ReLU) -> action."""
+    """robomimic's low-dim BC actor: (standardized) state -> MLP (1024, 1024, ReLU) -> action."""
 
     def __init__(self, obs_mean: np.ndarray, obs_std: np.ndarray, action_dim: int, hidden: int = 1024):
+        """``obs_mean`` / ``obs_std``: the input standardization (zeros / ones: raw features)."""
         super().__init__()
         self.register_buffer("mean", torch.as_tensor(obs_mean))
         self.register_buffer("std", torch.as_tensor(np.maximum(obs_std, 1e-6)))
@@ -99,7 +101,10 @@ def run(args, data: str, seed: int) -> None:
     train_eps, _ = protocol.split_episodes(list(meta.episodes["tasks"]), protocol.EVAL_SPLIT)
     obs, actions = load_frames(root, train_eps)
     torch.manual_seed(seed)
-    model = BC(obs.mean(0), obs.std(0), actions.shape[1])
+    if args.normalize == "mean_std":
+        model = BC(obs.mean(0), obs.std(0), actions.shape[1])
+    else:  # robomimic's default for low-dim BC: the features as they are
+        model = BC(np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32), actions.shape[1])
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     obs_t, act_t = torch.as_tensor(obs), torch.as_tensor(actions)
     gen = torch.Generator().manual_seed(seed)
@@ -130,7 +135,8 @@ def run(args, data: str, seed: int) -> None:
            "validation_success": validation[chosen]["success"],
            "success": test["success"], "successes": test["successes"], "eval_split": "test",
            "eval_seeds": test["seeds"], "eval_s": test["eval_s"], "train_episodes": len(train_eps),
-           "train_frames": len(obs), "hidden": 1024, "lr": args.lr, "batch_size": args.batch_size}
+           "train_frames": len(obs), "normalize": args.normalize, "hidden": 1024, "lr": args.lr,
+           "batch_size": args.batch_size}
     record = {"command": "scripts/bc_baseline.py " + " ".join(sys.argv[1:]), "data": data,
               "repo_id": spec.repo_id(data), "task": spec.task, "git": git_commit(), "machine": machine(),
               "rows": [row]}
@@ -149,6 +155,9 @@ def main() -> None:
     parser.add_argument("--checkpoints", type=int, default=4)
     parser.add_argument("--batch-size", type=int, default=100)
     parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--normalize", choices=("mean_std", "none"), default="mean_std",
+                        help="standardize the inputs by the training frames' mean and std (as LeRobot's policies "
+                             "do), or feed them raw (robomimic's default for low-dim BC)")
     parser.add_argument("--val-episodes", type=int, default=20)
     parser.add_argument("--test-episodes", type=int, default=50)
     parser.add_argument("--data-dir", default=str(REPO / "runs" / "bench_data"))
