@@ -11,8 +11,9 @@ episodes (``--dataset.eval_split=0.1``: the last 10% held out); ``--normalize no
 robomimic does by default (``hdf5_normalize_obs = False``; some state dims vary by 5e-4 in this data, which
 standardization magnifies). ``--checkpoints`` evenly spaced checkpoints are each rolled out on validation
 episodes (env seeds 100000 + i) in the env lerobot-eval builds for ``--env.type=robosuite``, with lerobot-eval's
-observation mapping; the best one (ties: the later step) is rolled out on test episodes (200000 + i). The record goes to ``results/bench_<data>/<name>__seed<k>.json`` in the row
-format of ``scripts/benchmark_tasks.py`` and ``scripts/results_table.py``; a finished record is not run again.
+observation mapping; the best one (ties: the later step) is rolled out on test episodes (200000 + i). The
+record goes to ``results/bench_<data>/<name>__seed<k>.json`` in the row format of ``scripts/benchmark_tasks.py``
+and ``scripts/results_table.py``; a finished record is not run again.
 """
 
 from __future__ import annotations
