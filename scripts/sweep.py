@@ -193,6 +193,13 @@ def run_variant(name: str, overrides: dict, seed: int, args, meta, cache: Stage1
         pre, post = make_pre_post_processors(cfg, pretrained_path=path)
     else:
         torch.manual_seed(seed)
+        overrides = dict(overrides)
+        if "normalization_mapping" in overrides:  # JSON gives mode names: {"STATE": "IDENTITY", ...}
+            from lerobot.configs.types import NormalizationMode
+
+            default = make_policy_config("gralp").normalization_mapping
+            overrides["normalization_mapping"] = {**default, **{k: NormalizationMode(v) for k, v in
+                                                                overrides["normalization_mapping"].items()}}
         cfg = make_policy_config("gralp", device="cpu", push_to_hub=False, stage1_steps=args.stage1,
                                  stage2_steps=args.stage2, **overrides)
         policy = make_policy(cfg, ds_meta=meta)
