@@ -101,6 +101,9 @@ def run(args, data: str, seed: int) -> None:
     meta = LeRobotDatasetMetadata(spec.repo_id(data), root=root)
     train_eps, _ = protocol.split_episodes(list(meta.episodes["tasks"]), protocol.EVAL_SPLIT)
     obs, actions = load_frames(root, train_eps)
+    smallest = np.argsort(obs.std(0))[:4]
+    print(f"[{data} {args.name} seed {seed}] {len(obs)} training frames; smallest input stds: "
+          + ", ".join(f"dim {d} {obs[:, d].std():.1e}" for d in smallest), flush=True)
     torch.manual_seed(seed)
     if args.normalize == "mean_std":
         model = BC(obs.mean(0), obs.std(0), actions.shape[1])
