@@ -33,7 +33,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
-from benchmark_tasks import DATASETS, build_data, choose, git_commit, machine  # noqa: E402
+from benchmark_tasks import DATASETS, build_data, choose, machine  # noqa: E402
+from sweep import git_commit, roll_out  # noqa: E402
 
 FEATURES = ("observation.state", "observation.environment_state")
 
@@ -63,27 +64,15 @@ class BC(nn.Module):
         return self.net((obs - self.mean) / self.std)
 
 
-@torch.no_grad()
 def rollout(model: BC, task: str, first_seed: int, episodes: int) -> dict:
     """Success per episode in ``RobosuiteGymEnv`` (lerobot-eval's env), episode i reset with ``first_seed + i``."""
-    from lerobot.envs.utils import preprocess_observation
 
-    from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
+    def act(batch: dict) -> np.ndarray:
+        state = torch.cat([batch[k].float().reshape(1, -1) for k in FEATURES], dim=1)
+        return model(state)[0].clamp(-1.0, 1.0).numpy()
 
-    env = RobosuiteGymEnv(task=task)
-    successes, start = [], time.perf_counter()
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=first_seed + ep)
-        done, info = False, {}
-        while not done:
-            batch = preprocess_observation(obs)  # env keys -> policy keys, as lerobot-eval maps them
-            state = torch.cat([batch[k].float().reshape(1, -1) for k in FEATURES], dim=1)
-            action = model(state)[0].clamp(-1.0, 1.0).numpy()
-            obs, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
-        successes.append(int(bool(info.get("is_success", False))))
-    env.close()
-    return {"successes": successes, "success": float(np.mean(successes)), "eval_s": time.perf_counter() - start,
+    successes, _, seconds = roll_out(task, first_seed, episodes, act)
+    return {"successes": [int(s) for s in successes], "success": float(np.mean(successes)), "eval_s": seconds,
             "seeds": [first_seed, first_seed + episodes - 1]}
 
 

@@ -39,6 +39,8 @@ REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 sys.path.insert(0, str(REPO))
 
+from sweep import git_commit  # noqa: E402  (scripts/ is on sys.path when a script here runs)
+
 
 @dataclass(frozen=True)
 class Data:
@@ -192,20 +194,10 @@ def evaluate(args, ckpt: Path, task: str, first_seed: int, episodes: int, out: P
                      log=out.parent / f"{out.name}.log")
         (out / "seconds").write_text(f"{seconds:.1f}")
     info = json.loads(info_path.read_text())
-    episodes_info = info["per_task"][0]["metrics"] if "per_task" in info else None
-    successes = [int(s) for s in episodes_info["successes"]] if episodes_info else \
-        [int(e["success"]) for e in info["per_episode"]]
+    successes = [int(s) for s in info["per_task"][0]["metrics"]["successes"]]  # the one task's episodes
     seconds = float((out / "seconds").read_text()) if (out / "seconds").exists() else float("nan")
     return {"successes": successes, "success": sum(successes) / len(successes), "eval_s": seconds,
             "seeds": [first_seed, first_seed + episodes - 1]}
-
-
-def git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def machine() -> str:

@@ -52,6 +52,7 @@ def main() -> None:
     width = 0.8 / len(methods)
     fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(datasets) * len(methods) / 3, 3.6))
     rng = np.random.default_rng(0)  # horizontal jitter of the per-seed points
+    labelled: set[str] = set()  # one legend entry per method
     for j, method in enumerate(methods):
         for i, dataset in enumerate(datasets):
             values = data[dataset].get(method)
@@ -59,8 +60,8 @@ def main() -> None:
                 continue
             x = i + (j - (len(methods) - 1) / 2) * width
             ax.bar(x, np.mean(values), width * 0.9, yerr=np.std(values) if len(values) > 1 else None, capsize=3,
-                   color=f"C{j}", alpha=0.6, label=method if i == 0 or method not in ax.get_legend_handles_labels()[1]
-                   else None)
+                   color=f"C{j}", alpha=0.6, label=None if method in labelled else method)
+            labelled.add(method)
             ax.scatter(x + rng.uniform(-width / 5, width / 5, len(values)), values, s=12, color="k", zorder=3)
             print(f"{dataset:22s} {method:10s} {np.mean(values):5.1f} +- {np.std(values):4.1f} "
                   f"({', '.join(f'{v:.0f}' for v in values)})")

@@ -238,32 +238,46 @@ def run_variant(name: str, overrides: dict, seed: int, args, meta, cache: Stage1
 
 
 @torch.no_grad()
-def evaluate(policy, pre, post, args) -> dict:
+def roll_out(task: str, first: int, episodes: int, act, on_reset=None) -> tuple[list[bool], list[int], float]:
+    """(success, length) of ``episodes`` episodes in ``RobosuiteGymEnv`` (lerobot-eval's env), episode i reset with
+    env seed ``first + i``, and the seconds taken. ``act`` maps the observation batch lerobot-eval would feed a
+    policy to a numpy action; ``on_reset(i)`` runs after each env reset."""
     from lerobot.envs.utils import preprocess_observation
 
     from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
-    from lerobot_gralp.protocol import first_seed
 
-    env = RobosuiteGymEnv(task=args.task)
-    first = first_seed(args.split)
+    env = RobosuiteGymEnv(task=task)
     successes, lengths = [], []
     start = time.perf_counter()
-    for ep in range(args.eval_episodes):
+    for ep in range(episodes):
         obs, _ = env.reset(seed=first + ep)
-        torch.manual_seed(first + ep)  # CEM's draws: the same per episode whatever ran before
-        policy.reset()
+        if on_reset is not None:
+            on_reset(ep)
         done, steps, info = False, 0, {}
         while not done:
-            batch = pre(preprocess_observation(obs))  # env keys -> policy keys, as lerobot-eval maps them
-            action = post(policy.select_action(batch))[0].numpy()
+            action = act(preprocess_observation(obs))  # env keys -> policy keys, as lerobot-eval maps them
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
             done = terminated or truncated
         successes.append(bool(info.get("is_success", False)))
         lengths.append(steps)
     env.close()
+    return successes, lengths, time.perf_counter() - start
+
+
+def evaluate(policy, pre, post, args) -> dict:
+    from lerobot_gralp.protocol import first_seed
+
+    first = first_seed(args.split)
+
+    def on_reset(ep: int) -> None:
+        torch.manual_seed(first + ep)  # CEM's draws: the same per episode whatever ran before
+        policy.reset()
+
+    successes, lengths, seconds = roll_out(args.task, first, args.eval_episodes,
+                                           lambda batch: post(policy.select_action(pre(batch)))[0].numpy(), on_reset)
     return {"success": float(np.mean(successes)), "mean_len": float(np.mean(lengths)), "eval_split": args.split,
-            "eval_seeds": [first, first + args.eval_episodes - 1], "eval_s": time.perf_counter() - start,
+            "eval_seeds": [first, first + args.eval_episodes - 1], "eval_s": seconds,
             "successes": [int(s) for s in successes]}
 
 

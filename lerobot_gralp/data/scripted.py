@@ -113,15 +113,13 @@ class ScriptedExpert(abc.ABC):
     def __init__(self, noise: float = 0.0, rng: np.random.Generator | None = None, varied: bool = False):
         self.noise = float(noise)
         self.varied = bool(varied)
-        self.rng = rng if rng is not None else np.random.default_rng()
-        self.reset()
+        self.reset(rng if rng is not None else np.random.default_rng())
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
         """Start an episode. A varied expert draws its style from ``rng`` (a new episode's stream); without
         one it keeps the style it has (``run_episode`` resets an expert the collector has just reset)."""
-        if rng is not None or not hasattr(self, "style"):
-            if rng is not None:
-                self.rng = rng
+        if rng is not None:
+            self.rng = rng
             self.style = draw_style(self.rng, self.HOVER_RANGE) if self.varied else Style()
         self.hover = self.HOVER if self.style.hover is None else self.style.hover
         self.phase = "via" if self.style.strategy == "side" else self.phases[0]
