@@ -48,6 +48,13 @@ class GralpConfig(PreTrainedConfig):
 
         normalization_mapping: LeRobot normalization per feature type. States are standardised; actions
             are mapped to [-1, 1] (MIN_MAX), the range the diffusion decoder clips its samples to.
+        state_std_floor: lower bound on the standard deviation that MEAN_STD standardization of
+            ``observation.state`` / ``observation.environment_state`` divides by, in the features' own units
+            (applied to the dataset statistics when the processors are built, so the checkpoint's saved
+            statistics carry it). A dimension that is nearly constant in the demonstrations (scripted Lift: the
+            end-effector quaternion's x, std 5e-4) is otherwise magnified ~2000x, and the small drift of a
+            rollout off the demonstrations becomes an input far outside the training range. 0 turns it off
+            (LeRobot's plain standardization).
         ignore_image_features: drop ``observation.images.*`` inputs (logged) instead of refusing them.
 
     CDAE, stage 1 (Sec. 3.2-3.3, Eq. 2-7):
@@ -178,6 +185,7 @@ class GralpConfig(PreTrainedConfig):
             "ACTION": NormalizationMode.MIN_MAX,
         }
     )
+    state_std_floor: float = 0.0
     ignore_image_features: bool = False
 
     # ---- CDAE (stage 1) --------------------------------------------------------------------
@@ -275,7 +283,7 @@ class GralpConfig(PreTrainedConfig):
             _check(0.0 < value < 1.0, name, "in (0, 1)", value)
         _check(0.0 < self.target_update_tau <= 1.0, "target_update_tau", "in (0, 1]", self.target_update_tau)
         _check(0.0 < self.cem_elite_fraction <= 1.0, "cem_elite_fraction", "in (0, 1]", self.cem_elite_fraction)
-        for name in ("zforce_weight", "beta_kl", "cql_alpha", "cql_noise_std", "planner_kl_weight",
+        for name in ("state_std_floor", "zforce_weight", "beta_kl", "cql_alpha", "cql_noise_std", "planner_kl_weight",
                      "cem_min_std", "grad_clip_norm"):
             value = getattr(self, name)
             _check(value >= 0.0, name, ">= 0", value)

@@ -9,7 +9,8 @@ in this process on the same features every benchmark method reads (``observation
 ``observation.environment_state``, standardized by the training frames' mean and std) and on the same training
 episodes (``--dataset.eval_split=0.1``: the last 10% held out); ``--normalize none`` feeds the features raw, as
 robomimic does by default (``hdf5_normalize_obs = False``; some state dims vary by 5e-4 in this data, which
-standardization magnifies). ``--checkpoints`` evenly spaced checkpoints are each rolled out on validation
+standardization magnifies; ``--std-floor`` bounds the std it divides by from below, as GRALP's
+``state_std_floor`` does). ``--checkpoints`` evenly spaced checkpoints are each rolled out on validation
 episodes (env seeds 100000 + i) in the env lerobot-eval builds for ``--env.type=robosuite``, with lerobot-eval's
 observation mapping; the best one (ties: the later step) is rolled out on test episodes (200000 + i). The
 record goes to ``results/bench_<data>/<name>__seed<k>.json`` in the row format of ``scripts/benchmark_tasks.py``
@@ -95,7 +96,7 @@ def run(args, data: str, seed: int) -> None:
           + ", ".join(f"dim {d} {obs[:, d].std():.1e}" for d in smallest), flush=True)
     torch.manual_seed(seed)
     if args.normalize == "mean_std":
-        model = BC(obs.mean(0), obs.std(0), actions.shape[1])
+        model = BC(obs.mean(0), np.maximum(obs.std(0), args.std_floor), actions.shape[1])
     else:  # robomimic's default for low-dim BC: the features as they are
         model = BC(np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32), actions.shape[1])
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
@@ -128,8 +129,8 @@ def run(args, data: str, seed: int) -> None:
            "validation_success": validation[chosen]["success"],
            "success": test["success"], "successes": test["successes"], "eval_split": "test",
            "eval_seeds": test["seeds"], "eval_s": test["eval_s"], "train_episodes": len(train_eps),
-           "train_frames": len(obs), "normalize": args.normalize, "hidden": 1024, "lr": args.lr,
-           "batch_size": args.batch_size}
+           "train_frames": len(obs), "normalize": args.normalize, "std_floor": args.std_floor, "hidden": 1024,
+           "lr": args.lr, "batch_size": args.batch_size}
     record = {"command": "scripts/bc_baseline.py " + " ".join(sys.argv[1:]), "data": data,
               "repo_id": spec.repo_id(data), "task": spec.task, "git": git_commit(), "machine": machine(),
               "rows": [row]}
@@ -151,6 +152,8 @@ def main() -> None:
     parser.add_argument("--normalize", choices=("mean_std", "none"), default="mean_std",
                         help="standardize the inputs by the training frames' mean and std (as LeRobot's policies "
                              "do), or feed them raw (robomimic's default for low-dim BC)")
+    parser.add_argument("--std-floor", type=float, default=0.0,
+                        help="with --normalize mean_std: divide by max(std, this), as GRALP's state_std_floor")
     parser.add_argument("--val-episodes", type=int, default=20)
     parser.add_argument("--test-episodes", type=int, default=50)
     parser.add_argument("--data-dir", default=str(REPO / "runs" / "bench_data"))
