@@ -53,8 +53,9 @@ class GralpConfig(PreTrainedConfig):
             (applied to the dataset statistics when the processors are built, so the checkpoint's saved
             statistics carry it). A dimension that is nearly constant in the demonstrations (scripted Lift: the
             end-effector quaternion's x, std 5e-4) is otherwise magnified ~2000x, and the small drift of a
-            rollout off the demonstrations becomes an input far outside the training range. 0 turns it off
-            (LeRobot's plain standardization).
+            rollout off the demonstrations becomes an input far outside the training range. 0.01 was chosen on
+            clean Lift's validation seeds among 0, 0.003, 0.01, 0.02, 0.05 (docs/RESULTS.md, "Input
+            normalization"); 0 turns it off (LeRobot's plain standardization).
         ignore_image_features: drop ``observation.images.*`` inputs (logged) instead of refusing them.
 
     CDAE, stage 1 (Sec. 3.2-3.3, Eq. 2-7):
@@ -185,7 +186,7 @@ class GralpConfig(PreTrainedConfig):
             "ACTION": NormalizationMode.MIN_MAX,
         }
     )
-    state_std_floor: float = 0.0
+    state_std_floor: float = 0.01
     ignore_image_features: bool = False
 
     # ---- CDAE (stage 1) --------------------------------------------------------------------

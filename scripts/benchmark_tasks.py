@@ -32,7 +32,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -93,10 +93,14 @@ class Method:
 #: CPU-sized LeRobot baselines (their defaults are sized for a GPU: ACT 100-step chunks; diffusion 249M parameters
 #: and 100 DDPM steps). Step budgets give each at least the training wall-clock of GRALP's lerobot-train run on
 #: the same task on this machine (measured: docs/RESULTS.md "Benchmark").
+GRALP = Method(("--config_path=configs/policy/gralp_quickstart.yaml", "--policy.stage1_steps={half}",
+                "--policy.stage2_steps={rest}"), {"Lift": 3000, "PickPlaceCan": 5000},
+               checkpoints=8, candidates_from=0.5)
+
 METHODS: dict[str, Method] = {
-    "gralp": Method(("--config_path=configs/policy/gralp_quickstart.yaml", "--policy.stage1_steps={half}",
-                     "--policy.stage2_steps={rest}"), {"Lift": 3000, "PickPlaceCan": 5000},
-                    checkpoints=8, candidates_from=0.5),
+    "gralp": GRALP,
+    # GRALP as it was before state_std_floor (plain standardization): the benchmark's first GRALP row
+    "gralp_floor0": replace(GRALP, flags=(*GRALP.flags, "--policy.state_std_floor=0")),
     "act": Method(("--policy.type=act", "--policy.chunk_size=20", "--policy.n_action_steps=10",
                    "--policy.dim_model=256", "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2",
                    "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4"),

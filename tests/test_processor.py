@@ -49,12 +49,16 @@ def test_floor_raises_only_the_small_state_stds():
 
 
 def test_no_floor_and_identity_states_leave_the_stats_alone():
-    assert floor_state_std(config(), STATS) is STATS
+    assert floor_state_std(config(state_std_floor=0.0), STATS) is STATS
     identity = {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.IDENTITY,
                 "ENV": NormalizationMode.MEAN_STD, "ACTION": NormalizationMode.MIN_MAX}
     out = floor_state_std(config(state_std_floor=0.01, normalization_mapping=identity), STATS)
     np.testing.assert_allclose(out["observation.state"]["std"], [1e-4, 0.5])
     np.testing.assert_allclose(out["observation.environment_state"]["std"], [0.01])
+
+
+def test_default_floor_is_the_one_chosen_on_validation():
+    assert config().state_std_floor == 0.01
 
 
 def test_negative_floor_is_refused():
@@ -71,7 +75,7 @@ def normalized(pre, state, env) -> tuple[list[float], list[float]]:
 def test_pipeline_standardizes_with_the_floored_std_and_the_checkpoint_keeps_it(tmp_path):
     # a drift of 0.02 off the mean on the near-constant dim: (0.52 - 0.5) / 1e-4 = 200 without the floor,
     # / 0.01 = 2 with it; the wide dim (2.0 - 1.0) / 0.5 = 2 either way; env 0.004 / 0.002 = 2 vs / 0.01 = 0.4.
-    plain, _ = make_gralp_pre_post_processors(config(), STATS)
+    plain, _ = make_gralp_pre_post_processors(config(state_std_floor=0.0), STATS)
     state, env = normalized(plain, [0.52, 2.0], [0.004])
     np.testing.assert_allclose(state, [200.0, 2.0], rtol=1e-3)
     np.testing.assert_allclose(env, [2.0], rtol=1e-3)
