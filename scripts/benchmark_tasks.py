@@ -50,6 +50,9 @@ class Data:
     collect: tuple[str, ...] = ()  # gralp-collect robosuite arguments (besides --root / --repo-id)
     merge: tuple[str, ...] = ()  # names of datasets merged into this one
     successes_of: str = ""  # the successful episodes of this dataset
+    #: (dataset, floor): that dataset with the std (and half the min-max range) of its state features floored in
+    #: meta/stats.json, which is what LeRobot's normalizers read: GRALP's state_std_floor for every method
+    stats_floor_of: tuple[str, float] | None = None
 
     def repo_id(self, name: str) -> str:
         return f"local/{name}"
@@ -68,6 +71,7 @@ DATASETS: dict[str, Data] = {
                                        "--keep-failures", "--seed", "0")),
     "can-mixed": Data("PickPlaceCan", merge=("can-clean25", "can-noisy")),
     "can-mixed-success": Data("PickPlaceCan", successes_of="can-mixed"),
+    "lift-clean-floor": Data("Lift", stats_floor_of=("lift-clean", 0.01)),
     "lift-varied": Data("Lift", ("--task", "Lift", "--episodes", "50", "--varied", "--seed", "0")),
     "can-varied": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--varied", "--seed", "0")),
 }
@@ -148,6 +152,10 @@ def build_data(args, name: str) -> Path:
         sh([str(BIN / "lerobot-edit-dataset"), "--new_repo_id", spec.repo_id(name), "--new_root", str(root),
             "--operation.type", "merge", "--operation.repo_ids", str([DATASETS[p].repo_id(p) for p in spec.merge]),
             "--operation.roots", str([str(p) for p in parts])])
+    elif spec.stats_floor_of:
+        source, floor = spec.stats_floor_of
+        floor_stats(build_data(args, source), root, floor)
+        print(f"{name}: {source} with its state stats floored at {floor}")
     else:
         source = build_data(args, spec.successes_of)
         failed = failed_episodes(source)
@@ -156,6 +164,31 @@ def build_data(args, name: str) -> Path:
             "--operation.type", "delete_episodes", "--operation.episode_indices", str(failed)])
         print(f"{name}: {spec.successes_of} without its {len(failed)} failed episodes {failed}")
     return root
+
+
+STATE_KEYS = ("observation.state", "observation.environment_state")
+
+
+def floor_stats(source: Path, root: Path, floor: float) -> None:
+    """Copy the dataset at ``source`` to ``root`` with, for each state feature, std >= ``floor`` and min / max
+    widened about their midpoint to a range >= 2 ``floor`` (MEAN_STD then divides by at most 1 / ``floor``, and
+    so does MIN_MAX, which divides by half the range). Written to a temporary folder, then renamed."""
+    import numpy as np
+
+    tmp = root.with_name(root.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(source, tmp)
+    stats_path = tmp / "meta" / "stats.json"
+    stats = json.loads(stats_path.read_text())
+    for key in STATE_KEYS:
+        if key in stats:
+            entry = stats[key]
+            entry["std"] = np.maximum(entry["std"], floor).tolist()
+            lo, hi = np.asarray(entry["min"]), np.asarray(entry["max"])
+            mid, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, floor)
+            entry["min"], entry["max"] = (mid - half).tolist(), (mid + half).tolist()
+    stats_path.write_text(json.dumps(stats, indent=4))
+    tmp.rename(root)
 
 
 def failed_episodes(root: Path) -> list[int]:
