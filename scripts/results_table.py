@@ -4,6 +4,7 @@
     python scripts/results_table.py results/test_lift_clean results/test_lift_mixed        # one row per variant
     python scripts/results_table.py results/critic2_lift_scripted --per-seed                 # one row per run
     python scripts/results_table.py results/critic2_lift_scripted --keys success q_bias_mean
+    python scripts/results_table.py results/test_lift_clean --variants std_floor_0.01         # some variants only
     python scripts/results_table.py results/critic_lift_clean results/critic2_lift_scripted --settings  # + "run"
 
 Per variant (the default), each column is the mean +- std over the variant's training seeds followed by the
@@ -83,6 +84,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("folders", nargs="*")
     p.add_argument("--keys", nargs="+", default=list(DEFAULT_KEYS))
     p.add_argument("--per-seed", action="store_true")
+    p.add_argument("--variants", nargs="+", metavar="NAME", help="only the rows of these variants")
     p.add_argument("--settings", action="store_true",
                    help="add a column with each run's critic settings (estimator, alpha, T, V target, tau, clip)")
     p.add_argument("--check", metavar="DOC",
@@ -93,7 +95,7 @@ def parser() -> argparse.ArgumentParser:
 
 def table(args: argparse.Namespace) -> list[str]:
     """The markdown table (lines) of the runs in ``args.folders``."""
-    rows = load_rows(args.folders)
+    rows = [r for r in load_rows(args.folders) if not args.variants or r["variant"] in args.variants]
     if not rows:
         raise SystemExit(f"no runs in {args.folders}")
     keys = [k for k in args.keys if any(isinstance(r.get(k), float) for r in rows)]

@@ -33,3 +33,10 @@ def test_check_fails_on_a_changed_number_and_write_repairs_it(tmp_path):
     subprocess.run([sys.executable, str(SCRIPT), "--write", str(bad)], check=True, capture_output=True, cwd=REPO)
     assert bad.read_text() == doc
     assert check(bad).returncode == 0
+
+
+def test_variants_keeps_only_the_named_variants():
+    out = subprocess.run([sys.executable, str(SCRIPT), "results/test_lift_clean", "--variants", "gralp", "--keys",
+                          "success"], capture_output=True, text=True, cwd=REPO, check=True).stdout
+    assert "| gralp | 0,1,2 | test x 50 | 75% +- 17% (80%, 94%, 52%) |" in out
+    assert "std_floor" not in out and len(out.strip().splitlines()) == 3
