@@ -22,14 +22,15 @@ from .configuration_gralp import GralpConfig
 def floor_state_std(
     config: GralpConfig, dataset_stats: dict[str, dict[str, Any]] | None
 ) -> dict[str, dict[str, Any]] | None:
-    """A copy of ``dataset_stats`` whose ``std`` is at least ``config.state_std_floor`` for every standardized
-    state key (``observation.state``, ``observation.environment_state``); other keys and stats are unchanged."""
+    """``dataset_stats`` with ``std`` at least ``config.state_std_floor`` for every standardized state key
+    (``observation.state``, ``observation.environment_state``), as a new dict; other keys and stats are unchanged,
+    and without a floor (or stats) the input itself is returned."""
     if dataset_stats is None or config.state_std_floor <= 0.0:
         return dataset_stats
     stats = dict(dataset_stats)
     for key in config.state_keys:
         mode = config.normalization_mapping.get(config.input_features[key].type.value)
-        if mode is not NormalizationMode.MEAN_STD or key not in stats or "std" not in stats[key]:
+        if mode != NormalizationMode.MEAN_STD or key not in stats or "std" not in stats[key]:  # modes may be str
             continue
         std = stats[key]["std"]
         floored = (torch.clamp(std, min=config.state_std_floor) if isinstance(std, torch.Tensor)

@@ -94,13 +94,14 @@ class Method:
         return [f.format(half=steps // 2, rest=steps - steps // 2) for f in self.flags]
 
 
-#: CPU-sized LeRobot baselines (their defaults are sized for a GPU: ACT 100-step chunks; diffusion 249M parameters
-#: and 100 DDPM steps). Step budgets give each at least the training wall-clock of GRALP's lerobot-train run on
-#: the same task on this machine (measured: docs/RESULTS.md "Benchmark").
+#: GRALP with its defaults (the quickstart preset), half the steps per stage; stage-2 checkpoints are the candidates
 GRALP = Method(("--config_path=configs/policy/gralp_quickstart.yaml", "--policy.stage1_steps={half}",
                 "--policy.stage2_steps={rest}"), {"Lift": 3000, "PickPlaceCan": 5000},
                checkpoints=8, candidates_from=0.5)
 
+#: CPU-sized LeRobot baselines (their defaults are sized for a GPU: ACT 100-step chunks; diffusion 249M parameters
+#: and 100 DDPM steps). Step budgets give each at least the training wall-clock of GRALP's lerobot-train run on
+#: the same task on this machine (measured: docs/RESULTS.md "Benchmark").
 METHODS: dict[str, Method] = {
     "gralp": GRALP,
     # GRALP as it was before state_std_floor (plain standardization): the benchmark's first GRALP row

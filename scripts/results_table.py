@@ -97,7 +97,7 @@ def table(args: argparse.Namespace) -> list[str]:
     """The markdown table (lines) of the runs in ``args.folders``."""
     rows = [r for r in load_rows(args.folders) if not args.variants or r["variant"] in args.variants]
     if not rows:
-        raise SystemExit(f"no runs in {args.folders}")
+        raise SystemExit(f"no runs in {args.folders}" + (f" of variants {args.variants}" if args.variants else ""))
     keys = [k for k in args.keys if any(isinstance(r.get(k), float) for r in rows)]
     by_folder = len(args.folders) > 1  # several folders: say which one each row comes from
     head = [*(["run"] if by_folder else []), "data", "variant", *(["settings"] if args.settings else []),

@@ -52,7 +52,7 @@ GROUPS = ("cdae", "critic", "planner")
 #: GralpConfig fields every row records with their resolved values, so a table stays readable when defaults change.
 RECORDED_FIELDS = ("horizon", "planner_context", "cql_estimator", "cql_alpha", "cql_temperature", "use_cql",
                    "value_target", "expectile", "target_update_tau", "grad_clip_norm", "awr_temperature",
-                   "use_cem", "decode_starts", "use_zforce", "use_state_dropout")
+                   "use_cem", "decode_starts", "use_zforce", "use_state_dropout", "state_std_floor")
 
 
 def group_grad_norms(policy) -> dict[str, float]:

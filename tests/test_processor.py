@@ -41,7 +41,7 @@ def test_floor_raises_only_the_small_state_stds():
     np.testing.assert_allclose(out["observation.state"]["std"], [0.01, 0.5])
     np.testing.assert_allclose(out["observation.environment_state"]["std"], [0.01])
     np.testing.assert_allclose(out["observation.state"]["mean"], [0.5, 1.0])
-    np.testing.assert_allclose(out["action"]["std"], [1e-4])  # actions are MIN_MAX: untouched
+    np.testing.assert_allclose(out["action"]["std"], [1e-4])  # not a state key: untouched
     np.testing.assert_allclose(STATS["observation.state"]["std"], [1e-4, 0.5])  # the input is not modified
     torch.testing.assert_close(
         floor_state_std(config(state_std_floor=0.01), {"observation.state": {"std": torch.tensor([1e-4, 0.5])}})[
@@ -59,6 +59,17 @@ def test_no_floor_and_identity_states_leave_the_stats_alone():
 
 def test_default_floor_is_the_one_chosen_on_validation():
     assert config().state_std_floor == 0.01
+
+
+def test_modes_given_as_strings_and_stats_as_lists_are_floored_too():
+    # LeRobot's normalizer accepts mode names; a config read from JSON by hand may carry them
+    mapping = {"VISUAL": "IDENTITY", "STATE": "MEAN_STD", "ENV": "IDENTITY", "ACTION": "MIN_MAX"}
+    cfg = config(state_std_floor=0.01)
+    cfg.normalization_mapping = mapping
+    out = floor_state_std(cfg, {"observation.state": {"std": [1e-4, 0.5]},
+                                "observation.environment_state": {"std": [0.002]}})
+    np.testing.assert_allclose(out["observation.state"]["std"], [0.01, 0.5])
+    assert out["observation.environment_state"]["std"] == [0.002]
 
 
 def test_negative_floor_is_refused():
@@ -88,5 +99,15 @@ def test_pipeline_standardizes_with_the_floored_std_and_the_checkpoint_keeps_it(
     loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json",
                                                      to_transition=batch_to_transition, to_output=transition_to_batch)
     state, env = normalized(loaded, [0.52, 2.0], [0.004])
+    np.testing.assert_allclose(state, [2.0, 2.0], rtol=1e-3)
+    np.testing.assert_allclose(env, [0.4], rtol=1e-3)
+
+
+def test_lerobot_factory_dispatches_to_the_floored_pipeline():
+    # lerobot-train builds the processors through this factory (by the policy type's naming convention)
+    from lerobot.policies.factory import make_pre_post_processors
+
+    pre, _ = make_pre_post_processors(config(state_std_floor=0.01), dataset_stats=STATS)
+    state, env = normalized(pre, [0.52, 2.0], [0.004])
     np.testing.assert_allclose(state, [2.0, 2.0], rtol=1e-3)
     np.testing.assert_allclose(env, [0.4], rtol=1e-3)
