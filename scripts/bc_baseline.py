@@ -34,10 +34,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
-from benchmark_tasks import DATASETS, build_data, choose, machine  # noqa: E402
+from benchmark_tasks import DATASETS, STATE_KEYS, build_data, choose, machine  # noqa: E402
 from sweep import git_commit, roll_out  # noqa: E402
-
-FEATURES = ("observation.state", "observation.environment_state")
 
 
 def load_frames(root: Path, episodes: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -46,7 +44,7 @@ def load_frames(root: Path, episodes: list[int]) -> tuple[np.ndarray, np.ndarray
 
     frames = pd.concat([pd.read_parquet(p) for p in sorted((root / "data").rglob("*.parquet"))])
     frames = frames[frames["episode_index"].isin(episodes)]
-    obs = np.concatenate([np.stack(frames[k].to_numpy()) for k in FEATURES], axis=1).astype(np.float32)
+    obs = np.concatenate([np.stack(frames[k].to_numpy()) for k in STATE_KEYS], axis=1).astype(np.float32)
     return obs, np.stack(frames["action"].to_numpy()).astype(np.float32)
 
 
@@ -69,7 +67,7 @@ def rollout(model: BC, task: str, first_seed: int, episodes: int) -> dict:
     """Success per episode in ``RobosuiteGymEnv`` (lerobot-eval's env), episode i reset with ``first_seed + i``."""
 
     def act(batch: dict) -> np.ndarray:
-        state = torch.cat([batch[k].float().reshape(1, -1) for k in FEATURES], dim=1)
+        state = torch.cat([batch[k].float().reshape(1, -1) for k in STATE_KEYS], dim=1)
         return model(state)[0].clamp(-1.0, 1.0).numpy()
 
     successes, _, seconds = roll_out(task, first_seed, episodes, act)
@@ -91,12 +89,12 @@ def run(args, data: str, seed: int) -> None:
     meta = LeRobotDatasetMetadata(spec.repo_id(data), root=root)
     train_eps, _ = protocol.split_episodes(list(meta.episodes["tasks"]), protocol.EVAL_SPLIT)
     obs, actions = load_frames(root, train_eps)
-    smallest = np.argsort(obs.std(0))[:4]
+    std = obs.std(0)
     print(f"[{data} {args.name} seed {seed}] {len(obs)} training frames; smallest input stds: "
-          + ", ".join(f"dim {d} {obs[:, d].std():.1e}" for d in smallest), flush=True)
+          + ", ".join(f"dim {d} {std[d]:.1e}" for d in np.argsort(std)[:4]), flush=True)
     torch.manual_seed(seed)
     if args.normalize == "mean_std":
-        model = BC(obs.mean(0), np.maximum(obs.std(0), args.std_floor), actions.shape[1])
+        model = BC(obs.mean(0), np.maximum(std, args.std_floor), actions.shape[1])
     else:  # robomimic's default for low-dim BC: the features as they are
         model = BC(np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32), actions.shape[1])
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)

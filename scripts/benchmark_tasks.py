@@ -167,6 +167,7 @@ def build_data(args, name: str) -> Path:
     return root
 
 
+#: the state features every benchmark method reads (concatenated in this order by BC), whose stats get floored
 STATE_KEYS = ("observation.state", "observation.environment_state")
 
 
