@@ -6,8 +6,10 @@ Each source format lives in its own module under :mod:`lerobot_gralp.data` and e
 * ``run(args) -> DatasetSummary``: the conversion / collection itself.
 
 The common flags (``--repo-id``, ``--root``, ``--overwrite``) are added here. On success the command
-prints one summary line (episodes, frames, fps, features); on bad input it prints the error, which
-names the file, key and episode, and exits with status 2.
+prints one summary line (episodes, frames, fps, features); on bad input (a
+:class:`~lerobot_gralp.data.writer.DataError`, which the validation code raises and which names the file,
+key and episode) it prints the error and exits with status 2. Any other exception is a bug in this code,
+not a data problem: it propagates as a traceback (exit status 1).
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ def _main(prog: str, commands: dict, description: str, argv: list[str] | None) -
     module = importlib.import_module(args._module)
     try:
         summary = module.run(args)
-    except (DataError, FileExistsError, FileNotFoundError, KeyError, ValueError) as e:
+    except DataError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
     print(summary.line())
@@ -86,9 +88,11 @@ def diagnose_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the episode draw and of every sample (default 0)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from .data.writer import DataError
+
     try:
         report = _diagnose(args)
-    except (FileNotFoundError, KeyError, ValueError) as e:
+    except DataError as e:
         print(f"gralp-diagnose: error: {e}", file=sys.stderr)
         return 2
     from .diagnostics import format_report
@@ -107,14 +111,15 @@ def _diagnose(args) -> dict:
     from lerobot.policies.factory import make_pre_post_processors
 
     from . import diagnostics
+    from .data.writer import DataError
     from .modeling_gralp import GralpPolicy
     from .windows import InMemoryWindows, policy_delta_indices
 
     ckpt = Path(args.checkpoint)
     if not (ckpt / "config.json").is_file():
-        raise FileNotFoundError(f"{ckpt}: no config.json; pass a pretrained_model folder of a GRALP checkpoint")
+        raise DataError("no config.json; pass a pretrained_model folder of a GRALP checkpoint", file=ckpt)
     if not (Path(args.root) / "meta" / "info.json").is_file():
-        raise FileNotFoundError(f"{args.root}: no meta/info.json; --root must be a LeRobotDataset folder")
+        raise DataError("no meta/info.json; --root must be a LeRobotDataset folder", file=args.root)
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
     policy = GralpPolicy.from_pretrained(ckpt, dataset_meta=meta)
     policy.eval()

@@ -69,3 +69,36 @@ def subprocess_env(**extra: str) -> dict[str, str]:
                WANDB_MODE="disabled", TOKENIZERS_PARALLELISM="false")
     env.update(extra)
     return env
+
+
+def kill_while_writing(cmd: list[str], root: Path, *, settle: float = 0.5, timeout: float = 240) -> Path:
+    """Run ``cmd`` (a console script writing a dataset at ``root``), SIGKILL it once LeRobot's writer has
+    started (its temp folder beside ``root`` holds ``meta/info.json``) and ``settle`` seconds more have
+    passed, and return that temp folder. Fails if the command ends before it could be killed."""
+    import signal
+    import subprocess
+    import time
+
+    proc = subprocess.Popen(cmd, env=subprocess_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    partial = root.parent / f".{root.name}.partial-{proc.pid}"
+    deadline = time.time() + timeout
+    try:
+        while time.time() < deadline and proc.poll() is None and not (partial / "meta" / "info.json").exists():
+            time.sleep(0.02)
+        assert proc.poll() is None, f"{cmd[0]} finished (status {proc.returncode}) before it could be killed"
+        time.sleep(settle)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    assert partial.exists(), "the kill did not land while the dataset was being written"
+    return partial
+
+
+def last_line(proc) -> str:
+    """The last line a finished console script wrote to stderr (its own error message, after any library
+    warnings; a traceback would end in the exception instead)."""
+    lines = proc.stderr.strip().splitlines()
+    return lines[-1] if lines else ""

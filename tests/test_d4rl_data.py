@@ -16,7 +16,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import REPO_ROOT, subprocess_env
+from conftest import REPO_ROOT, kill_while_writing, last_line, subprocess_env
 
 from lerobot_gralp.data import d4rl as d4rl_conv
 from lerobot_gralp.data import minari as minari_conv
@@ -151,6 +151,54 @@ def test_split_episodes_terminal_wins_and_trailing():
         (0, 2, True, False), (2, 4, False, False), (4, 5, True, False), (5, 7, False, True)]
 
 
+@pytest.mark.parametrize("env,key,row,value,episode", [
+    ("kitchen", "terminals", 5, np.nan, 0),     # NaN != 0 is True: it used to become an extra episode end
+    ("kitchen", "terminals", 15, 0.5, 1),
+    ("pen", "timeouts", 30, np.inf, 1),
+    ("door", "infos/goal_achieved", 20, np.nan, 1),
+])
+def test_flags_must_be_0_or_1(fx, tmp_path, env, key, row, value, episode):
+    src = h5_arrays(fx / "d4rl" / f"{env}.hdf5")
+    flags = src[key].astype(np.float32)
+    flags[row] = value
+    path = rewrite(fx / "d4rl" / f"{env}.hdf5", tmp_path / "bad.hdf5", **{key: flags})
+    msg = _convert_err(path, env, tmp_path)
+    assert f"key '{key}'" in msg and f"episode {episode}" in msg and f"at row {row}" in msg and "expected 0 or 1" in msg
+
+
+def test_horizon_timeouts_by_hand():
+    term = np.array([0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1], bool)
+    # horizon 2: a time-out on every 2nd frame of a run; the count restarts after the terminal at 5, and a
+    # frame that is both the 2nd of its piece and a terminal (10) stays a plain terminal
+    assert np.flatnonzero(d4rl_conv.horizon_timeouts(term, 2)).tolist() == [1, 3, 7, 9]
+    assert np.flatnonzero(d4rl_conv.horizon_timeouts(term, 3)).tolist() == [2, 8]
+    assert not d4rl_conv.horizon_timeouts(term, 6).any()
+
+
+def test_kitchen_demos_are_cut_at_the_horizon_as_d4rl_loads_them(fx, tmp_path):
+    """A 600-frame kitchen demo (no timeouts in the file, as in every D4RL kitchen file) becomes episodes of
+    280, 280 and 40 frames, the first two ending in time-outs (D4RL's max_episode_steps = 280)."""
+    src = h5_arrays(fx / "d4rl" / "kitchen.hdf5")
+    reps = int(np.ceil(600 / 12))
+    long = {k: np.concatenate([src[k][:12]] * reps)[:600] for k in ("observations", "actions", "rewards")}
+    terminals = np.zeros(600, np.float32)
+    terminals[-1] = 1
+    path = tmp_path / "long.hdf5"
+    with h5py.File(path, "w") as f:
+        for k, v in {**long, "terminals": terminals}.items():
+            f.create_dataset(k, data=v)
+    d4rl_conv.convert(path, "kitchen", repo_id="local/k", root=tmp_path / "k")
+    ds = load(tmp_path / "k", "local/k")
+    assert episode_lengths(ds) == [280, 280, 40]
+    assert np.flatnonzero(column(ds, "next.done").reshape(-1)).tolist() == [599]
+    meta = read_gralp_meta(tmp_path / "k")
+    assert meta["split_at_horizon"] == 280 and meta["episode_ends"] == {
+        "terminal": 1, "timeout": 2, "unfinished_kept_as_timeout": 0}
+    d4rl_conv.convert(path, "kitchen", repo_id="local/k", root=tmp_path / "whole", split_at_horizon=False)
+    assert episode_lengths(load(tmp_path / "whole", "local/k")) == [600]
+    assert read_gralp_meta(tmp_path / "whole")["split_at_horizon"] is None
+
+
 def test_gralp_training_batch_with_horizon_deltas(fx, manifest, tmp_path):
     """A GRALP-style batch: observation window -24..8, actions -24..7, rewards 0..7 (H = 8).
 
@@ -223,7 +271,7 @@ def test_minari_door_rewards_become_d4rl_rewards(fx, tmp_path):
     from lerobot_gralp.envs.d4rl_envs import AdroitD4RLEnv
 
     eps = _minari_episodes(minari_dir(fx, "door"))
-    minari_conv.convert(minari_dir(fx, "door"), repo_id="local/md", root=tmp_path / "md")
+    minari_conv.convert(minari_dir(fx, "door"), repo_id="local/md", root=tmp_path / "md", source_reward="gymnasium")
     ds = load(tmp_path / "md", "local/md")
     converted = column(ds, "next.reward").reshape(-1)
     env = AdroitD4RLEnv("door", render_mode=None)
@@ -238,7 +286,36 @@ def test_minari_door_rewards_become_d4rl_rewards(fx, tmp_path):
     np.testing.assert_allclose(converted, np.asarray(replayed, np.float32), rtol=1e-5, atol=1e-5)
     raw = np.concatenate([e.rewards for e in eps])
     assert np.all(converted < raw - 1e-3)  # v1 added +0.1|palm - handle| where D4RL subtracts it
-    assert read_gralp_meta(tmp_path / "md")["source_reward_convention"] == "gymnasium-robotics-v1"
+    meta = read_gralp_meta(tmp_path / "md")
+    assert (meta["source_reward_convention"], meta["source_reward_from"]) == ("gymnasium", "--source-reward")
+
+
+def _set_minari_metadata(d: Path, **changes) -> None:
+    path = d / "data" / "metadata.json"
+    meta = json.loads(path.read_text())
+    meta.update(changes)
+    path.write_text(json.dumps(meta))
+
+
+def test_minari_door_reward_convention_is_read_only_where_certain(fx, tmp_path):
+    """A -v1 door dataset that does not pin its gymnasium-robotics release is refused without
+    --source-reward (1.2.0 wrote D4RL's sign, 1.2.1+ the flipped one); a pinned release decides it."""
+    d = _copy_minari(fx, tmp_path, "door")
+    with pytest.raises(DataError) as info:
+        minari_conv.convert(d, repo_id="local/md", root=tmp_path / "md")
+    msg = str(info.value)
+    assert "metadata.json" in msg and "AdroitHandDoor-v1" in msg and "--source-reward" in msg
+    assert not (tmp_path / "md").exists()
+    raw = np.concatenate([e.rewards for e in _minari_episodes(d)]).astype(np.float32)
+    for release, convention, changed in (("1.4.2", "gymnasium", True), ("1.2.0", "d4rl", False)):
+        _set_minari_metadata(d, requirements=["mujoco>=2.3", f"gymnasium-robotics=={release}"])
+        root = tmp_path / f"md-{release}"
+        minari_conv.convert(d, repo_id="local/md", root=root)
+        meta = read_gralp_meta(root)
+        assert meta["source_reward_convention"] == convention
+        assert f"gymnasium-robotics=={release}" in meta["source_reward_from"]
+        converted = column(load(root, "local/md"), "next.reward").reshape(-1)
+        assert np.all(converted < raw - 1e-3) if changed else np.array_equal(converted, raw)
 
 
 def test_minari_kitchen_dict_observations(fx, manifest, tmp_path):
@@ -265,9 +342,48 @@ def test_minari_env_inference():
         minari_conv.infer_env("HalfCheetah-v5", "mujoco/halfcheetah/expert-v0")
     with pytest.raises(DataError, match="sparse-reward"):
         minari_conv.infer_env("AdroitHandPenSparse-v1", None)
-    assert minari_conv.source_reward_convention("door", 1, "auto") == "gymnasium-robotics-v1"
-    assert minari_conv.source_reward_convention("door", 2, "auto") == "d4rl"
-    assert minari_conv.source_reward_convention("pen", 1, "gymnasium-robotics-v1") == "d4rl"
+    convention = minari_conv.source_reward_convention
+    assert convention("door", 2, "auto")[0] == "d4rl"
+    assert convention("pen", 1, "gymnasium")[0] == "d4rl"  # pen's reward has no flipped term
+    assert convention("hammer", 1, "auto", gymnasium_robotics=(1, 2, 1))[0] == "gymnasium"
+    assert convention("hammer", 1, "auto", gymnasium_robotics=(1, 2, 0))[0] == "d4rl"
+    assert convention("relocate", 1, "d4rl")[0] == "d4rl"
+    for version in (1, None):
+        with pytest.raises(DataError, match="--source-reward"):
+            convention("relocate", version, "auto")
+    assert minari_conv.pinned_gymnasium_robotics(["gymnasium_robotics == 1.2.3", "x"]) == (1, 2, 3)
+    assert minari_conv.pinned_gymnasium_robotics(["gymnasium-robotics>=1.2"]) is None
+
+
+def test_minari_env_override_skips_inference(fx, tmp_path):
+    """--env wins over an env spec the inference cannot read (it used to raise before --env was looked at)."""
+    d = _copy_minari(fx, tmp_path, "pen")
+    _set_minari_metadata(d, dataset_id="gralp-test/maze/random-v0", env_spec=json.loads(
+        (d / "data" / "metadata.json").read_text())["env_spec"].replace("AdroitHandPen-v1", "PointMaze_UMaze-v3"))
+    with pytest.raises(DataError, match="cannot tell which env"):
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "x")
+    minari_conv.convert(d, repo_id="local/x", root=tmp_path / "x", env="pen")
+    assert read_gralp_meta(tmp_path / "x")["env"] == "pen"
+
+
+def test_minari_kitchen_task_set_must_be_readable():
+    from types import SimpleNamespace
+
+    import gymnasium as gym
+
+    box = gym.spaces.Box(-1, 1, (59,))
+    unknown = SimpleNamespace(observation_space=box, env_spec=None)
+    with pytest.raises(DataError, match="--kitchen-tasks"):
+        minari_conv._kitchen_tasks(unknown)
+    assert minari_conv._kitchen_tasks(unknown, ("kettle", "microwave")) == ("microwave", "kettle")  # D4RL order
+    with pytest.raises(DataError, match="unknown kitchen subtasks"):
+        minari_conv._kitchen_tasks(unknown, ("kettle", "dishwasher"))
+    spec = SimpleNamespace(id="FrankaKitchen-v1", kwargs={})
+    assert len(minari_conv._kitchen_tasks(SimpleNamespace(observation_space=box, env_spec=spec))) == 7  # env default
+    goals = gym.spaces.Dict({"observation": box, "desired_goal": gym.spaces.Dict(
+        {"light switch": gym.spaces.Box(-1, 1, (2,)), "kettle": gym.spaces.Box(-1, 1, (7,))})})
+    assert minari_conv._kitchen_tasks(SimpleNamespace(observation_space=goals, env_spec=None)) == (
+        "kettle", "light switch")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -466,3 +582,43 @@ def test_kill_mid_write_leaves_nothing_at_root(fx, tmp_path):
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     assert not root.exists()
+
+
+def _big_minari(fx, tmp_path, copies: int) -> Path:
+    """The pen Minari fixture with its episodes repeated ``copies`` times (metadata counts updated)."""
+    d = _copy_minari(fx, tmp_path, "pen")
+    with h5py.File(d / "data" / "main_data.hdf5", "a") as f:
+        names = sorted(f, key=lambda n: int(n.split("_")[1]))
+        for c in range(1, copies):
+            for i, name in enumerate(names):
+                new = c * len(names) + i
+                f.copy(f[name], f, name=f"episode_{new}")
+                f[f"episode_{new}"].attrs["id"] = new
+        steps = sum(int(f[n].attrs["total_steps"]) for n in f)
+        episodes = len(f)
+    _set_minari_metadata(d, total_episodes=episodes, total_steps=steps)
+    return d
+
+
+def test_minari_cli_bad_input_exits_2_naming_file_key_and_episode(fx, tmp_path):
+    d = _copy_minari(fx, tmp_path, "pen")
+    _edit_minari_episode(d, 1, "actions", lambda a: a[:-2])
+    proc = _cli("minari", str(d), "--repo-id", "local/x", "--root", str(tmp_path / "out"))
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "gralp-convert: error: file" in proc.stderr and "main_data.hdf5" in proc.stderr
+    assert "key 'actions'" in proc.stderr and "episode 1" in proc.stderr
+    assert last_line(proc).startswith("gralp-convert: error:")
+    door = _cli("minari", str(minari_dir(fx, "door")), "--repo-id", "local/x", "--root", str(tmp_path / "door"))
+    assert door.returncode == 2 and "--source-reward" in door.stderr and not (tmp_path / "door").exists()
+
+
+def test_minari_kill_mid_overwrite_keeps_the_old_dataset(fx, tmp_path):
+    root = tmp_path / "out"
+    minari_conv.convert(minari_dir(fx, "pen"), repo_id="local/x", root=root)
+    before = episode_lengths(load(root, "local/x"))
+    big = _big_minari(fx, tmp_path, copies=150)
+    partial = kill_while_writing([str(BIN / "gralp-convert"), "minari", str(big), "--repo-id", "local/x",
+                                  "--root", str(root), "--overwrite"], root)
+    assert episode_lengths(load(root, "local/x")) == before  # the old dataset is whole
+    minari_conv.convert(minari_dir(fx, "pen"), repo_id="local/x", root=root, overwrite=True)
+    assert not partial.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["out", "pen"]

@@ -17,12 +17,12 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import subprocess_env
+from conftest import kill_while_writing, last_line, subprocess_env
 
 from lerobot_gralp.cli import collect_main, convert_main
 from lerobot_gralp.data import robomimic, robosuite_demo
 from lerobot_gralp.data.layout import ROBOSUITE_TASK_TEXT, robosuite_layout
-from lerobot_gralp.data.writer import DataError, read_gralp_meta
+from lerobot_gralp.data.writer import DataError, check_target, read_gralp_meta
 
 BIN = Path(sys.executable).parent
 COLUMNS = ["observation.state", "observation.environment_state", "action", "next.reward", "next.done",
@@ -360,9 +360,53 @@ def test_existing_root_is_refused_unless_overwrite(rs, tmp_path):
     (root / "keep.txt").write_text("x")
     with pytest.raises(FileExistsError, match="--overwrite"):
         robomimic.convert(src, repo_id="local/test", root=root)
+    with pytest.raises(FileExistsError, match="not a LeRobotDataset"):  # --overwrite replaces datasets only
+        robomimic.convert(src, repo_id="local/test", root=root, overwrite=True)
     assert (root / "keep.txt").exists()
-    robomimic.convert(src, repo_id="local/test", root=root, overwrite=True)
-    assert not (root / "keep.txt").exists() and (root / "meta" / "info.json").exists()
+    (root / "keep.txt").unlink()
+    robomimic.convert(src, repo_id="local/test", root=root, overwrite=True)  # an empty folder may be replaced
+    robomimic.convert(src, repo_id="local/test", root=root, overwrite=True)  # and a dataset
+    assert (root / "meta" / "info.json").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def _big_robomimic(src: Path, dst: Path, copies: int) -> int:
+    """``src`` with its demos repeated ``copies`` times (demo_0 ... demo_<n copies - 1>); returns the demo count."""
+    shutil.copy(src, dst)
+    with h5py.File(dst, "a") as f:
+        demos = sorted(f["data"], key=lambda n: int(n[5:]))
+        n = len(demos)
+        for c in range(1, copies):
+            for i, name in enumerate(demos):
+                f.copy(f["data"][name], f["data"], name=f"demo_{c * n + i}")
+        for key in list(f.get("mask", {})):
+            del f["mask"][key]
+        f["data"].attrs["total"] = sum(len(f["data"][d]["actions"]) for d in f["data"])
+        return len(f["data"])
+
+
+def test_robomimic_cli_bad_input_exits_2_naming_file_key_and_episode(rs, tmp_path):
+    edit, key, episode, message = ROBOMIMIC_DEFECTS["nan"]
+    src = _edited(rs["dir"] / rs["Lift"]["robomimic_hdf5"], tmp_path / "bad.hdf5", edit)
+    proc = subprocess.run([str(BIN / "gralp-convert"), "robomimic", str(src), "--repo-id", "local/t", "--root",
+                           str(tmp_path / "out")], env=subprocess_env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "gralp-convert: error: file" in proc.stderr and "bad.hdf5" in proc.stderr
+    assert last_line(proc).startswith("gralp-convert: error:")
+    assert f"key '{key}'" in proc.stderr and f"episode {episode}" in proc.stderr and message in proc.stderr
+    assert nothing_at(tmp_path / "out")
+
+
+def test_robomimic_kill_mid_overwrite_keeps_the_old_dataset(rs, tmp_path):
+    root = tmp_path / "out"
+    robomimic.convert(rs["dir"] / rs["Lift"]["robomimic_hdf5"], repo_id="local/t", root=root)
+    before = lengths(load(root)[0])
+    big = tmp_path / "big.hdf5"
+    _big_robomimic(rs["dir"] / rs["Lift"]["robomimic_hdf5"], big, copies=60)
+    partial = kill_while_writing([str(BIN / "gralp-convert"), "robomimic", str(big), "--repo-id", "local/t",
+                                  "--root", str(root), "--overwrite"], root)
+    assert lengths(load(root)[0]) == before  # the old dataset is whole
+    robomimic.convert(rs["dir"] / rs["Lift"]["robomimic_hdf5"], repo_id="local/t", root=root, overwrite=True)
+    assert not partial.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["big.hdf5", "out"]
 
 
 def test_cli_reports_bad_input_and_exits_2(rs, tmp_path):
@@ -423,7 +467,29 @@ def test_collector_keeps_failures_and_records_seeds(tmp_path, capsys):
     code = collect_main(["robosuite", "--task", "Lift", "--episodes", "2", "--horizon", "30", "--max-attempts", "2",
                          "--repo-id", "local/test", "--root", str(tmp_path / "none")])
     captured = capsys.readouterr()
-    assert code == 2 and "no episodes to write" in captured.err and nothing_at(tmp_path / "none")
+    assert code == 2 and "only 0 of the 2 episodes asked for succeeded in 2 attempts" in captured.err
+    assert nothing_at(tmp_path / "none")
+
+
+def test_collector_fails_on_fewer_successes_unless_allowed(tmp_path, capsys):
+    args = ["robosuite", "--task", "Lift", "--episodes", "2", "--max-attempts", "1", "--repo-id", "local/test"]
+    code = collect_main([*args, "--root", str(tmp_path / "strict")])
+    err = capsys.readouterr().err
+    assert code == 2 and "only 1 of the 2 episodes asked for succeeded in 1 attempts" in err, err
+    assert "nothing written" in err and nothing_at(tmp_path / "strict")
+    code = collect_main([*args, "--allow-fewer", "--root", str(tmp_path / "fewer")])
+    captured = capsys.readouterr()
+    assert code == 0 and "writing those 1 (--allow-fewer)" in captured.err and "1 episodes kept" in captured.out
+    assert len(lengths(load(tmp_path / "fewer")[0])) == 1
+
+
+def test_collector_kill_mid_write_leaves_nothing_at_root(tmp_path):
+    root = tmp_path / "out"
+    partial = kill_while_writing([str(BIN / "gralp-collect"), "robosuite", "--task", "Lift", "--episodes", "40",
+                                  "--repo-id", "local/t", "--root", str(root)], root, settle=3.0)
+    assert not root.exists()
+    check_target(root, overwrite=False)  # the next run to this root removes the dead collector's folder
+    assert not partial.exists()
 
 
 def test_collector_noise_is_seeded(tmp_path):

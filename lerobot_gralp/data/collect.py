@@ -11,8 +11,10 @@ hover height, pauses: :mod:`lerobot_gralp.data.scripted`), recorded per episode 
 (``stats.styles``). Attempt ``i`` is seeded with ``seed + i``. ``--episodes N``
 is the number of episodes written: failed attempts are dropped and retried with the next seed (at most
 ``--max-attempts`` attempts, default 10 N), unless ``--keep-failures`` keeps every attempt (then exactly N
-attempts are made). Episodes end at success (``next.done`` True) or at the horizon (``next.done`` False);
-``next.success`` is set per frame; fps is the control frequency (20).
+attempts are made); when fewer than N succeed within the attempts, the command fails (exit status 2,
+nothing written) unless ``--allow-fewer`` writes the ones it has. Episodes end at success (``next.done``
+True) or at the horizon (``next.done`` False); ``next.success`` is set per frame; fps is the control
+frequency (20).
 
 ``--raw-hdf5 DEMO.hdf5`` also records the rollouts with RoboSuite's own ``DataCollectionWrapper`` (flattened
 simulator states, actions and the model xml of every episode, in its ``state_*.npz`` / ``model.xml``
@@ -48,7 +50,7 @@ import numpy as np
 
 from . import robosuite_common as rc
 from .layout import robosuite_layout
-from .writer import DatasetSummary, Episode, write_lerobot_dataset
+from .writer import DataError, DatasetSummary, Episode, TargetExistsError, check_target, write_lerobot_dataset
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="keep unsuccessful episodes (default: only successes are written)")
     parser.add_argument("--max-attempts", type=int, default=None,
                         help="give up after this many attempts without --keep-failures (default 10 x episodes)")
+    parser.add_argument("--allow-fewer", action="store_true",
+                        help="write the successful episodes found within --max-attempts even when they are fewer "
+                             "than --episodes (default: fail with exit status 2 and write nothing)")
     parser.add_argument("--images", action="store_true",
                         help="also record 84x84 agentview frames (stored as video; ~10x slower)")
     parser.add_argument("--camera", default=rc.DEFAULT_CAMERA, help="camera for --images (default agentview)")
@@ -117,7 +122,7 @@ class RawDemoRecorder:
         self.keep = keep_dir is not None
         if keep_dir is not None:
             if keep_dir.exists() and any(keep_dir.iterdir()):
-                raise FileExistsError(f"raw episode folder '{keep_dir}' exists and is not empty")
+                raise TargetExistsError(f"raw episode folder '{keep_dir}' exists and is not empty")
             keep_dir.mkdir(parents=True, exist_ok=True)
             self.directory = keep_dir
         else:
@@ -236,22 +241,21 @@ def run(args: argparse.Namespace) -> DatasetSummary:
 
     task = rc.check_task(args.task)
     if args.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+        raise DataError(f"--episodes must be >= 1, got {args.episodes}")
     if args.noise < 0:
-        raise ValueError(f"--noise must be >= 0, got {args.noise}")
+        raise DataError(f"--noise must be >= 0, got {args.noise}")
     horizon = args.horizon if args.horizon is not None else rc.default_horizon(task)
     max_attempts = args.episodes if args.keep_failures else (args.max_attempts or 10 * args.episodes)
     text = args.task_text or rc.task_text(task)
     cameras = (args.camera,) if args.images else ()
     raw_path = Path(args.raw_hdf5).resolve() if args.raw_hdf5 else None
     if raw_path is not None and raw_path.exists() and not args.overwrite:
-        raise FileExistsError(f"raw demo file '{raw_path}' already exists; pass --overwrite to replace it")
-    if Path(args.root).exists() and not args.overwrite:
-        raise FileExistsError(f"target '{Path(args.root).resolve()}' already exists; pass --overwrite to replace it")
+        raise TargetExistsError(f"raw demo file '{raw_path}' already exists; pass --overwrite to replace it")
+    check_target(args.root, args.overwrite)
 
     raw_dir = getattr(args, "raw_dir", None)
     if raw_dir and raw_path is None:
-        raise ValueError("--raw-dir needs --raw-hdf5")
+        raise DataError("--raw-dir needs --raw-hdf5")
     recorder = RawDemoRecorder(raw_path.parent, Path(raw_dir) if raw_dir else None) if raw_path else None
     env = RobosuiteGymEnv(
         task=task,
@@ -273,8 +277,13 @@ def run(args: argparse.Namespace) -> DatasetSummary:
             max_attempts=max_attempts, task_text=text, stats=stats, recorder=recorder,
         )
         if len(stats.seeds) < args.episodes:
-            print(f"gralp-collect: warning: only {len(stats.seeds)} of {args.episodes} episodes succeeded in "
-                  f"{stats.attempts} attempts; raise --max-attempts or pass --keep-failures", file=sys.stderr)
+            shortfall = (f"only {len(stats.seeds)} of the {args.episodes} episodes asked for succeeded in "
+                         f"{stats.attempts} attempts")
+            if not getattr(args, "allow_fewer", False):
+                raise DataError(f"{shortfall}; nothing written: raise --max-attempts, pass --keep-failures, or pass "
+                                f"--allow-fewer to write the {len(stats.seeds)}")
+            print(f"gralp-collect: warning: {shortfall}; writing those {len(stats.seeds)} (--allow-fewer)",
+                  file=sys.stderr)
         gralp_meta["stats"] = {**stats.__dict__, "success_rate": stats.success_rate}
         if recorder is not None:  # the last episode is flushed on close
             with contextlib.redirect_stdout(io.StringIO()):

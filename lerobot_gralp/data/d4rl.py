@@ -10,8 +10,18 @@ Episodes: an episode ends on the first frame where ``terminals`` or ``timeouts``
 an episode that ended on a *terminal* (D4RL pen: the pen fell; kitchen: the demo ended); a time-out is
 not a terminal. Frames after the last end flag (D4RL's ``*-cloned`` files end mid-demo, where the tiled
 human demos were cut) are **kept as one more episode ending in a time-out** (``next.done`` False, a
-warning says how many frames), not dropped: they are valid transitions. A file without ``timeouts``
-(D4RL's kitchen generator writes none) splits on ``terminals`` only.
+warning says how many frames), not dropped: they are valid transitions.
+
+A file without ``timeouts`` (every D4RL Kitchen file: its generator writes none) is cut the way D4RL's own
+loaders cut it: ``qlearning_dataset`` and ``sequence_dataset`` (``d4rl/__init__.py``) end an episode on a
+terminal or when its step count reaches the env's ``max_episode_steps`` (Kitchen 280), and
+``qlearning_dataset``, the loader behind D4RL's, CQL's and IQL's Kitchen numbers, treats that step as a
+time-out (its transition is dropped, no terminal). So by default (``--split-at-horizon``) each demo is cut
+into pieces of at most ``max_episode_steps`` frames, counted from the demo's start, each piece but the last
+ending in a time-out, and no episode runs longer than the eval horizon. (D4RL's ``sequence_dataset``
+counts from 1 after its first cut, so its later pieces have 279 frames; the pieces here all have 280.)
+``--no-split-at-horizon`` keeps whole demos, split on ``terminals`` only. Files with ``timeouts`` are split on
+them and the option changes nothing.
 
 Mapping (:mod:`lerobot_gralp.data.layout`):
 
@@ -36,7 +46,8 @@ normalized score), the horizon, the episode-end counts, the kitchen subtasks and
 ``metadata/*`` entries.
 
 Bad input raises :class:`~lerobot_gralp.data.writer.DataError` naming the file, the key and the episode:
-missing keys, ragged lengths, NaN / inf, an empty file, a wrong observation or action dimension, an
+missing keys, ragged lengths, NaN / inf, a flag other than 0 / 1 (NaN included) in ``terminals``,
+``timeouts`` or ``infos/goal_achieved``, an empty file, a wrong observation or action dimension, an
 unknown env name, a truncated or corrupt hdf5.
 """
 
@@ -75,7 +86,7 @@ from .layout import (
     kitchen_from_d4rl,
     kitchen_layout,
 )
-from .writer import DataError, DatasetSummary, Episode, reward_done_success, write_lerobot_dataset
+from .writer import DataError, DatasetSummary, Episode, check_target, reward_done_success, write_lerobot_dataset
 
 log = logging.getLogger(__name__)
 
@@ -212,6 +223,8 @@ def read_d4rl_file(path: str | Path, env: str) -> D4RLFile:
     for key, arr in per_step.items():
         if len(arr) != n:
             raise DataError(f"ragged arrays: {len(arr)} rows but 'observations' has {n}", file=path, key=key)
+    flags = {key: per_step[key] for key in ("terminals", TIMEOUTS_KEY, SUCCESS_KEY) if key in per_step}
+    _check_flags(flags, path)
     timeouts = per_step[TIMEOUTS_KEY] if has_timeouts else np.zeros(n, dtype=bool)
     return D4RLFile(
         path=path,
@@ -225,6 +238,49 @@ def read_d4rl_file(path: str | Path, env: str) -> D4RLFile:
         success=None if success is None else per_step[SUCCESS_KEY] != 0,
         metadata=metadata,
     )
+
+
+def _check_flags(flags: dict[str, np.ndarray], path: Path) -> None:
+    """Every flag array (``terminals``, ``timeouts``, ``infos/goal_achieved``) holds only 0 / 1 (or bools).
+
+    ``!= 0`` would turn a NaN into True (an extra episode end), so a NaN, an inf or any other value is an
+    error naming the row and the episode it falls in (counted by the valid end flags before it).
+    """
+    valid_end = np.zeros(len(next(iter(flags.values()))), dtype=bool)
+    for key in ("terminals", TIMEOUTS_KEY):
+        if key in flags:
+            arr = flags[key]
+            valid_end |= (arr == 1) if arr.dtype != bool else arr
+    for key, arr in flags.items():
+        if arr.dtype == bool:
+            continue
+        if not np.issubdtype(arr.dtype, np.number):
+            raise DataError(f"expected 0/1 flags, got dtype {arr.dtype}", file=path, key=key)
+        bad = np.flatnonzero(~np.isin(arr, (0, 1)))  # NaN and inf are not in {0, 1}
+        if bad.size:
+            row = int(bad[0])
+            episode = int(valid_end[:row].sum())
+            raise DataError(f"flag value {arr[row]!r} at row {row} (expected 0 or 1); {bad.size} such rows in all",
+                            file=path, key=key, episode=episode)
+
+
+def horizon_timeouts(terminals: np.ndarray, horizon: int) -> np.ndarray:
+    """Time-out flags that cut every run of frames between terminals into pieces of ``horizon`` frames.
+
+    The step count restarts after each terminal; a frame that is both the ``horizon``-th of its piece and
+    a terminal stays a terminal (no time-out is added there).
+    """
+    terminals = np.asarray(terminals, bool)
+    timeouts = np.zeros_like(terminals)
+    step = 0
+    for i, terminal in enumerate(terminals):
+        step += 1
+        if terminal:
+            step = 0
+        elif step == horizon:
+            timeouts[i] = True
+            step = 0
+    return timeouts
 
 
 def split_episodes(terminals: np.ndarray, timeouts: np.ndarray) -> list[EpisodeSpan]:
@@ -287,7 +343,7 @@ def iter_episodes(f: D4RLFile, spans: list[EpisodeSpan]) -> Iterator[Episode]:
         yield Episode(frames=frames, task=task, source_id=i)
 
 
-def gralp_metadata(f: D4RLFile, spans: list[EpisodeSpan]) -> dict:
+def gralp_metadata(f: D4RLFile, spans: list[EpisodeSpan], split_at_horizon: int | None = None) -> dict:
     meta = {
         "source_format": "d4rl_hdf5",
         "source_file": str(f.path.resolve()),
@@ -299,6 +355,7 @@ def gralp_metadata(f: D4RLFile, spans: list[EpisodeSpan]) -> dict:
             "unfinished_kept_as_timeout": sum(s.unfinished for s in spans),
         },
         "file_has_timeouts": f.has_timeouts,
+        "split_at_horizon": split_at_horizon,
         "has_success": f.success is not None,
         "source_metadata": f.metadata,
     }
@@ -308,10 +365,19 @@ def gralp_metadata(f: D4RLFile, spans: list[EpisodeSpan]) -> dict:
     return meta
 
 
-def convert(file: str | Path, env: str, *, repo_id: str, root: str | Path, overwrite: bool = False) -> DatasetSummary:
-    """Convert a D4RL hdf5 file to a LeRobotDataset at ``root`` (atomically)."""
+def convert(file: str | Path, env: str, *, repo_id: str, root: str | Path, overwrite: bool = False,
+            split_at_horizon: bool = True) -> DatasetSummary:
+    """Convert a D4RL hdf5 file to a LeRobotDataset at ``root`` (atomically).
+
+    ``split_at_horizon``: for a file without ``timeouts``, cut episodes at the env's ``max_episode_steps``
+    as D4RL's loaders do (the module docstring); ignored when the file has ``timeouts``.
+    """
+    check_target(root, overwrite)
     f = read_d4rl_file(file, env)
-    spans = split_episodes(f.terminals, f.timeouts)
+    spec = d4rl_task(env)
+    horizon = spec.max_episode_steps if split_at_horizon and not f.has_timeouts else None
+    timeouts = horizon_timeouts(f.terminals, horizon) if horizon else f.timeouts
+    spans = split_episodes(f.terminals, timeouts)
     _check_finite(f, spans)
     if spans[-1].unfinished:
         log.warning(
@@ -319,11 +385,12 @@ def convert(file: str | Path, env: str, *, repo_id: str, root: str | Path, overw
             f.path, spans[-1].stop - spans[-1].start,
         )
     if not f.has_timeouts:
-        log.warning("%s: no 'timeouts' key; episodes split on 'terminals' only", f.path)
+        log.warning("%s: no 'timeouts' key; episodes split on 'terminals'%s", f.path,
+                    f" and every {horizon} steps (D4RL's max_episode_steps; --no-split-at-horizon keeps whole demos)"
+                    if horizon else " only (--no-split-at-horizon)")
     if env == KITCHEN and any(not _kitchen_tasks(f, s) for s in spans):
         log.warning("%s: no D4RL subtask found in the goal block of some episodes; their task string names "
                     "the default set %s", f.path, list(KITCHEN_DEFAULT_TASKS))
-    spec = d4rl_task(env)
     summary = write_lerobot_dataset(
         iter_episodes(f, spans),
         repo_id=repo_id,
@@ -332,7 +399,7 @@ def convert(file: str | Path, env: str, *, repo_id: str, root: str | Path, overw
         layout=d4rl_layout(env, f.success is not None),
         overwrite=overwrite,
         robot_type="adroit_hand" if spec.suite == "adroit" else "franka_panda",
-        gralp_meta=gralp_metadata(f, spans),
+        gralp_meta=gralp_metadata(f, spans, horizon),
         source=f.path,
         total=len(spans),
         desc=f"d4rl {env}",
@@ -343,7 +410,12 @@ def convert(file: str | Path, env: str, *, repo_id: str, root: str | Path, overw
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", help="D4RL dataset file (.hdf5)")
     parser.add_argument("--env", required=True, help=f"the D4RL env of the file: {'|'.join(D4RL_ENVS)}")
+    parser.add_argument("--split-at-horizon", action=argparse.BooleanOptionalAction, default=True,
+                        help="for a file without 'timeouts' (D4RL Kitchen), end an episode every max_episode_steps "
+                             "frames (Kitchen 280) as D4RL's qlearning_dataset does (default); "
+                             "--no-split-at-horizon keeps whole demos")
 
 
 def run(args: argparse.Namespace) -> DatasetSummary:
-    return convert(args.file, args.env, repo_id=args.repo_id, root=args.root, overwrite=args.overwrite)
+    return convert(args.file, args.env, repo_id=args.repo_id, root=args.root, overwrite=args.overwrite,
+                   split_at_horizon=args.split_at_horizon)

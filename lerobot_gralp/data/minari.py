@@ -5,9 +5,9 @@ Input: a Minari dataset already on disk, read with the ``minari`` package and ne
 ``data/main_data.hdf5``) or that ``data/`` folder itself. No ``MINARI_DATASETS_PATH`` is needed: the
 folder is opened directly with ``minari.MinariDataset``.
 
-Env: inferred from the dataset's ``env_spec`` id (``AdroitHand{Pen,Door,Hammer,Relocate}-v1|v2`` ->
-pen / door / hammer / relocate, ``FrankaKitchen-v1`` -> kitchen), else from the dataset id
-(``D4RL/pen/human-v2``, ``pen-human-v1``); ``--env`` overrides. Anything else is a clear error.
+Env: ``--env`` when given, else inferred from the dataset's ``env_spec`` id
+(``AdroitHand{Pen,Door,Hammer,Relocate}-v1|v2`` -> pen / door / hammer / relocate, ``FrankaKitchen-v1`` ->
+kitchen), else from the dataset id (``D4RL/pen/human-v2``, ``pen-human-v1``). Anything else is a clear error.
 
 Mapping (:mod:`lerobot_gralp.data.layout`), episodes in the dataset's order, one LeRobot frame per step
 ``t`` = (observation ``t``, action ``t``, reward ``t``): Minari stores T+1 observations per episode; the
@@ -17,7 +17,9 @@ last (after the final step) has no action and is not a frame.
 * Kitchen (dict observations): ``observation["observation"]`` is FrankaKitchen-v1's 59-dim vector (robot
   qpos 9, robot qvel 9, object qpos 21, object qvel 20), split by ``kitchen_from_gymnasium`` into
   ``observation.state`` (robot qpos) and ``observation.environment_state`` (object qpos). The subtasks
-  (``desired_goal`` keys) name the task string and are recorded in ``meta/gralp.json``.
+  (``desired_goal`` keys, else the env spec's ``tasks_to_complete`` or FrankaKitchen-v1's default of all
+  seven) name the task string and are recorded in ``meta/gralp.json``; when neither the observation space
+  nor the env spec says, the command refuses and asks for ``--kitchen-tasks``.
 * ``next.done``: True on the last frame when the episode *terminated* (not truncated).
 * ``next.success``: ``infos["success"]`` (gymnasium-robotics' Adroit step info) when the dataset recorded
   it, else the feature is omitted.
@@ -27,10 +29,15 @@ last (after the final step) has no action and is not a frame.
   (gymnasium-robotics PR #220, fixed in the ``-v2`` envs). Minari's D4RL Adroit datasets use the ``-v1`` ids
   and were recreated by replaying D4RL's states through ``reset(options={"initial_state_dict": ...})``
   (Farama's minari-dataset-generation-scripts), which first shipped in 1.2.1 together with the flipped
-  sign, so ``-v1`` rewards are taken as 1.2.1 - 1.4.2's. The distance is part of the next
-  observation (door: ``palm - handle`` = obs[-4:-1]; relocate: ``palm - ball`` = obs[-9:-6]; hammer:
+  sign; but a ``-v1`` dataset made with gymnasium-robotics 1.2.0 carries D4RL's sign, and a Minari dataset
+  does not record which release made it. So the convention is read only where it is certain: a ``-v2`` env
+  id is D4RL's, and a ``-v1`` env id with ``gymnasium-robotics==X`` in the dataset's ``requirements`` is
+  flipped for X >= 1.2.1 and D4RL's below. Otherwise the command refuses and asks for
+  ``--source-reward d4rl|gymnasium``; the convention applied (and from what) is recorded in
+  ``meta/gralp.json`` (``source_reward_convention``, ``source_reward_from``). The distance is part of the
+  next observation (door: ``palm - handle`` = obs[-4:-1]; relocate: ``palm - ball`` = obs[-9:-6]; hammer:
   ``palm`` = obs[33:36], ``hammer`` = obs[36:39]), so the D4RL reward is ``r - 0.2 * |d(obs[t+1])|``
-  exactly. Pen and ``-v2`` envs already match D4RL; ``--source-reward`` overrides the detection.
+  exactly. Pen's and Kitchen's rewards already match D4RL's.
   Kitchen rewards are kept (Minari's kitchen datasets use the same Markovian subtask count as D4RL's).
 
 Errors (:class:`~lerobot_gralp.data.writer.DataError`, naming file, key and episode): not a Minari
@@ -74,7 +81,7 @@ from .layout import (
     kitchen_from_gymnasium,
     kitchen_layout,
 )
-from .writer import DataError, DatasetSummary, Episode, reward_done_success, write_lerobot_dataset
+from .writer import DataError, DatasetSummary, Episode, check_target, reward_done_success, write_lerobot_dataset
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +89,12 @@ _ADROIT_ID = re.compile(r"^AdroitHand(Pen|Door|Hammer|Relocate)(Sparse)?-v(\d+)$
 _KITCHEN_ID = re.compile(r"^FrankaKitchen-v(\d+)$")
 SUCCESS_INFO = "success"
 #: source reward conventions --source-reward accepts
-REWARD_CONVENTIONS = ("auto", "d4rl", "gymnasium-robotics-v1")
+REWARD_CONVENTIONS = ("auto", "d4rl", "gymnasium")
+#: the Adroit envs whose gymnasium-robotics -v1 reward flipped the hand-to-object term's sign
+FLIPPED_REWARD_ENVS = ("door", "hammer", "relocate")
+#: the first gymnasium-robotics release with the flipped -v1 reward (PR #220)
+FLIPPED_SINCE = (1, 2, 1)
+_REQUIREMENT = re.compile(r"^\s*gymnasium[-_]robotics\s*==\s*(\d+(?:\.\d+)*)\s*$", re.IGNORECASE)
 
 
 def resolve_data_dir(dataset_dir: str | Path) -> Path:
@@ -102,8 +114,9 @@ def load_dataset(data_dir: Path):
 
     try:
         return minari.MinariDataset(data_dir)
-    except Exception as e:  # minari raises KeyError / ValueError / OSError / JSONDecodeError
-        raise DataError(f"cannot read the Minari dataset: {type(e).__name__}: {e}", file=data_dir) from e
+    except (OSError, KeyError, ValueError) as e:  # h5py: OSError; metadata.json: JSONDecodeError / KeyError
+        raise DataError(f"cannot read the Minari dataset (unreadable metadata.json or data file): "
+                        f"{type(e).__name__}: {e}", file=data_dir) from e
 
 
 def infer_env(env_spec_id: str | None, dataset_id: str | None, *, file=None) -> tuple[str, int | None]:
@@ -131,15 +144,50 @@ def infer_env(env_spec_id: str | None, dataset_id: str | None, *, file=None) -> 
     )
 
 
-def source_reward_convention(env: str, env_version: int | None, requested: str) -> str:
-    """The reward convention of the dataset's rewards: ``d4rl`` or ``gymnasium-robotics-v1``."""
+def env_spec_version(env_spec_id: str | None) -> int | None:
+    """The ``-vN`` of a gymnasium env id (None when there is no id or no version)."""
+    m = re.search(r"-v(\d+)$", env_spec_id or "")
+    return int(m.group(1)) if m else None
+
+
+def pinned_gymnasium_robotics(requirements) -> tuple[int, ...] | None:
+    """The ``gymnasium-robotics==X`` release pinned in a Minari dataset's ``requirements``, if any."""
+    for req in requirements or ():
+        m = _REQUIREMENT.match(str(req))
+        if m:
+            return tuple(int(x) for x in m.group(1).split("."))
+    return None
+
+
+def source_reward_convention(env: str, env_version: int | None, requested: str, *,
+                             gymnasium_robotics: tuple[int, ...] | None = None, env_spec_id: str | None = None,
+                             file=None) -> tuple[str, str]:
+    """(convention, what it was read from) of the dataset's rewards; convention ``d4rl`` or ``gymnasium``.
+
+    Read only where certain (the module docstring); a door / hammer / relocate dataset whose convention
+    cannot be read needs ``requested`` = ``d4rl`` or ``gymnasium``, else a :class:`DataError`.
+    """
     if requested not in REWARD_CONVENTIONS:
-        raise ValueError(f"--source-reward must be one of {REWARD_CONVENTIONS}, got {requested!r}")
-    if env not in ("door", "hammer", "relocate"):
-        return "d4rl"  # pen and kitchen: gymnasium-robotics equals D4RL
+        raise DataError(f"--source-reward must be one of {REWARD_CONVENTIONS}, got {requested!r}", file=file)
+    if env not in FLIPPED_REWARD_ENVS:
+        return "d4rl", f"{env}: gymnasium-robotics' reward equals D4RL's"
     if requested != "auto":
-        return requested
-    return "gymnasium-robotics-v1" if env_version in (None, 1) else "d4rl"
+        return requested, "--source-reward"
+    if env_version is not None and env_version >= 2:
+        return "d4rl", f"env id {env_spec_id} (-v2 and later use D4RL's reward)"
+    if env_version == 1 and gymnasium_robotics is not None:
+        release = ".".join(map(str, gymnasium_robotics))
+        flipped = gymnasium_robotics >= FLIPPED_SINCE
+        source = f"env id {env_spec_id} and requirement gymnasium-robotics=={release}"
+        return ("gymnasium" if flipped else "d4rl"), source
+    raise DataError(
+        f"cannot tell the reward convention of this {env} dataset (env id {env_spec_id!r}, no gymnasium-robotics "
+        "release pinned in its requirements): gymnasium-robotics 1.2.1 and later flip the sign of the "
+        "hand-to-object term of AdroitHand{Door,Hammer,Relocate}-v1, 1.2.0 does not. Pass --source-reward "
+        "gymnasium (made with gymnasium-robotics >= 1.2.1, as Minari's D4RL Adroit datasets are) or "
+        "--source-reward d4rl (rewards already in D4RL's convention)",
+        file=file, key="env_spec",
+    )
 
 
 def hand_to_object_distance(env: str, observations: np.ndarray) -> np.ndarray:
@@ -161,21 +209,36 @@ def to_d4rl_reward(env: str, rewards: np.ndarray, next_observations: np.ndarray,
     rewards = np.asarray(rewards, dtype=np.float64)
     if convention == "d4rl":
         return rewards
-    if convention != "gymnasium-robotics-v1":
+    if convention != "gymnasium":
         raise ValueError(f"unknown reward convention {convention!r}")
     return rewards - 0.2 * hand_to_object_distance(env, next_observations)
 
 
-def _kitchen_tasks(dataset) -> tuple[str, ...]:
-    """The subtasks of a kitchen dataset: its ``desired_goal`` keys, else env_spec ``tasks_to_complete``."""
-    space = dataset.observation_space
+def _kitchen_task_names(tasks, *, file, key: str) -> tuple[str, ...]:
     try:
-        return order_kitchen_tasks(space["desired_goal"].spaces.keys())
-    except (KeyError, TypeError, AttributeError):
-        pass
+        return order_kitchen_tasks(tasks)
+    except ValueError as e:
+        raise DataError(str(e), file=file, key=key) from None
+
+
+def _kitchen_tasks(dataset, requested: tuple[str, ...] | None = None, *, file=None) -> tuple[str, ...]:
+    """The subtasks of a kitchen dataset: ``requested`` (``--kitchen-tasks``), else the observation space's
+    ``desired_goal`` keys, else the env spec's ``tasks_to_complete`` (FrankaKitchen-v1's default when the
+    spec gives none: all seven); a :class:`DataError` when neither the space nor the spec says."""
+    if requested:
+        return _kitchen_task_names(requested, file=file, key="--kitchen-tasks")
+    space = dataset.observation_space
+    spaces = getattr(space, "spaces", None)
+    if spaces is not None and "desired_goal" in spaces and hasattr(spaces["desired_goal"], "spaces"):
+        return _kitchen_task_names(spaces["desired_goal"].spaces.keys(), file=file, key="observation_space")
     spec = dataset.env_spec
-    tasks = (spec.kwargs or {}).get("tasks_to_complete") if spec is not None else None
-    return order_kitchen_tasks(tasks if tasks else KITCHEN_TASK_ORDER)  # FrankaKitchen-v1's default: all 7
+    if spec is not None and _KITCHEN_ID.match(spec.id or ""):
+        tasks = (spec.kwargs or {}).get("tasks_to_complete")
+        return _kitchen_task_names(tasks if tasks else KITCHEN_TASK_ORDER, file=file, key="env_spec")
+    raise DataError("cannot read the kitchen task set: the observation space has no 'desired_goal' dict and there "
+                    "is no FrankaKitchen env spec; pass --kitchen-tasks (e.g. --kitchen-tasks microwave kettle "
+                    f"'light switch' 'slide cabinet'; known: {', '.join(KITCHEN_TASK_ORDER)})",
+                    file=file, key="observation_space")
 
 
 class _EpisodeReader:
@@ -266,29 +329,35 @@ def convert(
     root: str | Path,
     env: str | None = None,
     source_reward: str = "auto",
+    kitchen_tasks: tuple[str, ...] | None = None,
     overwrite: bool = False,
 ) -> DatasetSummary:
     """Convert a local Minari dataset to a LeRobotDataset at ``root`` (atomically)."""
+    check_target(root, overwrite)
     data_dir = resolve_data_dir(dataset_dir)
     data_file = data_dir / "main_data.hdf5"
+    meta_file = data_dir / "metadata.json"
     dataset = load_dataset(data_dir)
     spec_id = dataset.env_spec.id if dataset.env_spec is not None else None
-    inferred, version = infer_env(spec_id, dataset.id, file=data_dir / "metadata.json")
     if env is None:
-        env = inferred
+        env, version = infer_env(spec_id, dataset.id, file=meta_file)
     elif env not in D4RL_ENVS:
         raise DataError(f"unknown env '{env}'; supported: {', '.join(D4RL_ENVS)}", file=data_dir)
+    else:
+        version = env_spec_version(spec_id)
     n_episodes = dataset.total_episodes
     if n_episodes == 0:
         raise DataError("the dataset holds no episodes", file=data_file)
     try:
         first = next(dataset.iterate_episodes([dataset.episode_indices[0]]))
-    except Exception as e:
+    except (OSError, KeyError) as e:  # h5py: OSError on a truncated or corrupt file, KeyError on a missing array
         raise DataError(f"cannot read episodes (truncated or corrupt file?): {type(e).__name__}: {e}",
                         file=data_file) from e
     has_success = env in ADROIT_TASKS and SUCCESS_INFO in (first.infos or {})
-    convention = source_reward_convention(env, version, source_reward)
-    tasks = _kitchen_tasks(dataset) if env == KITCHEN else ()
+    release = pinned_gymnasium_robotics(dataset.storage.metadata.get("requirements"))
+    convention, convention_from = source_reward_convention(
+        env, version, source_reward, gymnasium_robotics=release, env_spec_id=spec_id, file=meta_file)
+    tasks = _kitchen_tasks(dataset, kitchen_tasks, file=meta_file) if env == KITCHEN else ()
     task = kitchen_task_text(tasks) if env == KITCHEN else adroit_task_text(env)
     reader = _EpisodeReader(env, data_file, convention, has_success, task)
 
@@ -299,7 +368,7 @@ def convert(
                 ep = next(it)
             except StopIteration:
                 return
-            except Exception as e:
+            except (OSError, KeyError) as e:
                 raise DataError(f"cannot read an episode (truncated or corrupt file?): {type(e).__name__}: {e}",
                                 file=data_file) from e
             yield reader.episode(ep)
@@ -314,6 +383,7 @@ def convert(
         **reference_metadata(env),
         "reward_convention": "d4rl",
         "source_reward_convention": convention,
+        "source_reward_from": convention_from,
         "has_success": has_success,
         "minari_ref_scores": {
             k: dataset.storage.metadata[k] for k in ("ref_min_score", "ref_max_score")
@@ -323,8 +393,8 @@ def convert(
     if env == KITCHEN:
         meta["kitchen_tasks"] = list(tasks)
     if convention != "d4rl":
-        log.warning("%s: rewards of %s are gymnasium-robotics v1's; converted to D4RL's convention",
-                    data_dir, spec_id or env)
+        log.info("%s: rewards of %s are gymnasium-robotics v1's (%s); converted to D4RL's convention",
+                 data_dir, spec_id or env, convention_from)
     return write_lerobot_dataset(
         episodes(),
         repo_id=repo_id,
@@ -345,10 +415,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env", default=None,
                         help=f"override the env inferred from the dataset ({'|'.join(D4RL_ENVS)})")
     parser.add_argument("--source-reward", default="auto", choices=REWARD_CONVENTIONS,
-                        help="reward convention of the dataset's Adroit door/hammer/relocate rewards "
-                             "(auto: *-v1 env ids are gymnasium-robotics v1's, *-v2 are D4RL's)")
+                        help="reward convention of the dataset's Adroit door/hammer/relocate rewards: gymnasium "
+                             "(gymnasium-robotics >= 1.2.1's flipped -v1 reward) or d4rl; auto reads it where "
+                             "certain (-v2 ids, or a pinned gymnasium-robotics release) and otherwise refuses")
+    parser.add_argument("--kitchen-tasks", nargs="+", default=None, metavar="TASK",
+                        help="the kitchen subtasks of the dataset, when its observation space and env spec do not "
+                             "name them (e.g. microwave kettle 'light switch' 'slide cabinet')")
 
 
 def run(args: argparse.Namespace) -> DatasetSummary:
     return convert(args.dataset_dir, repo_id=args.repo_id, root=args.root, env=args.env,
-                   source_reward=args.source_reward, overwrite=args.overwrite)
+                   source_reward=args.source_reward, kitchen_tasks=args.kitchen_tasks, overwrite=args.overwrite)

@@ -41,7 +41,7 @@ from .layout import (
     robosuite_layout,
     robosuite_state,
 )
-from .writer import DataError, DatasetSummary, Episode, reward_done_success, write_lerobot_dataset
+from .writer import DataError, DatasetSummary, Episode, check_target, reward_done_success, write_lerobot_dataset
 
 ROBOSUITE_ENV_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
 
@@ -155,8 +155,7 @@ def episode_from_demo(arrays: dict[str, np.ndarray], *, reward_scale: float, kee
 def convert(path: str | Path, *, repo_id: str, root: str | Path, filter_key: str | None = None,
             task_text: str | None = None, keep_after_success: bool = False, overwrite: bool = False) -> DatasetSummary:
     """Convert a robomimic low-dim hdf5 (see the module docstring); returns the writer's summary."""
-    if Path(root).exists() and not overwrite:
-        raise FileExistsError(f"target '{Path(root).resolve()}' already exists; pass --overwrite to replace it")
+    check_target(root, overwrite)
     rf = read_robomimic_file(path, filter_key)
     text = task_text or rc.task_text(rf.task)
     # validate every demo before anything is written (cheap: low-dim arrays)

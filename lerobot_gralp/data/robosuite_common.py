@@ -65,9 +65,9 @@ MODEL_SEED = 0
 
 
 def check_task(task: str) -> str:
-    """``task`` if it is a supported RoboSuite task, else a ValueError listing the supported ones."""
+    """``task`` if it is a supported RoboSuite task, else a :class:`DataError` (a ValueError) listing them."""
     if task not in TASKS:
-        raise ValueError(f"unknown RoboSuite task '{task}'; supported: {list(TASKS)}")
+        raise DataError(f"unknown RoboSuite task '{task}'; supported: {list(TASKS)}")
     return task
 
 
@@ -158,7 +158,7 @@ def make_env(
     if env.action_dim != ROBOSUITE_ACTION_DIM:
         dim = env.action_dim
         env.close()
-        raise ValueError(
+        raise DataError(
             f"robot '{robot}' with controller '{controller}' has a {dim}-dim action; the shared layout needs "
             f"{ROBOSUITE_ACTION_DIM} (delta position 3, delta rotation 3, gripper 1: use OSC_POSE)"
         )

@@ -40,7 +40,7 @@ import numpy as np
 
 from . import robosuite_common as rc
 from .layout import ROBOSUITE_ACTION_DIM, robosuite_layout
-from .writer import DataError, DatasetSummary, Episode, write_lerobot_dataset
+from .writer import DataError, DatasetSummary, Episode, check_target, write_lerobot_dataset
 
 logger = logging.getLogger(__name__)
 
@@ -248,8 +248,7 @@ def convert(
     overwrite: bool = False,
 ) -> DatasetSummary:
     """Convert a RoboSuite demo.hdf5 (see the module docstring); returns the writer's summary."""
-    if Path(root).exists() and not overwrite:
-        raise FileExistsError(f"target '{Path(root).resolve()}' already exists; pass --overwrite to replace it")
+    check_target(root, overwrite)
     demo_file = read_demo_file(path)
     size = (image_size, image_size)
     replayer = DemoReplayer(demo_file, cameras=tuple(cameras), image_size=size, dense_reward=dense_reward)

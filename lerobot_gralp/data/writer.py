@@ -3,13 +3,22 @@
 Episodes are validated before anything touches the disk at ``root``: every frame array must have the
 layout's shape, be finite, and every episode must be non-empty with equal lengths across keys. The
 dataset is written by LeRobot's own :class:`~lerobot.datasets.LeRobotDataset` writer into a temporary
-folder beside ``root`` (``.<name>.partial-<pid>``) and renamed onto ``root`` only after ``finalize()``:
-a failure or a kill leaves no partial dataset at ``root``. A temp folder left by a killed writer is
-removed by the next write to the same ``root``. An existing ``root`` is refused unless ``overwrite=True``.
+folder beside ``root`` (``.<name>.partial-<pid>``) and moved onto ``root`` only after ``finalize()``:
+a failure or a kill leaves no partial dataset at ``root``.
+
+``--overwrite`` swaps rather than deletes: the old dataset is renamed aside (``.<name>.old-<pid>``), the
+new one renamed in, and only then the old one deleted, so at every instant one complete dataset exists
+on disk. A later write to the same ``root`` (or :func:`recover_interrupted_writes`) finishes the work of
+a writer killed midway: a temp folder of a dead process is removed, an old copy aside is deleted when a
+dataset is at ``root`` (the swap completed) and moved back onto ``root`` when none is (the swap was cut
+between its two renames). An existing ``root`` is refused unless ``overwrite=True``, and even then only
+when it is a LeRobotDataset folder (``meta/info.json``) or an empty folder: a plain file or another
+folder is never deleted.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -42,6 +51,10 @@ class DataError(ValueError):
             where.append(f"episode {episode}")
         super().__init__(f"{', '.join(where)}: {message}" if where else message)
         self.file, self.key, self.episode = file, key, episode
+
+
+class TargetExistsError(DataError, FileExistsError):
+    """The output ``--root`` exists and may not be replaced (no ``--overwrite``, or not a dataset)."""
 
 
 @dataclass
@@ -110,18 +123,84 @@ def _partial_dir(root: Path) -> Path:
     return root.parent / f".{root.name}.partial-{os.getpid()}"
 
 
-def _remove_stale_partials(root: Path) -> None:
-    """Delete temp folders of earlier writes to ``root`` whose process is gone (e.g. killed mid-write)."""
+def _old_dir(root: Path) -> Path:
+    return root.parent / f".{root.name}.old-{os.getpid()}"
+
+
+def _dead_writer(path: Path) -> bool:
+    """Whether the writer process named by the ``-<pid>`` suffix of ``path`` is gone."""
+    pid = path.name.rsplit("-", 1)[-1]
+    if not pid.isdigit() or int(pid) == os.getpid():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, owned by someone else
+        return False
+    return False
+
+
+def recover_interrupted_writes(root: str | os.PathLike) -> None:
+    """Finish what writers to ``root`` that were killed midway left behind (see the module docstring)."""
+    root = Path(root).resolve()
+    if not root.parent.is_dir():
+        return
+    for old in sorted(root.parent.glob(f".{root.name}.old-*")):
+        if not _dead_writer(old):
+            continue
+        if root.exists():
+            shutil.rmtree(old, ignore_errors=True)  # the swap completed; the old copy was not yet deleted
+        else:
+            os.replace(old, root)  # killed between the two renames: put the old dataset back
     for path in root.parent.glob(f".{root.name}.partial-*"):
-        pid = path.name.rsplit("-", 1)[-1]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
+        if _dead_writer(path):
             shutil.rmtree(path, ignore_errors=True)
-        except PermissionError:  # alive, owned by someone else
-            continue
+
+
+def check_target(root: str | os.PathLike, overwrite: bool) -> Path:
+    """The resolved ``root`` if a dataset may be written there, else a :class:`TargetExistsError`.
+
+    Call it before any slow work (a converter checks before it reads its input). Interrupted writes to
+    ``root`` are recovered first, so a dataset restored from an interrupted swap counts as existing.
+    """
+    root = Path(root).resolve()
+    for parent in root.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise TargetExistsError(f"'{parent}' is a file, so no dataset folder can be made below it",
+                                        file=root)
+            break
+    recover_interrupted_writes(root)
+    if not root.exists() and not root.is_symlink():
+        return root
+    if not overwrite:
+        raise TargetExistsError(f"target '{root}' already exists; pass --overwrite to replace it")
+    if not root.is_dir() or root.is_symlink():
+        raise TargetExistsError(f"target '{root}' exists and is not a dataset folder (a file or a link); "
+                                "--overwrite replaces only a LeRobotDataset folder: remove it or choose another --root")
+    if not (root / "meta" / "info.json").is_file() and any(root.iterdir()):
+        raise TargetExistsError(f"target '{root}' is a non-empty folder without meta/info.json, not a LeRobotDataset; "
+                                "--overwrite replaces only a dataset: remove it or choose another --root")
+    return root
+
+
+def _swap_into_place(tmp: Path, root: Path) -> None:
+    """Move the finished dataset ``tmp`` onto ``root``; an existing ``root`` is renamed aside first and
+    deleted last, so a kill at any point leaves one complete dataset (see :func:`recover_interrupted_writes`)."""
+    if not root.exists():
+        os.replace(tmp, root)
+        return
+    old = _old_dir(root)
+    if old.exists():
+        shutil.rmtree(old)
+    os.replace(root, old)
+    try:
+        os.replace(tmp, root)
+    except BaseException:
+        os.replace(old, root)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def write_lerobot_dataset(
@@ -149,17 +228,15 @@ def write_lerobot_dataset(
     """
     from lerobot.datasets import LeRobotDataset
 
-    root = Path(root).resolve()
-    if root.exists() and not overwrite:
-        raise FileExistsError(f"target '{root}' already exists; pass --overwrite to replace it")
+    root = check_target(root, overwrite)
     root.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_partials(root)
     tmp = _partial_dir(root)
     if tmp.exists():
         shutil.rmtree(tmp)
     features = layout.features()
     start = time.perf_counter()
     n_eps = n_frames = 0
+    ds = None
     try:
         ds = LeRobotDataset.create(
             repo_id=repo_id,
@@ -184,10 +261,11 @@ def write_lerobot_dataset(
         ds.finalize()
         if gralp_meta is not None:
             (tmp / GRALP_META_FILE).write_text(json.dumps(dict(gralp_meta), indent=2, sort_keys=True))
-        if root.exists():
-            shutil.rmtree(root)
-        os.replace(tmp, root)
+        _swap_into_place(tmp, root)
     except BaseException:
+        if ds is not None:  # close LeRobot's writers first: their __del__ would flush buffers into tmp again
+            with contextlib.suppress(Exception):
+                ds.finalize()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return DatasetSummary(
