@@ -4,7 +4,11 @@ It takes exactly ``lerobot-eval``'s flags, parses them with LeRobot's own parser
 ``EvalPipelineConfig``, runs LeRobot's ``eval_main`` unchanged (so ``eval_info.json`` and the videos are
 LeRobot's), then writes ``d4rl_score.json`` beside ``eval_info.json``
 (:func:`lerobot_gralp.envs.scores.write_score_file`) and prints the normalized score. For other env
-types it is plain ``lerobot-eval``. Example::
+types it is plain ``lerobot-eval``. With ``--env.type=kitchen`` it first compares the subtasks the
+checkpoint's training data was made for (``kitchen_tasks`` in ``meta/gralp.json`` of the dataset named in
+the ``train_config.json`` beside the checkpoint) with the subtasks of ``--env.task``, and warns, naming both,
+when they differ: kitchen-mixed data evaluated with the default ``--env.task=complete`` would otherwise
+score other subtasks than the data's without a word. Example::
 
     gralp-eval --policy.path=CKPT --env.type=adroit --env.task=pen --eval.n_episodes=25 \\
         --eval.batch_size=5 --seed=0 --output_dir=outputs/eval/pen
@@ -13,6 +17,7 @@ types it is plain ``lerobot-eval``. Example::
 # No ``from __future__ import annotations``: LeRobot's ``parser.wrap`` reads the config class from the
 # function's annotation object.
 import logging
+from pathlib import Path
 
 from lerobot.configs import parser
 from lerobot.configs.eval import EvalPipelineConfig
@@ -22,10 +27,39 @@ from .envs.scores import SCORE_FILE, d4rl_env_of, summary_line, write_score_file
 D4RL_ENV_TYPES = ("adroit", "kitchen")
 
 
+def kitchen_task_mismatch(checkpoint, env_task: str) -> str | None:
+    """The warning for a kitchen checkpoint whose training data's subtasks differ from ``env_task``'s, else
+    None (also when the checkpoint names no dataset, or the dataset is not on this machine or records none)."""
+    from .data.writer import read_gralp_meta
+    from .diagnostics import training_record
+    from .envs.d4rl_specs import kitchen_tasks, order_kitchen_tasks
+
+    record = training_record(checkpoint) if checkpoint else None
+    root = (record or {}).get("root")
+    if not root or not Path(root).is_dir():
+        return None
+    recorded = read_gralp_meta(root).get("kitchen_tasks")
+    if not recorded:
+        return None
+    sets = recorded if isinstance(recorded[0], list) else [recorded]
+    data_sets = sorted({order_kitchen_tasks(t) for t in sets})
+    evaluated = kitchen_tasks(env_task)
+    if data_sets == [evaluated]:
+        return None
+    shown = " / ".join(", ".join(t) for t in data_sets)
+    return (f"the checkpoint's training data ({record.get('repo_id')} at {root}) was made for the kitchen subtasks "
+            f"[{shown}], but --env.task={env_task} evaluates [{', '.join(evaluated)}]: the score counts other "
+            "subtasks than the data's; pass the --env.task whose subtasks match the data")
+
+
 @parser.wrap()
 def gralp_eval(cfg: EvalPipelineConfig):
     from lerobot.scripts.lerobot_eval import eval_main
 
+    if cfg.env is not None and cfg.env.type == "kitchen":
+        warning = kitchen_task_mismatch(cfg.policy.pretrained_path if cfg.policy else None, cfg.env.task)
+        if warning:
+            logging.warning(warning)
     eval_main(cfg)
     if cfg.env is None or cfg.env.type not in D4RL_ENV_TYPES:
         return None

@@ -51,3 +51,21 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
     log = run([sys.executable, str(gap), "data", "--repo-id", "local/lift", "--root", str(data)])
     assert f"{frames} frames, 2 episodes, 2 successful" in log
+
+
+def test_gralp_eval_warns_when_the_kitchen_task_differs_from_the_data(tmp_path):
+    from lerobot_gralp.eval_cli import kitchen_task_mismatch
+
+    data, ckpt = tmp_path / "data", tmp_path / "ckpt"
+    (data / "meta").mkdir(parents=True)
+    ckpt.mkdir()
+    (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": "local/km", "root": str(data)}}))
+    mixed = ["microwave", "kettle", "bottom burner", "light switch"]  # D4RL kitchen-mixed
+    (data / "meta" / "gralp.json").write_text(json.dumps({"kitchen_tasks": mixed}))
+    warning = kitchen_task_mismatch(ckpt, "complete")
+    assert warning and "local/km" in warning and "bottom burner" in warning and "--env.task=complete" in warning
+    assert "slide cabinet" in warning  # what 'complete' evaluates
+    assert kitchen_task_mismatch(ckpt, "mixed") is None
+    (data / "meta" / "gralp.json").write_text(json.dumps({"kitchen_tasks": [mixed, mixed[:2]]}))
+    assert kitchen_task_mismatch(ckpt, "mixed") is not None  # episodes of two task sets: one of them differs
+    assert kitchen_task_mismatch(tmp_path / "no-ckpt", "complete") is None  # no train_config.json: nothing to compare
