@@ -329,6 +329,27 @@ def test_robomimic_converter_rejects_bad_input(rs, tmp_path, defect):
     assert nothing_at(root)
 
 
+def test_robomimic_controller_and_rate_are_compared_with_the_eval_env(rs, tmp_path, caplog):
+    src = rs["dir"] / rs["Lift"]["robomimic_hdf5"]
+    robomimic.convert(src, repo_id="local/test", root=tmp_path / "same")
+    assert read_gralp_meta(tmp_path / "same")["eval_env_mismatch"] == {}
+
+    def old_style(f):  # robomimic's RoboSuite 1.2 layout: a flat OSC_POSE config with control_delta, 10 Hz, kp 100
+        args = json.loads(f["data"].attrs["env_args"])
+        arm = dict(args["env_kwargs"]["controller_configs"]["body_parts"]["right"], kp=100, control_delta=True)
+        arm.pop("input_type")
+        args["env_kwargs"].update(controller_configs=arm, control_freq=10)
+        f["data"].attrs["env_args"] = json.dumps(args)
+
+    other = _edited(src, tmp_path / "other.hdf5", old_style)
+    with caplog.at_level(logging.WARNING):
+        robomimic.convert(other, repo_id="local/test", root=tmp_path / "other")
+    assert read_gralp_meta(tmp_path / "other")["eval_env_mismatch"] == {"control_freq": [10, 20],
+                                                                        "controller.kp": [100, 150]}
+    text = caplog.text
+    assert "other.hdf5" in text and "control_freq is 10" in text and "--env.fps=10" in text and "kp is 100" in text
+
+
 def test_unknown_filter_key(rs, tmp_path):
     with pytest.raises(DataError, match=r"mask/test.*no filter key 'test' \(available: \['train', 'valid'\]\)"):
         robomimic.convert(rs["dir"] / rs["Lift"]["robomimic_hdf5"], repo_id="local/test", root=tmp_path / "o",

@@ -16,6 +16,11 @@ reward). ``next.success`` is the RoboSuite task reward's success level: ``reward
 gives exactly ``reward_scale`` on success, sparse or shaped, and less otherwise). Episodes end at the first
 success (``next.done`` True), as the eval env terminates there; ``--keep-after-success`` keeps every frame
 (then ``next.done`` is True on the last frame when it is a success frame).
+
+The dataset's ``controller_configs`` and ``control_freq`` are compared with the ``--env.type=robosuite`` eval
+env's (:func:`~lerobot_gralp.data.robosuite_common.eval_env_mismatch`: the arm controller's type, input
+mode, gains and limits, the flat config of robomimic's RoboSuite 1.2-1.4 or 1.5's composite one); each
+difference is a warning naming both values and is recorded in ``meta/gralp.json`` (``eval_env_mismatch``).
 """
 
 from __future__ import annotations
@@ -177,6 +182,8 @@ def convert(path: str | Path, *, repo_id: str, root: str | Path, filter_key: str
         "demos": rf.demos,
         "env_args": rf.env_args,
         "ends_at_first_success": not keep_after_success,
+        "eval_env_mismatch": rc.eval_env_mismatch((rf.env_args.get("env_kwargs") or {}).get("controller_configs"),
+                                                  rf.control_freq, file=rf.path),
     }
     return write_lerobot_dataset(
         episodes(), repo_id=repo_id, root=root, fps=rf.control_freq, layout=robosuite_layout(rf.task),

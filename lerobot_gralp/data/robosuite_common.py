@@ -25,6 +25,7 @@ Images
 from __future__ import annotations
 
 import json
+import logging
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -100,6 +101,43 @@ def controller_configs(controller: str = DEFAULT_CONTROLLER, robot: str = DEFAUL
         part = load_part_controller_config(default_controller=controller)
         return refactor_composite_controller_config(part, robot, ["right"])
     return load_composite_controller_config(controller=controller, robot=robot)
+
+
+#: the arm-controller settings that change what a stored action means, compared with the eval env's
+CONTROLLER_KEYS = ("type", "input_type", "input_ref_frame", "input_max", "input_min", "output_max", "output_min",
+                   "kp", "damping_ratio", "impedance_mode", "uncouple_pos_ori")
+
+
+def arm_controller(config: dict) -> dict:
+    """The arm part of a RoboSuite controller config: RoboSuite 1.5's composite ``{"body_parts": {"right":
+    ...}}`` or the flat part config of RoboSuite <= 1.4 / robomimic (its ``control_delta`` read as
+    ``input_type``)."""
+    parts = config.get("body_parts") if isinstance(config, dict) else None
+    part = dict((parts.get("right") or next(iter(parts.values()), {})) if parts else (config or {}))
+    if "control_delta" in part and "input_type" not in part:
+        part["input_type"] = "delta" if part["control_delta"] else "absolute"
+    return part
+
+
+def eval_env_mismatch(controller_config: dict | None, control_freq: int, *, file) -> dict:
+    """Where a dataset's controller and control rate differ from the eval env's defaults (``--env.type=robosuite``:
+    ``OSC_POSE`` at 20 Hz, RoboSuite 1.5's default gains): ``{setting: [dataset's, eval env's]}``, each
+    difference also logged as a warning naming both values ({} when they agree)."""
+    diffs: dict = {}
+    if control_freq != DEFAULT_CONTROL_FREQ:
+        diffs["control_freq"] = [control_freq, DEFAULT_CONTROL_FREQ]
+    if controller_config:
+        data, env = arm_controller(controller_config), arm_controller(controller_configs())
+        for key in CONTROLLER_KEYS:
+            if key in data and data[key] != env.get(key):
+                diffs[f"controller.{key}"] = [data[key], env.get(key)]
+    for key, (got, want) in diffs.items():
+        hint = {"control_freq": f" (evaluate with --env.fps={got})",
+                "controller.type": f" (evaluate with --env.controller={got})"}.get(key, "")
+        logging.getLogger(__name__).warning(
+            "%s: the dataset's %s is %r, the robosuite eval env's is %r%s: actions may mean something else at "
+            "evaluation", file, key, got, want, hint)
+    return diffs
 
 
 def make_env(

@@ -267,6 +267,8 @@ def convert(
         "dense_reward": dense_reward,
         "ends_at_first_success": not keep_after_success,
         "replay": {},  # filled once every demo has been replayed
+        "eval_env_mismatch": rc.eval_env_mismatch(demo_file.controller_config, demo_file.control_freq,
+                                                  file=demo_file.path),
     }
 
     def episodes() -> Iterator[Episode]:
