@@ -123,8 +123,9 @@ def test_kitchen_60_dim_round_trip(fx, manifest, tmp_path):
     np.testing.assert_array_equal(column(ds, "next.reward").reshape(-1), src["rewards"])
     assert src["rewards"].max() == 1.0  # the microwave-open episode
     assert episode_lengths(ds) == manifest["d4rl"]["kitchen"]["lengths"]
-    done = column(ds, "next.done").reshape(-1)
-    assert np.flatnonzero(done).tolist() == np.flatnonzero(src["terminals"]).tolist()
+    assert src["terminals"][[11, 21]].all()  # D4RL's generator marks both demo ends as terminals ...
+    assert not column(ds, "next.done").any()  # ... but neither demo completed its 4 subtasks: time-outs
+    assert read_gralp_meta(tmp_path / "k")["episode_ends"]["terminal"] == 0
     assert ds.meta.tasks.index.tolist() == [KITCHEN_TASK_TEXT]
     meta = read_gralp_meta(tmp_path / "k")
     assert meta["kitchen_tasks"] == ["microwave", "kettle", "light switch", "slide cabinet"]
@@ -183,6 +184,7 @@ def test_kitchen_demos_are_cut_at_the_horizon_as_d4rl_loads_them(fx, tmp_path):
     long = {k: np.concatenate([src[k][:12]] * reps)[:600] for k in ("observations", "actions", "rewards")}
     terminals = np.zeros(600, np.float32)
     terminals[-1] = 1
+    long["rewards"][-1] = 4.0  # the demo ends with its four subtasks complete: a terminal
     path = tmp_path / "long.hdf5"
     with h5py.File(path, "w") as f:
         for k, v in {**long, "terminals": terminals}.items():
@@ -622,3 +624,22 @@ def test_minari_kill_mid_overwrite_keeps_the_old_dataset(fx, tmp_path):
     assert episode_lengths(load(root, "local/x")) == before  # the old dataset is whole
     minari_conv.convert(minari_dir(fx, "pen"), repo_id="local/x", root=root, overwrite=True)
     assert not partial.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["out", "pen"]
+
+
+def test_kitchen_done_rule_is_the_same_for_d4rl_and_minari(fx, tmp_path):
+    """next.done is True on a kitchen episode's last frame exactly when all its subtasks are complete there
+    (relabelled reward = number of subtasks), in both formats; other episode ends are time-outs."""
+    src = h5_arrays(fx / "d4rl" / "kitchen.hdf5")
+    rewards = src["rewards"].copy()
+    rewards[11] = 4.0  # the last frame of demo 0 completes all four subtasks
+    path = rewrite(fx / "d4rl" / "kitchen.hdf5", tmp_path / "k4.hdf5", rewards=rewards)
+    d4rl_conv.convert(path, "kitchen", repo_id="local/k", root=tmp_path / "k")
+    assert np.flatnonzero(column(load(tmp_path / "k", "local/k"), "next.done").reshape(-1)).tolist() == [11]
+    d = _copy_minari(fx, tmp_path, "kitchen")
+    _edit_minari_episode(d, 1, "rewards", lambda r: np.concatenate([r[:-1], [4.0]]))
+    minari_conv.convert(d, repo_id="local/mk", root=tmp_path / "mk")
+    ds = load(tmp_path / "mk", "local/mk")
+    done = column(ds, "next.done").reshape(-1)
+    assert np.flatnonzero(done).tolist() == [len(done) - 1]  # the last frame of episode 1, the last episode
+    assert d4rl_conv.kitchen_terminal(np.array([0, 3, 4.0]), 4)
+    assert not d4rl_conv.kitchen_terminal(np.array([4, 3.0]), 4)

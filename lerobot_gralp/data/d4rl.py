@@ -7,8 +7,8 @@ float 0/1 as D4RL's kitchen generator writes them), optional ``timeouts`` (N,), 
 
 Episodes: an episode ends on the first frame where ``terminals`` or ``timeouts`` is set (D4RL
 ``sequence_dataset`` / ``qlearning_dataset`` semantics). ``next.done`` is True only on the last frame of
-an episode that ended on a *terminal* (D4RL pen: the pen fell; kitchen: the demo ended); a time-out is
-not a terminal. Frames after the last end flag (D4RL's ``*-cloned`` files end mid-demo, where the tiled
+an episode that ended on a *terminal* (D4RL pen: the pen fell; Kitchen: the rule under "Mapping"); a
+time-out is not a terminal. Frames after the last end flag (D4RL's ``*-cloned`` files end mid-demo, where the tiled
 human demos were cut) are **kept as one more episode ending in a time-out** (``next.done`` False, a
 warning says how many frames), not dropped: they are valid transitions.
 
@@ -36,6 +36,10 @@ Mapping (:mod:`lerobot_gralp.data.layout`):
 * ``next.reward``: the file's rewards, unchanged. D4RL's Adroit files already use D4RL's reward; D4RL's
   kitchen files hold the relabelled Markovian reward (number of subtasks in their goal state on the
   frame, ``generate_kitchen_datasets.py``).
+* ``next.done``: Adroit, the file's terminals (pen: the pen fell); Kitchen, True on an episode's last frame
+  when all of its subtasks are complete there (``kitchen_terminal``: where the eval env terminates), not on
+  every demo end as D4RL's kitchen generator writes ``terminals`` (a demo that stops short of its subtasks
+  ends in a time-out). The Minari converter applies the same rule, so both formats mark the same frames.
 * ``next.success``: ``infos/goal_achieved`` when the file has it (D4RL's ``goal_achieved`` env info);
   otherwise the feature is omitted for the whole dataset (D4RL's released Adroit and kitchen files do
   not record it).
@@ -320,6 +324,20 @@ def _kitchen_tasks(f: D4RLFile, span: EpisodeSpan) -> tuple[str, ...]:
     return tasks
 
 
+def kitchen_terminal(rewards: np.ndarray, n_tasks: int) -> bool:
+    """The Kitchen ``next.done`` rule, shared with the Minari converter: an episode ends in a terminal state
+    when its last frame has every one of its ``n_tasks`` subtasks complete (the relabelled reward counts
+    them), which is where the eval env terminates; any other end (a demo's end, a horizon cut) is a
+    time-out."""
+    return bool(len(rewards) and rewards[-1] >= n_tasks)
+
+
+def _apply_kitchen_done_rule(f: D4RLFile, spans: list[EpisodeSpan]) -> list[EpisodeSpan]:
+    return [dataclasses.replace(s, terminal=kitchen_terminal(f.rewards[s.start:s.stop],
+                                                             len(_kitchen_tasks(f, s) or KITCHEN_DEFAULT_TASKS)))
+            for s in spans]
+
+
 def d4rl_layout(env: str, has_success: bool) -> Layout:
     base = kitchen_layout() if env == KITCHEN else adroit_layout(env)
     return dataclasses.replace(base, has_success=has_success)
@@ -379,6 +397,8 @@ def convert(file: str | Path, env: str, *, repo_id: str, root: str | Path, overw
     timeouts = horizon_timeouts(f.terminals, horizon) if horizon else f.timeouts
     spans = split_episodes(f.terminals, timeouts)
     _check_finite(f, spans)
+    if env == KITCHEN:
+        spans = _apply_kitchen_done_rule(f, spans)
     if spans[-1].unfinished:
         log.warning(
             "%s: the last %d frames have no terminal/timeout flag; kept as an episode ending in a time-out",

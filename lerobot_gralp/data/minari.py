@@ -20,7 +20,10 @@ last (after the final step) has no action and is not a frame.
   (``desired_goal`` keys, else the env spec's ``tasks_to_complete`` or FrankaKitchen-v1's default of all
   seven) name the task string and are recorded in ``meta/gralp.json``; when neither the observation space
   nor the env spec says, the command refuses and asks for ``--kitchen-tasks``.
-* ``next.done``: True on the last frame when the episode *terminated* (not truncated).
+* ``next.done``: Adroit, True on the last frame when the episode *terminated* (not truncated); Kitchen, True
+  on the last frame when all of the dataset's subtasks are complete there, the D4RL converter's rule
+  (:func:`lerobot_gralp.data.d4rl.kitchen_terminal`; FrankaKitchen-v1 datasets made with
+  ``terminate_on_tasks_completed=False`` never terminate, D4RL's files mark every demo end).
 * ``next.success``: ``infos["success"]`` (gymnasium-robotics' Adroit step info) when the dataset recorded
   it, else the feature is omitted.
 * ``next.reward``: converted to **D4RL's reward convention**, the one the ``adroit`` eval env and D4RL's
@@ -67,6 +70,7 @@ from ..envs.d4rl_specs import (
     order_kitchen_tasks,
     reference_metadata,
 )
+from .d4rl import kitchen_terminal
 from .layout import (
     ACTION,
     ADROIT_ACTION_DIMS,
@@ -244,9 +248,10 @@ def _kitchen_tasks(dataset, requested: tuple[str, ...] | None = None, *, file=No
 class _EpisodeReader:
     """Validates one Minari episode and maps it to a LeRobot :class:`Episode`."""
 
-    def __init__(self, env: str, data_file: Path, convention: str, has_success: bool, task: str):
-        self.env, self.file, self.convention, self.has_success, self.task = (
-            env, data_file, convention, has_success, task,
+    def __init__(self, env: str, data_file: Path, convention: str, has_success: bool, task: str,
+                 tasks: tuple[str, ...] = ()):
+        self.env, self.file, self.convention, self.has_success, self.task, self.tasks = (
+            env, data_file, convention, has_success, task, tasks,
         )
         if env == KITCHEN:
             self.obs_dim, self.act_dim = KITCHEN_GYMNASIUM_OBS_DIM, KITCHEN_ACTION_DIM
@@ -313,7 +318,8 @@ class _EpisodeReader:
             rewards = to_d4rl_reward(self.env, rewards, obs[1:], self.convention) if self.env in (
                 "door", "hammer", "relocate") else rewards
         frames[ACTION] = actions.astype(np.float32)
-        frames.update(reward_done_success(rewards, bool(terminations[-1]), self.success(ep, n)))
+        terminal = kitchen_terminal(rewards, len(self.tasks)) if self.env == KITCHEN else bool(terminations[-1])
+        frames.update(reward_done_success(rewards, terminal, self.success(ep, n)))
         return Episode(frames=frames, task=self.task, source_id=ep.id)
 
 
@@ -359,7 +365,7 @@ def convert(
         env, version, source_reward, gymnasium_robotics=release, env_spec_id=spec_id, file=meta_file)
     tasks = _kitchen_tasks(dataset, kitchen_tasks, file=meta_file) if env == KITCHEN else ()
     task = kitchen_task_text(tasks) if env == KITCHEN else adroit_task_text(env)
-    reader = _EpisodeReader(env, data_file, convention, has_success, task)
+    reader = _EpisodeReader(env, data_file, convention, has_success, task, tasks)
 
     def episodes() -> Iterator[Episode]:
         it = dataset.iterate_episodes()
