@@ -6,9 +6,10 @@ LeRobot's), then writes ``d4rl_score.json`` beside ``eval_info.json``
 (:func:`lerobot_gralp.envs.scores.write_score_file`) and prints the normalized score. For other env
 types it is plain ``lerobot-eval``. With ``--env.type=kitchen`` it first compares the subtasks the
 checkpoint's training data was made for (``kitchen_tasks`` in ``meta/gralp.json`` of the dataset named in
-the ``train_config.json`` beside the checkpoint) with the subtasks of ``--env.task``, and warns, naming both,
-when they differ: kitchen-mixed data evaluated with the default ``--env.task=complete`` would otherwise
-score other subtasks than the data's without a word. Example::
+the ``train_config.json`` beside the checkpoint) with the subtasks of ``--env.task``, and the data's
+observation-noise ratios with the env's, and warns, naming both, when they differ: kitchen-mixed data
+evaluated with the default ``--env.task=complete`` would otherwise score other subtasks than the data's
+without a word, and Minari's kitchen data (noise 0.01 / 0.0005) be evaluated under D4RL's 0.1. Example::
 
     gralp-eval --policy.path=CKPT --env.type=adroit --env.task=pen --eval.n_episodes=25 \\
         --eval.batch_size=5 --seed=0 --output_dir=outputs/eval/pen
@@ -27,29 +28,40 @@ from .envs.scores import SCORE_FILE, d4rl_env_of, summary_line, write_score_file
 D4RL_ENV_TYPES = ("adroit", "kitchen")
 
 
-def kitchen_task_mismatch(checkpoint, env_task: str) -> str | None:
-    """The warning for a kitchen checkpoint whose training data's subtasks differ from ``env_task``'s, else
-    None (also when the checkpoint names no dataset, or the dataset is not on this machine or records none)."""
+def kitchen_data_mismatches(checkpoint, env_cfg) -> list[str]:
+    """Warnings for a kitchen checkpoint whose training data differs from the eval env ``env_cfg``: other
+    subtasks than ``env_cfg.task``'s, or other observation-noise ratios. Empty when they agree, and when the
+    checkpoint names no dataset, the dataset is not on this machine or records neither."""
     from .data.writer import read_gralp_meta
     from .diagnostics import training_record
-    from .envs.d4rl_specs import kitchen_tasks, order_kitchen_tasks
+    from .envs.d4rl_specs import kitchen_noise_ratios, kitchen_tasks, order_kitchen_tasks
 
     record = training_record(checkpoint) if checkpoint else None
     root = (record or {}).get("root")
     if not root or not Path(root).is_dir():
-        return None
-    recorded = read_gralp_meta(root).get("kitchen_tasks")
-    if not recorded:
-        return None
-    sets = recorded if isinstance(recorded[0], list) else [recorded]
-    data_sets = sorted({order_kitchen_tasks(t) for t in sets})
-    evaluated = kitchen_tasks(env_task)
-    if data_sets == [evaluated]:
-        return None
-    shown = " / ".join(", ".join(t) for t in data_sets)
-    return (f"the checkpoint's training data ({record.get('repo_id')} at {root}) was made for the kitchen subtasks "
-            f"[{shown}], but --env.task={env_task} evaluates [{', '.join(evaluated)}]: the score counts other "
-            "subtasks than the data's; pass the --env.task whose subtasks match the data")
+        return []
+    meta, data = read_gralp_meta(root), f"the checkpoint's training data ({record.get('repo_id')} at {root})"
+    warnings = []
+    recorded = meta.get("kitchen_tasks")
+    if recorded:
+        sets = recorded if isinstance(recorded[0], list) else [recorded]
+        data_sets = sorted({order_kitchen_tasks(t) for t in sets})
+        evaluated = kitchen_tasks(env_cfg.task)
+        if data_sets != [evaluated]:
+            shown = " / ".join(", ".join(t) for t in data_sets)
+            warnings.append(f"{data} was made for the kitchen subtasks [{shown}], but --env.task={env_cfg.task} "
+                            f"evaluates [{', '.join(evaluated)}]: the score counts other subtasks than the data's; "
+                            "pass the --env.task whose subtasks match the data")
+    noise = meta.get("observation_noise")
+    if noise:
+        robot, obj = kitchen_noise_ratios(env_cfg.observation_noise, env_cfg.robot_noise_ratio,
+                                          env_cfg.object_noise_ratio)
+        if (robot, obj) != (noise["robot"], noise["object"]):
+            warnings.append(f"{data} has observation noise robot {noise['robot']:g} / object {noise['object']:g} "
+                            f"({noise.get('from', 'recorded')}), the eval env adds robot {robot:g} / object {obj:g}: "
+                            f"pass --env.robot_noise_ratio={noise['robot']:g} "
+                            f"--env.object_noise_ratio={noise['object']:g} to evaluate under the data's noise")
+    return warnings
 
 
 @parser.wrap()
@@ -57,8 +69,7 @@ def gralp_eval(cfg: EvalPipelineConfig):
     from lerobot.scripts.lerobot_eval import eval_main
 
     if cfg.env is not None and cfg.env.type == "kitchen":
-        warning = kitchen_task_mismatch(cfg.policy.pretrained_path if cfg.policy else None, cfg.env.task)
-        if warning:
+        for warning in kitchen_data_mismatches(cfg.policy.pretrained_path if cfg.policy else None, cfg.env):
             logging.warning(warning)
     eval_main(cfg)
     if cfg.env is None or cfg.env.type not in D4RL_ENV_TYPES:

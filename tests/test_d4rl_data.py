@@ -130,6 +130,7 @@ def test_kitchen_60_dim_round_trip(fx, manifest, tmp_path):
     meta = read_gralp_meta(tmp_path / "k")
     assert meta["kitchen_tasks"] == ["microwave", "kettle", "light switch", "slide cabinet"]
     assert (meta["ref_min_score"], meta["ref_max_score"], meta["file_has_timeouts"]) == (0.0, 4.0, False)
+    assert (meta["observation_noise"]["robot"], meta["observation_noise"]["object"]) == (0.1, 0.1)
 
 
 def test_trailing_frames_are_kept_as_a_timeout_episode(fx, tmp_path):
@@ -331,7 +332,12 @@ def test_minari_kitchen_dict_observations(fx, manifest, tmp_path):
     assert episode_lengths(ds) == manifest["minari"]["lengths"]["kitchen"]
     assert ds.fps == 12 and "next.success" not in ds.meta.features
     assert ds.meta.tasks.index.tolist() == [KITCHEN_TASK_TEXT]
-    assert read_gralp_meta(tmp_path / "mk")["kitchen_tasks"] == ["microwave", "kettle", "light switch", "slide cabinet"]
+    meta = read_gralp_meta(tmp_path / "mk")
+    assert meta["kitchen_tasks"] == ["microwave", "kettle", "light switch", "slide cabinet"]
+    spec_kwargs = json.loads(json.loads((minari_dir(fx, "kitchen") / "data" / "metadata.json").read_text())
+                             ["env_spec"])["kwargs"]
+    noise = (spec_kwargs.get("robot_noise_ratio", 0.01), spec_kwargs.get("object_noise_ratio", 0.0005))
+    assert (meta["observation_noise"]["robot"], meta["observation_noise"]["object"]) == noise
 
 
 def test_minari_env_inference():

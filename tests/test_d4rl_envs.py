@@ -141,6 +141,26 @@ def test_kitchen_observation_noise_is_d4rls():
     env.close()
 
 
+def test_kitchen_noise_ratios_scale_the_noise():
+    """The ratios set the noise's scale: 10x smaller ratios give exactly 10x smaller errors for the same
+    seed (the uniform draws are the same), and 0 gives the clean state."""
+    errors = {}
+    for ratios in ((0.1, 0.1), (0.01, 0.01), (0.0, 0.0)):
+        env = KitchenD4RLEnv(render_mode=None, robot_noise_ratio=ratios[0], object_noise_ratio=ratios[1])
+        obs, _ = env.reset(seed=1)
+        clean = env.sim.data.qpos.copy()
+        errors[ratios] = (obs["agent_pos"] - clean[:9], obs["environment_state"] - clean[9:30])
+        env.close()
+    for big, small in zip(errors[(0.1, 0.1)], errors[(0.01, 0.01)], strict=True):
+        np.testing.assert_allclose(small, big / 10, atol=2e-7)
+    assert all(np.abs(e).max() < 1e-6 for e in errors[(0.0, 0.0)])
+    from lerobot_gralp.envs.d4rl_specs import kitchen_noise_ratios
+
+    assert kitchen_noise_ratios(True) == (0.1, 0.1) and kitchen_noise_ratios(False, 0.5, 0.5) == (0.0, 0.0)
+    with pytest.raises(ValueError, match=">= 0"):
+        kitchen_noise_ratios(True, -0.1)
+
+
 # ----------------------------------------------------------------------------------------------
 # Seeding
 # ----------------------------------------------------------------------------------------------

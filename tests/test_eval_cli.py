@@ -53,19 +53,28 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     assert f"{frames} frames, 2 episodes, 2 successful" in log
 
 
-def test_gralp_eval_warns_when_the_kitchen_task_differs_from_the_data(tmp_path):
-    from lerobot_gralp.eval_cli import kitchen_task_mismatch
+def test_gralp_eval_warns_when_kitchen_tasks_or_noise_differ_from_the_data(tmp_path):
+    from lerobot_gralp.envs.kitchen import KitchenEnvConfig
+    from lerobot_gralp.eval_cli import kitchen_data_mismatches
 
     data, ckpt = tmp_path / "data", tmp_path / "ckpt"
     (data / "meta").mkdir(parents=True)
     ckpt.mkdir()
     (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": "local/km", "root": str(data)}}))
     mixed = ["microwave", "kettle", "bottom burner", "light switch"]  # D4RL kitchen-mixed
-    (data / "meta" / "gralp.json").write_text(json.dumps({"kitchen_tasks": mixed}))
-    warning = kitchen_task_mismatch(ckpt, "complete")
-    assert warning and "local/km" in warning and "bottom burner" in warning and "--env.task=complete" in warning
+    d4rl_noise = {"robot": 0.1, "object": 0.1}
+    (data / "meta" / "gralp.json").write_text(json.dumps({"kitchen_tasks": mixed, "observation_noise": d4rl_noise}))
+    [warning] = kitchen_data_mismatches(ckpt, KitchenEnvConfig(task="complete"))
+    assert "local/km" in warning and "bottom burner" in warning and "--env.task=complete" in warning
     assert "slide cabinet" in warning  # what 'complete' evaluates
-    assert kitchen_task_mismatch(ckpt, "mixed") is None
+    assert kitchen_data_mismatches(ckpt, KitchenEnvConfig(task="mixed")) == []
     (data / "meta" / "gralp.json").write_text(json.dumps({"kitchen_tasks": [mixed, mixed[:2]]}))
-    assert kitchen_task_mismatch(ckpt, "mixed") is not None  # episodes of two task sets: one of them differs
-    assert kitchen_task_mismatch(tmp_path / "no-ckpt", "complete") is None  # no train_config.json: nothing to compare
+    assert len(kitchen_data_mismatches(ckpt, KitchenEnvConfig(task="mixed"))) == 1  # one of two task sets differs
+    minari_noise = {"robot": 0.01, "object": 0.0005, "from": "FrankaKitchen-v1's defaults"}
+    (data / "meta" / "gralp.json").write_text(json.dumps({"kitchen_tasks": mixed, "observation_noise": minari_noise}))
+    [warning] = kitchen_data_mismatches(ckpt, KitchenEnvConfig(task="mixed"))
+    assert "robot 0.01 / object 0.0005" in warning and "robot 0.1 / object 0.1" in warning
+    assert "--env.robot_noise_ratio=0.01 --env.object_noise_ratio=0.0005" in warning
+    matched = KitchenEnvConfig(task="mixed", robot_noise_ratio=0.01, object_noise_ratio=0.0005)
+    assert kitchen_data_mismatches(ckpt, matched) == []
+    assert kitchen_data_mismatches(tmp_path / "no-ckpt", KitchenEnvConfig()) == []  # nothing to compare with

@@ -68,6 +68,7 @@ import numpy as np
 
 from ..envs.d4rl_specs import (
     D4RL_ENVS,
+    D4RL_KITCHEN_NOISE_RATIO,
     KITCHEN,
     KITCHEN_DEFAULT_TASKS,
     adroit_task_text,
@@ -380,6 +381,8 @@ def gralp_metadata(f: D4RLFile, spans: list[EpisodeSpan], split_at_horizon: int 
     if f.env == KITCHEN:
         sets = sorted({_kitchen_tasks(f, s) for s in spans})
         meta["kitchen_tasks"] = list(sets[0]) if len(sets) == 1 else [list(s) for s in sets]
+        meta["observation_noise"] = {"robot": D4RL_KITCHEN_NOISE_RATIO, "object": D4RL_KITCHEN_NOISE_RATIO,
+                                     "from": "D4RL's kitchen env (robot_noise_ratio 0.1 on robot and object joints)"}
     return meta
 
 

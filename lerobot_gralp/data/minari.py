@@ -62,6 +62,7 @@ import numpy as np
 from ..envs.d4rl_specs import (
     ADROIT_TASKS,
     D4RL_ENVS,
+    GYMNASIUM_KITCHEN_NOISE_RATIOS,
     KITCHEN,
     KITCHEN_TASK_ORDER,
     adroit_task_text,
@@ -245,6 +246,17 @@ def _kitchen_tasks(dataset, requested: tuple[str, ...] | None = None, *, file=No
                     file=file, key="observation_space")
 
 
+def _kitchen_noise(spec) -> dict:
+    """The observation-noise ratios a FrankaKitchen-v1 dataset was made with: its env spec's, else the env's
+    defaults (gymnasium-robotics: robot 0.01, object 0.0005)."""
+    kwargs = (spec.kwargs or {}) if spec is not None else {}
+    robot, obj = GYMNASIUM_KITCHEN_NOISE_RATIOS
+    given = {k: kwargs[k] for k in ("robot_noise_ratio", "object_noise_ratio") if k in kwargs}
+    return {"robot": float(given.get("robot_noise_ratio", robot)),
+            "object": float(given.get("object_noise_ratio", obj)),
+            "from": "the env spec's kwargs" if given else "FrankaKitchen-v1's defaults (the env spec gives none)"}
+
+
 class _EpisodeReader:
     """Validates one Minari episode and maps it to a LeRobot :class:`Episode`."""
 
@@ -398,6 +410,7 @@ def convert(
     }
     if env == KITCHEN:
         meta["kitchen_tasks"] = list(tasks)
+        meta["observation_noise"] = _kitchen_noise(dataset.env_spec)
     if convention != "d4rl":
         log.info("%s: rewards of %s are gymnasium-robotics v1's (%s); converted to D4RL's convention",
                  data_dir, spec_id or env, convention_from)

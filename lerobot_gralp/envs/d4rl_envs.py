@@ -67,13 +67,12 @@ from .d4rl_specs import (
     adroit_task_text,
     kitchen_completed,
     kitchen_goal_vector,
+    kitchen_noise_ratios,
     kitchen_task_text,
     kitchen_tasks,
 )
 from .rendering import ensure_mujoco_gl
 
-#: D4RL ``KitchenV0.robot_noise_ratio`` ("10% as per robot_config specs"), applied to robot and objects
-D4RL_KITCHEN_NOISE_RATIO = 0.1
 DEFAULT_RENDER_SIZE = 256
 
 
@@ -301,6 +300,8 @@ class KitchenD4RLEnv(_GymnasiumRoboticsWrapper):
         width: int = DEFAULT_RENDER_SIZE,
         height: int = DEFAULT_RENDER_SIZE,
         fast_render: bool = True,
+        robot_noise_ratio: float | None = None,
+        object_noise_ratio: float | None = None,
     ):
         _check_render_mode(render_mode)
         self.tasks = kitchen_tasks(task)
@@ -308,14 +309,16 @@ class KitchenD4RLEnv(_GymnasiumRoboticsWrapper):
         self.task_description = kitchen_task_text(self.tasks)
         self.render_mode = render_mode
         self.observation_noise = bool(observation_noise)
+        self.robot_noise_ratio, self.object_noise_ratio = kitchen_noise_ratios(
+            observation_noise, robot_noise_ratio, object_noise_ratio)
         self._max_episode_steps = int(max_episode_steps or TASKS["kitchen"].max_episode_steps)
         self._inner = _make_gymnasium_robotics_env(
             TASKS["kitchen"].gym_id,
             tasks_to_complete=list(self.tasks),
             terminate_on_tasks_completed=False,  # termination and reward are D4RL's, computed here
             remove_task_when_completed=False,
-            robot_noise_ratio=D4RL_KITCHEN_NOISE_RATIO if self.observation_noise else 0.0,
-            object_noise_ratio=0.0,
+            robot_noise_ratio=self.robot_noise_ratio,
+            object_noise_ratio=0.0,  # D4RL's object noise is added in _observe
             render_mode=render_mode,
             width=width,
             height=height,
@@ -323,7 +326,7 @@ class KitchenD4RLEnv(_GymnasiumRoboticsWrapper):
         if fast_render:
             _apply_fast_render(self._inner.model)
         amp = _d4rl_object_noise_amp()
-        self._object_noise_amp = D4RL_KITCHEN_NOISE_RATIO * amp if self.observation_noise else np.zeros_like(amp)
+        self._object_noise_amp = self.object_noise_ratio * amp
         self._goal = kitchen_goal_vector(self.tasks)
         self.observation_space = spaces.Dict(
             {

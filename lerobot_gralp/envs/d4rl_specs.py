@@ -137,6 +137,26 @@ KITCHEN_TASK_SETS: dict[str, tuple[str, ...]] = {
 KITCHEN_DEFAULT_TASKS: tuple[str, ...] = KITCHEN_TASK_SETS["complete"]
 
 
+#: D4RL ``KitchenV0.robot_noise_ratio`` ("10% as per robot_config specs"), applied to robot and objects
+D4RL_KITCHEN_NOISE_RATIO = 0.1
+#: gymnasium-robotics FrankaKitchen-v1's defaults (robot, object), with which Minari's kitchen datasets were made
+GYMNASIUM_KITCHEN_NOISE_RATIOS = (0.01, 0.0005)
+
+
+def kitchen_noise_ratios(observation_noise: bool, robot: float | None = None,
+                         obj: float | None = None) -> tuple[float, float]:
+    """(robot, object) observation-noise ratios of the kitchen env: 0 without ``observation_noise``, else the
+    given ratios, each defaulting to D4RL's 0.1. The object ratio scales D4RL's per-joint amplitudes."""
+    if not observation_noise:
+        return 0.0, 0.0
+    robot = D4RL_KITCHEN_NOISE_RATIO if robot is None else float(robot)
+    obj = D4RL_KITCHEN_NOISE_RATIO if obj is None else float(obj)
+    if robot < 0 or obj < 0:
+        raise ValueError(f"kitchen noise ratios must be >= 0, got robot {robot}, object {obj}")
+    return robot, obj
+
+
+
 def kitchen_tasks(task: str) -> tuple[str, ...]:
     """The subtasks of the kitchen env ``task`` (complete, partial, mixed)."""
     try:

@@ -29,7 +29,7 @@ from ..data.layout import (
     KITCHEN_OBJECT_QPOS_DIM,
     KITCHEN_ROBOT_QPOS_DIM,
 )
-from .d4rl_specs import TASKS, kitchen_tasks
+from .d4rl_specs import TASKS, kitchen_noise_ratios, kitchen_tasks
 
 
 @EnvConfig.register_subclass("kitchen")
@@ -44,6 +44,10 @@ class KitchenEnvConfig(EnvConfig):
         gymnasium-robotics declares 12); informational.
     episode_length: max episode steps; ``None`` takes D4RL's 280.
     observation_noise: D4RL's uniform observation noise on robot and object joints (on in D4RL).
+    robot_noise_ratio / object_noise_ratio: the noise's ratios (``None``: D4RL's 0.1 each; the object ratio
+        scales D4RL's per-joint amplitudes). Minari's FrankaKitchen-v1 datasets were made with
+        gymnasium-robotics' defaults, 0.01 and 0.0005: the converters record the data's ratios in
+        ``meta/gralp.json`` and ``gralp-eval`` warns when these differ from them.
     render_width / render_height: size of the rgb frames of the eval videos.
     fast_render: render without shadows and reflections (about 10x faster software rendering on a CPU;
         ``lerobot-eval`` renders every step of the first 10 episodes). Physics is unaffected.
@@ -53,6 +57,8 @@ class KitchenEnvConfig(EnvConfig):
     fps: int = TASKS["kitchen"].fps
     episode_length: int | None = None
     observation_noise: bool = True
+    robot_noise_ratio: float | None = None
+    object_noise_ratio: float | None = None
     render_width: int = 256
     render_height: int = 256
     fast_render: bool = True
@@ -61,6 +67,7 @@ class KitchenEnvConfig(EnvConfig):
 
     def __post_init__(self) -> None:
         kitchen_tasks(self.task)  # validates
+        kitchen_noise_ratios(self.observation_noise, self.robot_noise_ratio, self.object_noise_ratio)  # validates
         if self.episode_length is None:
             self.episode_length = TASKS["kitchen"].max_episode_steps
         if self.episode_length < 1:
@@ -78,6 +85,8 @@ class KitchenEnvConfig(EnvConfig):
             "task": self.task,
             "max_episode_steps": self.episode_length,
             "observation_noise": self.observation_noise,
+            "robot_noise_ratio": self.robot_noise_ratio,
+            "object_noise_ratio": self.object_noise_ratio,
             "render_mode": "rgb_array",
             "width": self.render_width,
             "height": self.render_height,
