@@ -350,6 +350,45 @@ def test_robomimic_controller_and_rate_are_compared_with_the_eval_env(rs, tmp_pa
     assert "other.hdf5" in text and "control_freq is 10" in text and "--env.fps=10" in text and "kp is 100" in text
 
 
+def test_robomimic_can_first_frame_matches_the_eval_env_after_reset(rs, tmp_path):
+    """robomimic's dataset_states_to_obs leaves Can_to_robot0_eef_* of frame 0 from the cache of another
+    state; the eval env emits zeros there after reset. The converter writes the eval env's frame 0."""
+    from lerobot_gralp.data.layout import ROBOSUITE_CACHED_OBJECT_DIMS
+    from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
+
+    dims = ROBOSUITE_CACHED_OBJECT_DIMS["PickPlaceCan"]
+    env = RobosuiteGymEnv(task="PickPlaceCan", episode_length=5, obs_type="state", render_mode=None)
+    obs, _ = env.reset(seed=3)
+    assert not obs["environment_state"][dims].any()  # the eval env after reset
+    env.step(np.zeros(7))
+    raw = env.raw_observation  # and the dims are the cached relative features
+    np.testing.assert_array_equal(raw["object-state"][dims],
+                                  np.concatenate([raw["Can_to_robot0_eef_pos"], raw["Can_to_robot0_eef_quat"]]))
+    env.close()
+
+    def stale_cache(f):  # as dataset_states_to_obs writes frame 0: values from the reset state's cache
+        for demo in f["data"]:
+            obj = f["data"][demo]["obs"]["object"][()]
+            obj[0, dims] = obj[1, dims] + 0.05
+            _replace(f, f"data/{demo}/obs/object", obj)
+
+    src = rs["dir"] / rs["PickPlaceCan"]["robomimic_hdf5"]
+    stale = _edited(src, tmp_path / "stale.hdf5", stale_cache)
+    robomimic.convert(stale, repo_id="local/test", root=tmp_path / "out", keep_after_success=True)
+    ds, cols = load(tmp_path / "out")
+    starts = np.concatenate([[0], np.cumsum(lengths(ds))[:-1]])
+    env_state = cols["observation.environment_state"]
+    assert not env_state[starts][:, dims].any()
+    with h5py.File(stale, "r") as f:
+        names = sorted(f["data"], key=lambda n: int(n[5:]))
+        stored = np.concatenate([f["data"][d]["obs"]["object"][()] for d in names])
+    rest = np.ones(len(stored), bool)
+    rest[starts] = False
+    np.testing.assert_array_equal(env_state[rest], stored[rest].astype(np.float32))  # nothing else changed
+    np.testing.assert_array_equal(env_state[starts][:, 7:], stored[starts][:, 7:].astype(np.float32))
+    assert len(read_gralp_meta(tmp_path / "out")["first_frame_cached_dims_zeroed"]) == len(starts)
+
+
 def test_unknown_filter_key(rs, tmp_path):
     with pytest.raises(DataError, match=r"mask/test.*no filter key 'test' \(available: \['train', 'valid'\]\)"):
         robomimic.convert(rs["dir"] / rs["Lift"]["robomimic_hdf5"], repo_id="local/test", root=tmp_path / "o",

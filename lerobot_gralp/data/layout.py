@@ -64,6 +64,11 @@ ROBOSUITE_STATE_DIMS: tuple[int, ...] = (3, 4, 2)
 ROBOSUITE_OBJECT_KEY = "object-state"
 ROBOMIMIC_OBJECT_KEY = "object"
 ROBOSUITE_OBJECT_DIMS: dict[str, int] = {"Lift": 10, "PickPlaceCan": 14}
+#: the ``object-state`` dims RoboSuite computes from its observation cache (PickPlace's ``Can_to_robot0_eef_pos``
+#: and ``_quat``): zero on the first frame of an episode in RoboSuite's env, the eval env and the collector
+#: (:mod:`lerobot_gralp.data.robosuite_common`), but whatever was cached before in robomimic's
+#: ``dataset_states_to_obs`` (it resets the env to a random state before setting the demo's first state)
+ROBOSUITE_CACHED_OBJECT_DIMS: dict[str, slice] = {"PickPlaceCan": slice(0, 7)}
 ROBOSUITE_ACTION_DIM = 7
 ROBOSUITE_TASK_TEXT: dict[str, str] = {
     "Lift": "lift the cube",

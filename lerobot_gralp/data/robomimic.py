@@ -17,6 +17,12 @@ gives exactly ``reward_scale`` on success, sparse or shaped, and less otherwise)
 success (``next.done`` True), as the eval env terminates there; ``--keep-after-success`` keeps every frame
 (then ``next.done`` is True on the last frame when it is a success frame).
 
+Frame 0 of PickPlaceCan: ``Can_to_robot0_eef_pos`` / ``_quat`` (``object`` dims 0-6) are computed by RoboSuite
+from its observation cache, which the eval env (like RoboSuite's own ``reset``) starts empty, so they are
+zero on the first frame there; robomimic's ``dataset_states_to_obs`` fills them from the cache of the random
+state it reset to before setting the demo's first state. The converter sets them to the eval env's zeros on
+frame 0 and lists the demos it changed in ``meta/gralp.json`` (``first_frame_cached_dims_zeroed``).
+
 The dataset's ``controller_configs`` and ``control_freq`` are compared with the ``--env.type=robosuite`` eval
 env's (:func:`~lerobot_gralp.data.robosuite_common.eval_env_mismatch`: the arm controller's type, input
 mode, gains and limits, the flat config of robomimic's RoboSuite 1.2-1.4 or 1.5's composite one); each
@@ -39,6 +45,7 @@ from .layout import (
     OBS_STATE,
     ROBOMIMIC_OBJECT_KEY,
     ROBOSUITE_ACTION_DIM,
+    ROBOSUITE_CACHED_OBJECT_DIMS,
     ROBOSUITE_OBJECT_DIMS,
     ROBOSUITE_STATE_DIMS,
     ROBOSUITE_STATE_KEYS,
@@ -140,6 +147,18 @@ def read_demo(f, rf: RobomimicFile, demo: str) -> dict[str, np.ndarray]:
     }
 
 
+def first_frame_as_eval_env(environment_state: np.ndarray, task: str) -> tuple[np.ndarray, bool]:
+    """``environment_state`` with frame 0's cache-computed dims (``ROBOSUITE_CACHED_OBJECT_DIMS``) set to what
+    the eval env emits after reset (zero), and whether anything changed. robomimic's ``dataset_states_to_obs``
+    fills them from the observation cache of the random state it reset to before the demo's first state."""
+    dims = ROBOSUITE_CACHED_OBJECT_DIMS.get(task)
+    if dims is None or not len(environment_state) or not np.any(environment_state[0, dims]):
+        return environment_state, False
+    out = environment_state.copy()
+    out[0, dims] = 0.0
+    return out, True
+
+
 def episode_from_demo(arrays: dict[str, np.ndarray], *, reward_scale: float, keep_after_success: bool,
                       task_text: str, demo: str) -> Episode:
     success = arrays["rewards"] >= reward_scale - 1e-6
@@ -168,11 +187,18 @@ def convert(path: str | Path, *, repo_id: str, root: str | Path, filter_key: str
         for demo in rf.demos:
             read_demo(f, rf, demo)
 
+    first_frames_fixed: list[str] = []
+
     def episodes() -> Iterator[Episode]:
         with rc.open_hdf5(rf.path) as f:
             for demo in rf.demos:
-                yield episode_from_demo(read_demo(f, rf, demo), reward_scale=rf.reward_scale,
+                arrays = read_demo(f, rf, demo)
+                arrays["environment_state"], fixed = first_frame_as_eval_env(arrays["environment_state"], rf.task)
+                if fixed:
+                    first_frames_fixed.append(demo)
+                yield episode_from_demo(arrays, reward_scale=rf.reward_scale,
                                         keep_after_success=keep_after_success, task_text=text, demo=demo)
+        meta["first_frame_cached_dims_zeroed"] = first_frames_fixed
 
     meta = {
         "source": "gralp-convert robomimic",

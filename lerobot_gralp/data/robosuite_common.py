@@ -15,7 +15,9 @@ Observations are a function of the simulator state
     (:class:`ObservationReader`) that is private to the reader, emptied at the start of each episode and
     carried from frame to frame. (RoboSuite's PickPlace relative features ``Can_to_robot0_eef_*`` read the
     can pose from that cache before refreshing it, i.e. they pair the current gripper pose with the
-    previous frame's can pose, and are zero on the first frame: RoboSuite's own semantics, kept as is.)
+    previous frame's can pose, and are zero on the first frame: RoboSuite's own semantics, kept as is; the
+    robomimic converter writes the same zeros on frame 0, where robomimic's ``dataset_states_to_obs`` leaves
+    values cached from another state.)
 
 Images
     Camera frames are rendered from the same state with ``sim.render`` (reflections off) and flipped to the
