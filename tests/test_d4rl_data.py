@@ -566,6 +566,24 @@ def test_cli_convert_summary_errors_and_overwrite(fx, tmp_path):
     assert "at 12 fps" in m.stdout and "observation.environment_state" in m.stdout
 
 
+def test_cli_d4rl_bad_input_exits_2_naming_file_key_and_episode(fx, tmp_path):
+    src = h5_arrays(fx / "d4rl" / "kitchen.hdf5")
+    terminals = src["terminals"].copy()
+    terminals[15] = np.nan
+    path = rewrite(fx / "d4rl" / "kitchen.hdf5", tmp_path / "nan.hdf5", terminals=terminals)
+    proc = _cli("d4rl", str(path), "--env", "kitchen", "--repo-id", "local/k", "--root", str(tmp_path / "k"))
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert last_line(proc).startswith("gralp-convert: error: file") and "nan.hdf5" in last_line(proc)
+    assert "key 'terminals'" in last_line(proc) and "episode 1" in last_line(proc) and not (tmp_path / "k").exists()
+
+
+def test_cli_collect_bad_arguments_exit_2(tmp_path):
+    proc = subprocess.run([str(BIN / "gralp-collect"), "robosuite", "--task", "Lift", "--episodes", "0",
+                           "--repo-id", "local/x", "--root", str(tmp_path / "x")], env=subprocess_env(),
+                          capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
+    assert proc.returncode == 2 and last_line(proc) == "gralp-collect: error: --episodes must be >= 1, got 0"
+
+
 def test_kill_mid_write_leaves_nothing_at_root(fx, tmp_path):
     src = h5_arrays(fx / "d4rl" / "pen.hdf5")
     big = tmp_path / "big.hdf5"
