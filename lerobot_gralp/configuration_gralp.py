@@ -25,7 +25,7 @@ ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_e
 STAGE2_FIELDS = ACTING_FIELDS | frozenset({
     "critic_hidden_dim", "critic_layers", "discount", "expectile", "value_target", "cql_alpha", "cql_estimator",
     "cql_temperature", "cql_num_samples", "cql_noise_std", "target_update_tau", "reward_scale", "episode_end",
-    "planner_layers", "planner_heads", "planner_dim", "planner_dropout", "use_rtg", "awr_temperature",
+    "reward_from", "planner_layers", "planner_heads", "planner_dim", "planner_dropout", "use_rtg", "awr_temperature",
     "awr_weight_clip", "planner_kl_weight", "use_cql", "stage2_steps", "critic_lr", "planner_lr",
 })
 
@@ -125,6 +125,12 @@ class GralpConfig(PreTrainedConfig):
             lags ~200 steps per H-step backup: at the quickstart budgets values had not propagated to the start
             of the episodes, docs/method.md); for runs of 100k steps and more a smaller rate is also fine.
         reward_scale: multiplies ``next.reward`` before it enters the targets.
+        reward_from: where stage 2's reward comes from. ``"dataset"`` (default): ``next.reward``.
+            ``"success"``: a sparse reward 1 on the last frame of each episode with a ``next.success`` frame,
+            that episode ending in a terminal state there, and 0 and a time-out for the others (for data
+            recorded with success flags and no reward). ``"episode_end"``: every episode is a successful
+            demonstration, reward 1 and terminal on its last frame (reward-free demonstrations: the critic
+            then values progress towards the end of a demo, docs/method.md). Both replace ``episode_end``.
         episode_end: how a segment that runs past the last frame of its episode is bootstrapped.
             ``"auto"`` reads from the dataset whether each episode ended in a terminal state
             (``next.done`` on its last frame: no bootstrap) or a time-out (bootstrap from the last
@@ -224,6 +230,7 @@ class GralpConfig(PreTrainedConfig):
     target_update_tau: float = 0.05
     reward_scale: float = 1.0
     episode_end: Literal["auto", "terminal", "timeout"] = "auto"
+    reward_from: Literal["dataset", "success", "episode_end"] = "dataset"
     drop_n_last_frames: int = 0
 
     # ---- planner (stage 2) -----------------------------------------------------------------
@@ -301,6 +308,8 @@ class GralpConfig(PreTrainedConfig):
         _check(self.value_target in ("q", "y"), "value_target", "'q' or 'y'", self.value_target)
         _check(self.episode_end in ("auto", "terminal", "timeout"), "episode_end",
                "one of 'auto', 'terminal', 'timeout'", self.episode_end)
+        _check(self.reward_from in ("dataset", "success", "episode_end"), "reward_from",
+               "one of 'dataset', 'success', 'episode_end'", self.reward_from)
         _check(isinstance(self.stage1_steps, int) and self.stage1_steps >= 0, "stage1_steps",
                "an integer >= 0", self.stage1_steps)
         _check(isinstance(self.stage2_steps, int) and self.stage2_steps >= 0, "stage2_steps",
@@ -366,6 +375,12 @@ class GralpConfig(PreTrainedConfig):
         return list(range(-self.history_frames, self.horizon))
 
     @property
-    def reward_delta_indices(self) -> list[int]:
-        # Rewards of every segment in the window: each context position is also a critic transition.
+    def reward_offsets(self) -> list[int]:
+        """Frame offsets of the rewards of every segment in the window (each context position is also a
+        critic transition)."""
         return list(range(-self.history_frames, self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> list[int] | None:
+        # Only read from the dataset with reward_from="dataset"; otherwise derived from episode bounds.
+        return self.reward_offsets if self.reward_from == "dataset" else None

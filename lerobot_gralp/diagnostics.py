@@ -220,13 +220,19 @@ def dataset_returns(policy: GralpPolicy, windows) -> tuple[Tensor, Tensor]:
     behind ``windows``, with the policy's discount and its reading of episode ends (``episode_end``)."""
     c = policy.config
     episode_of = windows.episode_of
-    if c.episode_end == "auto":
+    if c.episode_end == "auto" or c.reward_from != "dataset":
         if policy._episode_terminal is None:
-            raise ValueError("episode_end='auto' needs the policy built with dataset_meta")
+            raise ValueError("episode_end='auto' and reward_from='success'|'episode_end' need the policy built "
+                             "with dataset_meta")
         terminal = policy._episode_terminal.cpu()
     else:
         terminal = torch.full((int(episode_of.max()) + 1,), c.episode_end == "terminal")
-    rewards = windows.columns["next.reward"].float().view(-1) * c.reward_scale
+    if c.reward_from == "dataset":
+        rewards = windows.columns["next.reward"].float().view(-1) * c.reward_scale
+    else:  # 1 on the last frame of each successful episode (GralpPolicy.derived_reward_windows)
+        _, last, success = (t.cpu() for t in policy._episode_bounds)
+        frame = windows.columns["index"].long().view(-1)
+        rewards = ((frame == last[episode_of]) & success[episode_of]).float() * c.reward_scale
     return discounted_returns(rewards, episode_of, terminal, c.discount), terminal[episode_of]
 
 

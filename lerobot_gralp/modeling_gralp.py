@@ -42,7 +42,7 @@ from pathlib import Path
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD, TRUNCATED
+from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD, SUCCESS, TRUNCATED
 from torch import Tensor
 from torch.distributions import Independent
 
@@ -103,12 +103,22 @@ class GralpPolicy(PreTrainedPolicy):
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         # Seed of the per-step random streams (drawn from the global RNG, which lerobot-train seeds).
         self.register_buffer("rng_seed", torch.randint(0, 2**31 - 1, (), dtype=torch.long))
-        if dataset_meta is not None and config.stage2_steps > 0 and REWARD not in dataset_meta.features:
+        if (dataset_meta is not None and config.stage2_steps > 0 and config.reward_from == "dataset"
+                and REWARD not in dataset_meta.features):
             raise ValueError(
                 f"dataset {dataset_meta.repo_id} has no '{REWARD}' feature, which GRALP's stage 2 (critics and "
-                "planner) needs; convert the data with rewards, or set --policy.stage2_steps=0 to train the CDAE only"
+                "planner) reads by default. Derive the reward instead: --policy.reward_from=success (reward 1 on the "
+                "last frame of the episodes with a 'next.success' frame) or --policy.reward_from=episode_end (every "
+                "episode a successful demonstration); or convert the data with rewards, or set "
+                "--policy.stage2_steps=0 to train the CDAE only"
             )
-        self._episode_terminal = self._episode_terminal_flags(dataset_meta) if config.episode_end == "auto" else None
+        #: per episode (first frame, last frame, success) when the reward is derived (``reward_from``), else None
+        self._episode_bounds = self._derived_reward_table(dataset_meta)
+        if self._episode_bounds is not None:
+            self._episode_terminal = self._episode_bounds[2]  # derived rewards end in a terminal where they are 1
+        else:
+            self._episode_terminal = (self._episode_terminal_flags(dataset_meta) if config.episode_end == "auto"
+                                      else None)
         self._warned_past_schedule = False
         self._warned_untrained_stage2 = False
         self.reset()
@@ -348,12 +358,16 @@ class GralpPolicy(PreTrainedPolicy):
         """Eq. 8 for every segment of the window, with the target critic's V: (y, informative), each (B, L)."""
         c = self.config
         b, length = w.valid.shape
-        for key in (REWARD, f"{REWARD}_is_pad"):
-            if not isinstance(batch.get(key), Tensor):
-                raise KeyError(f"GRALP stage 2 needs '{key}' windows in the batch (a dataset with rewards, "
-                               f"loaded with GralpConfig.reward_delta_indices); got keys {sorted(batch)}")
-        rewards = batch[REWARD].reshape(b, length, c.horizon) * c.reward_scale
-        reward_is_pad = batch[f"{REWARD}_is_pad"].reshape(b, length, c.horizon)
+        if c.reward_from == "dataset":
+            for key in (REWARD, f"{REWARD}_is_pad"):
+                if not isinstance(batch.get(key), Tensor):
+                    raise KeyError(f"GRALP stage 2 needs '{key}' windows in the batch (a dataset with rewards, "
+                                   f"loaded with GralpConfig.reward_delta_indices); got keys {sorted(batch)}")
+            rewards, reward_is_pad = batch[REWARD], batch[f"{REWARD}_is_pad"]
+        else:
+            rewards, reward_is_pad = self.derived_reward_windows(batch)
+        rewards = rewards.reshape(b, length, c.horizon) * c.reward_scale
+        reward_is_pad = reward_is_pad.reshape(b, length, c.horizon)
         ends_terminal, ends_timeout = self._episode_ends(w, batch)
         return h_step_target(rewards, reward_is_pad, self.critic_target.v(w.boundary[:, 1:]), ends_terminal,
                              ends_timeout, c.discount)
@@ -365,7 +379,7 @@ class GralpPolicy(PreTrainedPolicy):
         """
         terminal, timeout = torch.zeros_like(w.valid), torch.zeros_like(w.valid)
         ended = w.boundary_is_pad[:, -1]
-        mode = self.config.episode_end
+        mode = "auto" if self.config.reward_from != "dataset" else self.config.episode_end
         if mode == "auto":
             if self._episode_terminal is None:
                 raise ValueError(
@@ -381,6 +395,62 @@ class GralpPolicy(PreTrainedPolicy):
         terminal[:, -1] = ended & flags
         timeout[:, -1] = ended & ~flags
         return terminal, timeout
+
+    def derived_reward_windows(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The ``next.reward`` windows (and their ``_is_pad`` masks) that a dataset whose reward were the derived
+        one (``reward_from``) would give for this batch, exactly as LeRobot cuts them: (B, len(reward_offsets)).
+
+        The reward is 1 on the last frame of a successful episode, else 0; a window position outside the
+        episode is padding and, as LeRobot does, holds the value of the nearest frame of the episode.
+        """
+        if self._episode_bounds is None:
+            raise ValueError(f"GralpConfig.reward_from={self.config.reward_from!r} needs the dataset metadata (its "
+                             "episode bounds); build the policy with dataset_meta=... (lerobot-train does)")
+        for key in ("index", "episode_index"):
+            if key not in batch:
+                raise KeyError(f"GRALP with reward_from={self.config.reward_from!r} needs '{key}' in the batch")
+        first, last, success = (t.to(batch["index"].device) for t in self._episode_bounds)
+        ep = batch["episode_index"].long().view(-1)
+        offsets = torch.as_tensor(self.config.reward_offsets, device=ep.device)
+        query = batch["index"].long().view(-1, 1) + offsets
+        lo, hi = first[ep][:, None], last[ep][:, None]
+        is_pad = (query < lo) | (query > hi)
+        clamped = torch.minimum(torch.maximum(query, lo), hi)
+        rewards = ((clamped == hi) & success[ep][:, None]).float()
+        return rewards, is_pad
+
+    def _derived_reward_table(self, dataset_meta) -> tuple[Tensor, Tensor, Tensor] | None:
+        """(first frame, last frame, success) per episode for ``reward_from`` = success / episode_end, else None.
+
+        ``success``: an episode is successful when any of its frames has ``next.success`` (its per-episode max).
+        """
+        mode = self.config.reward_from
+        if mode == "dataset" or dataset_meta is None:
+            return None
+        from lerobot.datasets.io_utils import load_nested_dataset
+        from lerobot.datasets.utils import EPISODES_DIR
+
+        columns = ["episode_index", "dataset_from_index", "dataset_to_index"]
+        if mode == "success":
+            if SUCCESS not in dataset_meta.features:
+                raise ValueError(f"GralpConfig.reward_from='success' needs a '{SUCCESS}' feature; dataset "
+                                 f"{dataset_meta.repo_id} has {sorted(dataset_meta.features)}. Use "
+                                 "--policy.reward_from=episode_end to take every episode as a successful demonstration")
+            columns.append(f"stats/{SUCCESS}/max")
+        episodes = load_nested_dataset(Path(dataset_meta.root) / EPISODES_DIR).select_columns(columns)
+        index = torch.as_tensor(episodes["episode_index"]).long()
+        n = int(index.max()) + 1
+        first, last = torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.long)
+        first[index] = torch.as_tensor(episodes["dataset_from_index"]).long()
+        last[index] = torch.as_tensor(episodes["dataset_to_index"]).long() - 1
+        success = torch.zeros(n, dtype=torch.bool)
+        if mode == "success":
+            success[index] = torch.as_tensor(episodes[f"stats/{SUCCESS}/max"]).reshape(len(index), -1).amax(1) > 0
+        else:
+            success[index] = True
+        logger.info("GRALP: reward_from=%s: %d of %d episodes end in a success (reward 1, terminal), the others in "
+                    "a time-out", mode, int(success[index].sum()), len(index))
+        return first, last, success
 
     def _episode_terminal_flags(self, dataset_meta) -> Tensor | None:
         """Per-episode "ended in a terminal state" flags from the per-episode statistics of ``next.done``.

@@ -72,6 +72,9 @@ DATASETS: dict[str, Data] = {
     "can-mixed": Data("PickPlaceCan", merge=("can-clean25", "can-noisy")),
     "can-mixed-success": Data("PickPlaceCan", successes_of="can-mixed"),
     "lift-clean-floor": Data("Lift", stats_floor_of=("lift-clean", 0.01)),
+    "lift-mixed-floor": Data("Lift", stats_floor_of=("lift-mixed", 0.01)),
+    "lift-mixed-success-floor": Data("Lift", stats_floor_of=("lift-mixed-success", 0.01)),
+    "can-clean-floor": Data("PickPlaceCan", stats_floor_of=("can-clean", 0.01)),
     "lift-varied": Data("Lift", ("--task", "Lift", "--episodes", "50", "--varied", "--seed", "0")),
     "can-varied": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--varied", "--seed", "0")),
 }
