@@ -7,10 +7,8 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -481,23 +479,9 @@ def test_cli_reports_bad_input_and_exits_2(rs, tmp_path):
 
 def test_kill_mid_write_leaves_nothing_at_root(rs, tmp_path):
     root = tmp_path / "out"
-    proc = subprocess.Popen([str(BIN / "gralp-convert"), "robosuite", str(rs["dir"] / rs["PickPlaceCan"]["demo_hdf5"]),
-                             "--repo-id", "local/t", "--root", str(root)], env=subprocess_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    partial = tmp_path / f".out.partial-{proc.pid}"
-    deadline = time.time() + 240
-    try:
-        while time.time() < deadline and proc.poll() is None and not (partial / "meta" / "info.json").exists():
-            time.sleep(0.02)
-        assert proc.poll() is None, "the converter finished before it could be killed"
-        time.sleep(0.5)  # replaying and writing episodes now
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == -signal.SIGKILL
-    assert partial.exists(), "the kill did not land while the dataset was being written"
+    partial = kill_while_writing([str(BIN / "gralp-convert"), "robosuite",
+                                  str(rs["dir"] / rs["PickPlaceCan"]["demo_hdf5"]), "--repo-id", "local/t",
+                                  "--root", str(root)], root)  # replaying and writing episodes when killed
     assert not root.exists()
     # The next write to the same root removes the dead writer's temp folder.
     from lerobot_gralp.data.layout import Layout
