@@ -387,6 +387,40 @@ def test_robomimic_can_first_frame_matches_the_eval_env_after_reset(rs, tmp_path
     assert len(read_gralp_meta(tmp_path / "out")["first_frame_cached_dims_zeroed"]) == len(starts)
 
 
+def test_robomimic_can_from_robosuite_before_1_5_is_converted_to_the_eval_envs_layout(rs, tmp_path):
+    """RoboSuite < 1.5 stored [Can_pos, Can_quat, Can_to_eef (current frame)]; the converter gives exactly the
+    1.5 layout and semantics the eval env emits ([Can_to_eef of the previous can pose, Can_pos, Can_quat])."""
+    import robosuite.utils.transform_utils as T
+
+    src = rs["dir"] / rs["PickPlaceCan"]["robomimic_hdf5"]  # written with RoboSuite 1.5
+
+    def as_robosuite14(f):
+        args = json.loads(f["data"].attrs["env_args"])
+        f["data"].attrs["env_args"] = json.dumps({**args, "env_version": "1.4.1"})
+        for demo in f["data"]:
+            obs = f["data"][demo]["obs"]
+            obj, eef_p, eef_q = obs["object"][()], obs["robot0_eef_pos"][()], obs["robot0_eef_quat"][()]
+            rel_now = np.stack([np.concatenate(T.mat2pose(T.pose_in_A_to_pose_in_B(
+                T.pose2mat((obj[t, 7:10], obj[t, 10:14])), T.pose_inv(T.pose2mat((eef_p[t], eef_q[t]))))))
+                for t in range(len(obj))])
+            _replace(f, f"data/{demo}/obs/object", np.concatenate([obj[:, 7:14], rel_now], axis=1))
+
+    old = _edited(src, tmp_path / "old.hdf5", as_robosuite14)
+    robomimic.convert(src, repo_id="local/test", root=tmp_path / "new", keep_after_success=True)
+    robomimic.convert(old, repo_id="local/test", root=tmp_path / "old", keep_after_success=True)
+    np.testing.assert_allclose(load(tmp_path / "old")[1]["observation.environment_state"],
+                               load(tmp_path / "new")[1]["observation.environment_state"], atol=1e-6)
+    assert read_gralp_meta(tmp_path / "old")["object_layout"] == "converted to RoboSuite 1.5's from 1.4.1's"
+
+    def no_version(f):
+        args = json.loads(f["data"].attrs["env_args"])
+        args.pop("env_version")
+        f["data"].attrs["env_args"] = json.dumps(args)
+
+    with pytest.raises(DataError, match="no readable 'env_version'"):
+        robomimic.convert(_edited(src, tmp_path / "nov.hdf5", no_version), repo_id="local/test", root=tmp_path / "n")
+
+
 def test_unknown_filter_key(rs, tmp_path):
     with pytest.raises(DataError, match=r"mask/test.*no filter key 'test' \(available: \['train', 'valid'\]\)"):
         robomimic.convert(rs["dir"] / rs["Lift"]["robomimic_hdf5"], repo_id="local/test", root=tmp_path / "o",

@@ -17,8 +17,15 @@ gives exactly ``reward_scale`` on success, sparse or shaped, and less otherwise)
 success (``next.done`` True), as the eval env terminates there; ``--keep-after-success`` keeps every frame
 (then ``next.done`` is True on the last frame when it is a success frame).
 
-Frame 0 of PickPlaceCan: ``Can_to_robot0_eef_pos`` / ``_quat`` (``object`` dims 0-6) are computed by RoboSuite
-from its observation cache, which the eval env (like RoboSuite's own ``reset``) starts empty, so they are
+PickPlaceCan's ``object`` from RoboSuite < 1.5 (``env_args['env_version']``; robomimic's released datasets) is
+``[Can_pos, Can_quat, Can_to_robot0_eef_pos, _quat]``; RoboSuite 1.5, which the eval env runs, orders it
+``[Can_to_robot0_eef_pos, _quat, Can_pos, Can_quat]`` and pairs the current gripper pose with the previous
+frame's can pose. Such files are converted to the 1.5 layout and semantics
+(:func:`can_object_state_as_robosuite15`, recorded as ``object_layout`` in ``meta/gralp.json``); a
+PickPlaceCan file without ``env_version`` is refused.
+
+Frame 0 of PickPlaceCan (1.5 files): ``Can_to_robot0_eef_pos`` / ``_quat`` (``object`` dims 0-6) are computed by
+RoboSuite from its observation cache, which the eval env (like RoboSuite's own ``reset``) starts empty, so they are
 zero on the first frame there; robomimic's ``dataset_states_to_obs`` fills them from the cache of the random
 state it reset to before setting the demo's first state. The converter sets them to the eval env's zeros on
 frame 0 and lists the demos it changed in ``meta/gralp.json`` (``first_frame_cached_dims_zeroed``).
@@ -75,6 +82,22 @@ class RobomimicFile:
     robot: str
     demos: list[str]
     env_args: dict
+    #: the RoboSuite release that made the file (``env_args['env_version']``), e.g. (1, 4, 1); None if unrecorded
+    env_version: tuple[int, ...] | None = None
+
+
+#: RoboSuite 1.5 reordered PickPlace's ``object-state``: relative pose first, computed from the cached object pose
+OBJECT_LAYOUT_SINCE = (1, 5)
+
+
+def _version(text) -> tuple[int, ...] | None:
+    parts = []
+    for token in str(text).split("."):
+        digits = "".join(ch for ch in token if ch.isdigit())
+        if not digits:
+            break
+        parts.append(int(digits))
+    return tuple(parts) or None
 
 
 def read_robomimic_file(path: str | Path, filter_key: str | None = None) -> RobomimicFile:
@@ -93,6 +116,11 @@ def read_robomimic_file(path: str | Path, filter_key: str | None = None) -> Robo
             raise DataError(f"unknown env '{env_name}'; supported: {list(rc.TASKS)}", file=path,
                             key="data.attrs['env_args']")
         kwargs = env_args.get("env_kwargs", {}) or {}
+        if env_name == "PickPlaceCan" and _version(env_args.get("env_version", "")) is None:
+            raise DataError("no readable 'env_version' in env_args, so the layout of PickPlaceCan's 'object' cannot be "
+                            "told: RoboSuite 1.5 puts Can_to_robot0_eef_pos/quat first, earlier releases last "
+                            "(robomimic records env_version in every file it writes)", file=path,
+                            key="data.attrs['env_args']")
         if filter_key is not None:
             masks = f.get("mask")
             if masks is None or filter_key not in masks:
@@ -115,6 +143,7 @@ def read_robomimic_file(path: str | Path, filter_key: str | None = None) -> Robo
         robot=str(np.atleast_1d(kwargs.get("robots", rc.DEFAULT_ROBOT))[0]),
         demos=demos,
         env_args=env_args,
+        env_version=_version(env_args.get("env_version", "")),
     )
 
 
@@ -138,13 +167,38 @@ def read_demo(f, rf: RobomimicFile, demo: str) -> dict[str, np.ndarray]:
         raise DataError(f"ragged demo: per-key lengths {lengths}", file=path, key=f"data/{demo}", episode=demo)
     if len(actions) == 0:
         raise DataError("empty demo (0 frames)", file=path, key=f"data/{demo}/actions", episode=demo)
+    if rf.task == "PickPlaceCan" and rf.env_version < OBJECT_LAYOUT_SINCE:
+        environment_state = can_object_state_as_robosuite15(arrays)
+    else:
+        environment_state = robosuite_environment_state(arrays)
     return {
         "state": robosuite_state(arrays),
-        "environment_state": robosuite_environment_state(arrays),
+        "environment_state": environment_state,
         "actions": actions.astype(np.float32),
         "rewards": rewards.astype(np.float32),
         "dones": dones,
     }
+
+
+def can_object_state_as_robosuite15(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """PickPlaceCan's ``object`` of a RoboSuite < 1.5 file, ``[Can_pos, Can_quat, Can_to_robot0_eef_pos, _quat]``
+    with the relative pose of the current frame, in the eval env's RoboSuite 1.5 layout and semantics:
+    ``[Can_to_robot0_eef_pos, _quat, Can_pos, Can_quat]``, the relative pose being the previous frame's can pose in
+    the current gripper frame (1.5 reads the can pose from its observation cache before refreshing it), zero on
+    frame 0. Exact: it recomputes RoboSuite 1.5's ``_get_rel_obj_eef_sensor`` from the stored poses."""
+    import robosuite.utils.transform_utils as T
+
+    obj = np.asarray(arrays[ROBOMIMIC_OBJECT_KEY], dtype=np.float64)
+    eef_pos = np.asarray(arrays["robot0_eef_pos"], dtype=np.float64)
+    eef_quat = np.asarray(arrays["robot0_eef_quat"], dtype=np.float64)
+    can_pos, can_quat = obj[:, 0:3], obj[:, 3:7]
+    rel = np.zeros((len(obj), 7))
+    for t in range(1, len(obj)):
+        world_in_gripper = T.pose_inv(T.pose2mat((eef_pos[t], eef_quat[t])))
+        pos, quat = T.mat2pose(T.pose_in_A_to_pose_in_B(T.pose2mat((can_pos[t - 1], can_quat[t - 1])),
+                                                         world_in_gripper))
+        rel[t] = np.concatenate([pos, quat])
+    return np.concatenate([rel, can_pos, can_quat], axis=1).astype(np.float32)
 
 
 def first_frame_as_eval_env(environment_state: np.ndarray, task: str) -> tuple[np.ndarray, bool]:
@@ -208,6 +262,8 @@ def convert(path: str | Path, *, repo_id: str, root: str | Path, filter_key: str
         "demos": rf.demos,
         "env_args": rf.env_args,
         "ends_at_first_success": not keep_after_success,
+        "object_layout": ("as stored" if rf.task != "PickPlaceCan" or rf.env_version >= OBJECT_LAYOUT_SINCE
+                          else f"converted to RoboSuite 1.5's from {'.'.join(map(str, rf.env_version))}'s"),
         "eval_env_mismatch": rc.eval_env_mismatch((rf.env_args.get("env_kwargs") or {}).get("controller_configs"),
                                                   rf.control_freq, file=rf.path),
     }
