@@ -102,3 +102,8 @@ def last_line(proc) -> str:
     warnings; a traceback would end in the exception instead)."""
     lines = proc.stderr.strip().splitlines()
     return lines[-1] if lines else ""
+
+
+def entries(folder: Path) -> list[str]:
+    """The names in ``folder``, without the writers' empty ``.<name>.lock`` files."""
+    return sorted(p.name for p in folder.iterdir() if not p.name.endswith(".lock"))

@@ -16,7 +16,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import REPO_ROOT, kill_while_writing, last_line, subprocess_env
+from conftest import REPO_ROOT, entries, kill_while_writing, last_line, subprocess_env
 
 from lerobot_gralp.data import d4rl as d4rl_conv
 from lerobot_gralp.data import minari as minari_conv
@@ -647,7 +647,7 @@ def test_minari_kill_mid_overwrite_keeps_the_old_dataset(fx, tmp_path):
                                   "--root", str(root), "--overwrite"], root)
     assert episode_lengths(load(root, "local/x")) == before  # the old dataset is whole
     minari_conv.convert(minari_dir(fx, "pen"), repo_id="local/x", root=root, overwrite=True)
-    assert not partial.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["out", "pen"]
+    assert not partial.exists() and entries(tmp_path) == ["out", "pen"]
 
 
 def test_kitchen_done_rule_is_the_same_for_d4rl_and_minari(fx, tmp_path):

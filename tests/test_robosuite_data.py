@@ -15,7 +15,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import kill_while_writing, last_line, subprocess_env
+from conftest import entries, kill_while_writing, last_line, subprocess_env
 
 from lerobot_gralp.cli import collect_main, convert_main
 from lerobot_gralp.data import robomimic, robosuite_demo
@@ -458,7 +458,7 @@ def test_existing_root_is_refused_unless_overwrite(rs, tmp_path):
     (root / "keep.txt").unlink()
     robomimic.convert(src, repo_id="local/test", root=root, overwrite=True)  # an empty folder may be replaced
     robomimic.convert(src, repo_id="local/test", root=root, overwrite=True)  # and a dataset
-    assert (root / "meta" / "info.json").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert (root / "meta" / "info.json").exists() and entries(tmp_path) == ["out"]
 
 
 def _big_robomimic(src: Path, dst: Path, copies: int) -> int:
@@ -498,7 +498,7 @@ def test_robomimic_kill_mid_overwrite_keeps_the_old_dataset(rs, tmp_path):
                                   "--root", str(root), "--overwrite"], root)
     assert lengths(load(root)[0]) == before  # the old dataset is whole
     robomimic.convert(rs["dir"] / rs["Lift"]["robomimic_hdf5"], repo_id="local/t", root=root, overwrite=True)
-    assert not partial.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["big.hdf5", "out"]
+    assert not partial.exists() and entries(tmp_path) == ["big.hdf5", "out"]
 
 
 def test_cli_reports_bad_input_and_exits_2(rs, tmp_path):

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import entries
+
 from lerobot_gralp import cli
 from lerobot_gralp.data import d4rl as d4rl_conv
 from lerobot_gralp.data.layout import Layout
@@ -59,7 +61,7 @@ def test_overwrite_replaces_the_dataset_and_leaves_no_copy_aside(tmp_path):
     write(root, 1.0)
     write(root, 2.0, overwrite=True)
     assert stored_value(root) == 2.0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+    assert entries(tmp_path) == ["ds"]
 
 
 def test_a_failed_overwrite_keeps_the_old_dataset(tmp_path):
@@ -69,7 +71,7 @@ def test_a_failed_overwrite_keeps_the_old_dataset(tmp_path):
     with pytest.raises(DataError, match="non-finite"):
         write(root, 0.0, overwrite=True, episodes=[tiny_episode(2.0), bad])
     assert stored_value(root) == 1.0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+    assert entries(tmp_path) == ["ds"]
 
 
 def test_overwrite_renames_the_old_dataset_aside_before_the_new_one_in(tmp_path, monkeypatch):
@@ -91,7 +93,7 @@ def test_overwrite_renames_the_old_dataset_aside_before_the_new_one_in(tmp_path,
         write(root, 2.0, overwrite=True)
     monkeypatch.setattr(writer.os, "replace", real_replace)
     assert stored_value(root) == 1.0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+    assert entries(tmp_path) == ["ds"]
 
 
 def test_swap_killed_between_its_renames_is_undone_by_the_next_run(tmp_path):
@@ -105,7 +107,7 @@ def test_swap_killed_between_its_renames_is_undone_by_the_next_run(tmp_path):
     with pytest.raises(TargetExistsError, match="--overwrite"):
         write(root, 2.0)
     assert stored_value(root) == 1.0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+    assert entries(tmp_path) == ["ds"]
 
 
 def test_swap_killed_before_deleting_the_old_copy_is_finished_by_the_next_run(tmp_path):
@@ -118,17 +120,57 @@ def test_swap_killed_before_deleting_the_old_copy_is_finished_by_the_next_run(tm
     assert stored_value(root) == 2.0 and not old.exists()
 
 
-def test_a_live_writers_folders_are_left_alone(tmp_path):
+def test_a_second_writer_is_refused_while_one_holds_the_lock(tmp_path):
     root = tmp_path / "ds"
-    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    lock = tmp_path / ".ds.lock"
+    holder = subprocess.Popen([sys.executable, "-c", f"import fcntl, os, sys, time; fd = os.open({str(lock)!r}, "
+                               "os.O_RDWR | os.O_CREAT); fcntl.flock(fd, fcntl.LOCK_EX); print('locked', flush=True); "
+                               "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
     try:
-        old = tmp_path / f".ds.old-{live.pid}"
-        old.mkdir()
-        recover_interrupted_writes(root)
-        assert old.exists() and not root.exists()  # not restored: its writer may still be swapping
+        assert holder.stdout.readline().strip() == "locked"
+        old = tmp_path / ".ds.old-1"
+        old.mkdir()  # a live writer's copy aside: must not be touched
+        with pytest.raises(TargetExistsError, match="another process is writing"):
+            write(root, 1.0)
+        assert old.exists() and not root.exists()
     finally:
-        live.kill()
-        live.wait()
+        holder.kill()
+        holder.wait()
+    # the holder is gone, so its copy aside is a dead writer's: put back at root (which then exists)
+    with pytest.raises(TargetExistsError, match="already exists"):
+        check_target(root, overwrite=False)
+    assert root.is_dir() and not old.exists()
+
+
+def test_something_appearing_at_root_during_the_write_is_never_replaced(tmp_path):
+    """A folder created at root while the dataset is being written is not renamed aside and deleted."""
+    root = tmp_path / "ds"
+
+    def episodes():
+        yield tiny_episode(1.0)
+        root.mkdir()
+        (root / "precious.txt").write_text("keep")
+        yield tiny_episode(2.0)
+
+    with pytest.raises(TargetExistsError, match="already exists"):
+        write(root, 0.0, episodes=episodes())
+    assert (root / "precious.txt").read_text() == "keep" and entries(tmp_path) == ["ds"]
+    with pytest.raises(TargetExistsError, match="without meta/info.json"):
+        write(root, 0.0, overwrite=True)
+
+
+def test_links_are_checked_not_written_through(tmp_path):
+    real = tmp_path / "real"
+    write(real, 1.0)
+    link = tmp_path / "link"
+    link.symlink_to(real)
+    with pytest.raises(TargetExistsError, match="a file or a link"):
+        write(link, 2.0, overwrite=True)
+    dangling = tmp_path / "dangling"
+    dangling.symlink_to(tmp_path / "nowhere")
+    with pytest.raises(TargetExistsError, match="already exists"):
+        write(dangling, 2.0)
+    assert stored_value(real) == 1.0 and not (tmp_path / "nowhere").exists()
 
 
 def test_overwrite_never_deletes_what_is_not_a_dataset(tmp_path):

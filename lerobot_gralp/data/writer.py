@@ -8,12 +8,15 @@ a failure or a kill leaves no partial dataset at ``root``.
 
 ``--overwrite`` swaps rather than deletes: the old dataset is renamed aside (``.<name>.old-<pid>``), the
 new one renamed in, and only then the old one deleted, so at every instant one complete dataset exists
-on disk. A later write to the same ``root`` (or :func:`recover_interrupted_writes`) finishes the work of
-a writer killed midway: a temp folder of a dead process is removed, an old copy aside is deleted when a
-dataset is at ``root`` (the swap completed) and moved back onto ``root`` when none is (the swap was cut
-between its two renames). An existing ``root`` is refused unless ``overwrite=True``, and even then only
-when it is a LeRobotDataset folder (``meta/info.json``) or an empty folder: a plain file or another
-folder is never deleted.
+on disk (between the two renames it is the copy aside). Each write holds an exclusive lock on
+``.<name>.lock`` beside ``root`` (:func:`target_lock`) from its first check to its last rename, so a second
+write to the same ``root`` is refused while one runs, and the next write after a writer was killed knows
+that what it finds was left by the dead one and finishes its work: the temp folder is removed, an old copy
+aside is deleted when a dataset is at ``root`` (the swap completed) and moved back onto ``root`` when none is
+(the swap was cut between its two renames). An existing ``root`` is refused unless ``overwrite=True``, and
+even then only when it is a LeRobotDataset folder (``meta/info.json``) or an empty folder: a plain file, a
+link or another folder is never deleted. This is checked before the write and again before the final rename
+(something may have appeared at ``root`` meanwhile).
 """
 
 from __future__ import annotations
@@ -127,67 +130,92 @@ def _old_dir(root: Path) -> Path:
     return root.parent / f".{root.name}.old-{os.getpid()}"
 
 
-def _dead_writer(path: Path) -> bool:
-    """Whether the writer process named by the ``-<pid>`` suffix of ``path`` is gone."""
-    pid = path.name.rsplit("-", 1)[-1]
-    if not pid.isdigit() or int(pid) == os.getpid():
-        return False
+def _target(root: str | os.PathLike) -> Path:
+    """``root`` made absolute without following a link at its end (a link is checked, not written through)."""
+    return Path(os.path.abspath(os.fspath(root)))
+
+
+@contextlib.contextmanager
+def target_lock(root: Path):
+    """Hold an exclusive ``flock`` on ``.<name>.lock`` beside ``root`` for a whole write.
+
+    Every writer to ``root`` holds it from its first check to its last rename, so whoever gets it knows that
+    any temp folder or old copy of ``root`` it finds was left by a writer that died. Another process holding
+    it is a :class:`TargetExistsError` (two writes to one dataset at once). The lock file stays (empty).
+    """
+    import fcntl
+
+    root.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(root.parent / f".{root.name}.lock", os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:  # alive, owned by someone else
-        return False
-    return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise TargetExistsError(f"another process is writing a dataset to '{root}' (it holds "
+                                    f".{root.name}.lock); wait for it to finish") from None
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def recover_interrupted_writes(root: str | os.PathLike) -> None:
-    """Finish what writers to ``root`` that were killed midway left behind (see the module docstring)."""
-    root = Path(root).resolve()
+    """Finish what writers to ``root`` killed midway left behind (see the module docstring). Call it while
+    holding :func:`target_lock`: every ``.<name>.partial-*`` / ``.<name>.old-*`` is then a dead writer's."""
+    root = _target(root)
     if not root.parent.is_dir():
         return
     for old in sorted(root.parent.glob(f".{root.name}.old-*")):
-        if not _dead_writer(old):
-            continue
-        if root.exists():
+        if root.exists() or root.is_symlink():
             shutil.rmtree(old, ignore_errors=True)  # the swap completed; the old copy was not yet deleted
         else:
             os.replace(old, root)  # killed between the two renames: put the old dataset back
     for path in root.parent.glob(f".{root.name}.partial-*"):
-        if _dead_writer(path):
-            shutil.rmtree(path, ignore_errors=True)
+        shutil.rmtree(path, ignore_errors=True)
 
 
-def check_target(root: str | os.PathLike, overwrite: bool) -> Path:
-    """The resolved ``root`` if a dataset may be written there, else a :class:`TargetExistsError`.
-
-    Call it before any slow work (a converter checks before it reads its input). Interrupted writes to
-    ``root`` are recovered first, so a dataset restored from an interrupted swap counts as existing.
-    """
-    root = Path(root).resolve()
+def _check_parents(root: Path) -> None:
     for parent in root.parents:
         if parent.exists():
             if not parent.is_dir():
                 raise TargetExistsError(f"'{parent}' is a file, so no dataset folder can be made below it",
                                         file=root)
-            break
-    recover_interrupted_writes(root)
+            return
+
+
+def _check_replaceable(root: Path, overwrite: bool) -> None:
+    """Raise :class:`TargetExistsError` unless nothing is at ``root`` or ``overwrite`` may replace what is."""
     if not root.exists() and not root.is_symlink():
-        return root
+        return
     if not overwrite:
         raise TargetExistsError(f"target '{root}' already exists; pass --overwrite to replace it")
-    if not root.is_dir() or root.is_symlink():
+    if root.is_symlink() or not root.is_dir():
         raise TargetExistsError(f"target '{root}' exists and is not a dataset folder (a file or a link); "
                                 "--overwrite replaces only a LeRobotDataset folder: remove it or choose another --root")
     if not (root / "meta" / "info.json").is_file() and any(root.iterdir()):
         raise TargetExistsError(f"target '{root}' is a non-empty folder without meta/info.json, not a LeRobotDataset; "
                                 "--overwrite replaces only a dataset: remove it or choose another --root")
+
+
+def check_target(root: str | os.PathLike, overwrite: bool) -> Path:
+    """The absolute ``root`` if a dataset may be written there, else a :class:`TargetExistsError`.
+
+    Call it before any slow work (a converter checks before it reads its input); the writer checks again,
+    under the lock, before it starts and before its final rename. Interrupted writes to ``root`` are
+    recovered first, so a dataset restored from an interrupted swap counts as existing.
+    """
+    root = _target(root)
+    _check_parents(root)
+    with target_lock(root):
+        recover_interrupted_writes(root)
+        _check_replaceable(root, overwrite)
     return root
 
 
-def _swap_into_place(tmp: Path, root: Path) -> None:
-    """Move the finished dataset ``tmp`` onto ``root``; an existing ``root`` is renamed aside first and
-    deleted last, so a kill at any point leaves one complete dataset (see :func:`recover_interrupted_writes`)."""
+def _swap_into_place(tmp: Path, root: Path, overwrite: bool) -> None:
+    """Move the finished dataset ``tmp`` onto ``root`` (under the lock). What is at ``root`` now is checked again
+    (it may have appeared during the write); an existing dataset is renamed aside first and deleted last, so
+    a kill at any point leaves one whole dataset on disk (see :func:`recover_interrupted_writes`)."""
+    _check_replaceable(root, overwrite)
     if not root.exists():
         os.replace(tmp, root)
         return
@@ -226,13 +254,20 @@ def write_lerobot_dataset(
         source: the input file, used in error messages.
         total: number of episodes, for the progress bar.
     """
+    root = _target(root)
+    _check_parents(root)
+    with target_lock(root):
+        recover_interrupted_writes(root)
+        _check_replaceable(root, overwrite)
+        return _write_locked(episodes, repo_id=repo_id, root=root, fps=fps, layout=layout, overwrite=overwrite,
+                             robot_type=robot_type, gralp_meta=gralp_meta, source=source, total=total, desc=desc)
+
+
+def _write_locked(episodes, *, repo_id, root: Path, fps, layout: Layout, overwrite, robot_type, gralp_meta, source,
+                  total, desc) -> DatasetSummary:
     from lerobot.datasets import LeRobotDataset
 
-    root = check_target(root, overwrite)
-    root.parent.mkdir(parents=True, exist_ok=True)
     tmp = _partial_dir(root)
-    if tmp.exists():
-        shutil.rmtree(tmp)
     features = layout.features()
     start = time.perf_counter()
     n_eps = n_frames = 0
@@ -261,7 +296,7 @@ def write_lerobot_dataset(
         ds.finalize()
         if gralp_meta is not None:
             (tmp / GRALP_META_FILE).write_text(json.dumps(dict(gralp_meta), indent=2, sort_keys=True))
-        _swap_into_place(tmp, root)
+        _swap_into_place(tmp, root, overwrite)
     except BaseException:
         if ds is not None:  # close LeRobot's writers first: their __del__ would flush buffers into tmp again
             with contextlib.suppress(Exception):
