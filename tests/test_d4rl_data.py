@@ -353,14 +353,43 @@ def test_minari_env_inference():
     convention = minari_conv.source_reward_convention
     assert convention("door", 2, "auto")[0] == "d4rl"
     assert convention("pen", 1, "gymnasium")[0] == "d4rl"  # pen's reward has no flipped term
-    assert convention("hammer", 1, "auto", gymnasium_robotics=(1, 2, 1))[0] == "gymnasium"
-    assert convention("hammer", 1, "auto", gymnasium_robotics=(1, 2, 0))[0] == "d4rl"
+    assert convention("hammer", 1, "auto", flipped=True)[0] == "gymnasium"
+    assert convention("hammer", 1, "auto", flipped=False)[0] == "d4rl"
     assert convention("relocate", 1, "d4rl")[0] == "d4rl"
     for version in (1, None):
         with pytest.raises(DataError, match="--source-reward"):
             convention("relocate", version, "auto")
-    assert minari_conv.pinned_gymnasium_robotics(["gymnasium_robotics == 1.2.3", "x"]) == (1, 2, 3)
-    assert minari_conv.pinned_gymnasium_robotics(["gymnasium-robotics>=1.2"]) is None
+    flipped = minari_conv.gymnasium_robotics_flipped
+    assert flipped(["gymnasium_robotics == 1.2.3", "x"]) is True and flipped("gymnasium-robotics>=1.2.1") is True
+    assert flipped(["gymnasium-robotics==1.2.0"]) is False and flipped(["gymnasium-robotics<1.2.1"]) is False
+    assert flipped(["gymnasium-robotics==1.2.1"]) is True and flipped(["gymnasium-robotics>1.2.0"]) is True
+    assert flipped(["gymnasium-robotics>=1.2"]) is None and flipped(["gymnasium-robotics"]) is None
+    assert flipped(["mujoco>=3", "not a requirement !"]) is None and flipped(None) is None
+
+
+def test_minari_env_override_is_checked_against_what_can_be_read(fx, tmp_path):
+    d = _copy_minari(fx, tmp_path, "door")
+    with pytest.raises(DataError, match="--env pen disagrees with the dataset's env spec 'AdroitHandDoor-v1'"):
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "x", env="pen")
+    spec = json.loads(json.loads((d / "data" / "metadata.json").read_text())["env_spec"])
+    spec["kwargs"]["reward_type"] = "sparse"
+    _set_minari_metadata(d, env_spec=json.dumps(spec))
+    with pytest.raises(DataError, match="sparse-reward Adroit data"):  # --env does not skip this refusal
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "x", env="door", source_reward="gymnasium")
+    _set_minari_metadata(d, total_episodes="many")  # a wrong type in metadata.json is bad input, not a bug
+    with pytest.raises(DataError, match="cannot read the Minari dataset"):
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "x")
+
+
+def test_minari_kitchen_removing_completed_tasks_takes_done_from_terminations(fx, tmp_path):
+    d = _copy_minari(fx, tmp_path, "kitchen")
+    _edit_minari_episode(d, 1, "rewards", lambda r: np.concatenate([r[:-1], [4.0]]))  # would be "all complete"
+    spec = json.loads(json.loads((d / "data" / "metadata.json").read_text())["env_spec"])
+    spec["kwargs"]["remove_task_when_completed"] = True  # the reward now counts new completions only
+    _set_minari_metadata(d, env_spec=json.dumps(spec))
+    minari_conv.convert(d, repo_id="local/mk", root=tmp_path / "mk")
+    assert not column(load(tmp_path / "mk", "local/mk"), "next.done").any()  # no episode terminated
+    assert "newly completed" in read_gralp_meta(tmp_path / "mk")["kitchen_reward"]
 
 
 def test_minari_env_override_skips_inference(fx, tmp_path):

@@ -20,10 +20,11 @@ last (after the final step) has no action and is not a frame.
   (``desired_goal`` keys, else the env spec's ``tasks_to_complete`` or FrankaKitchen-v1's default of all
   seven) name the task string and are recorded in ``meta/gralp.json``; when neither the observation space
   nor the env spec says, the command refuses and asks for ``--kitchen-tasks``.
-* ``next.done``: Adroit, True on the last frame when the episode *terminated* (not truncated); Kitchen, True
-  on the last frame when all of the dataset's subtasks are complete there, the D4RL converter's rule
-  (:func:`lerobot_gralp.data.d4rl.kitchen_terminal`; FrankaKitchen-v1 datasets made with
-  ``terminate_on_tasks_completed=False`` never terminate, D4RL's files mark every demo end).
+* ``next.done``: Adroit, True on the last frame when the episode *terminated* (not truncated); Kitchen made
+  with ``remove_task_when_completed=False`` (Minari's D4RL kitchen datasets: the reward counts the subtasks
+  complete on the frame, as D4RL's), True on the last frame when all of the dataset's subtasks are complete
+  there, the D4RL converter's rule (:func:`lerobot_gralp.data.d4rl.kitchen_terminal`); with FrankaKitchen-v1's
+  default ``True`` (the reward counts new completions), the recorded ``terminations``.
 * ``next.success``: ``infos["success"]`` (gymnasium-robotics' Adroit step info) when the dataset recorded
   it, else the feature is omitted.
 * ``next.reward``: converted to **D4RL's reward convention**, the one the ``adroit`` eval env and D4RL's
@@ -34,8 +35,8 @@ last (after the final step) has no action and is not a frame.
   (Farama's minari-dataset-generation-scripts), which first shipped in 1.2.1 together with the flipped
   sign; but a ``-v1`` dataset made with gymnasium-robotics 1.2.0 carries D4RL's sign, and a Minari dataset
   does not record which release made it. So the convention is read only where it is certain: a ``-v2`` env
-  id is D4RL's, and a ``-v1`` env id with ``gymnasium-robotics==X`` in the dataset's ``requirements`` is
-  flipped for X >= 1.2.1 and D4RL's below. Otherwise the command refuses and asks for
+  id is D4RL's, and a ``-v1`` env id whose ``requirements`` allow only gymnasium-robotics >= 1.2.1 (e.g.
+  ``gymnasium-robotics>=1.2.3``) is flipped, only releases below it D4RL's. Otherwise the command refuses and asks for
   ``--source-reward d4rl|gymnasium``; the convention applied (and from what) is recorded in
   ``meta/gralp.json`` (``source_reward_convention``, ``source_reward_from``). The distance is part of the
   next observation (door: ``palm - handle`` = obs[-4:-1]; relocate: ``palm - ball`` = obs[-9:-6]; hammer:
@@ -99,7 +100,6 @@ REWARD_CONVENTIONS = ("auto", "d4rl", "gymnasium")
 FLIPPED_REWARD_ENVS = ("door", "hammer", "relocate")
 #: the first gymnasium-robotics release with the flipped -v1 reward (PR #220)
 FLIPPED_SINCE = (1, 2, 1)
-_REQUIREMENT = re.compile(r"^\s*gymnasium[-_]robotics\s*==\s*(\d+(?:\.\d+)*)\s*$", re.IGNORECASE)
 
 
 def resolve_data_dir(dataset_dir: str | Path) -> Path:
@@ -119,7 +119,7 @@ def load_dataset(data_dir: Path):
 
     try:
         return minari.MinariDataset(data_dir)
-    except (OSError, KeyError, ValueError) as e:  # h5py: OSError; metadata.json: JSONDecodeError / KeyError
+    except (OSError, KeyError, TypeError, ValueError) as e:  # h5py: OSError; metadata.json: JSON / key / type errors
         raise DataError(f"cannot read the Minari dataset (unreadable metadata.json or data file): "
                         f"{type(e).__name__}: {e}", file=data_dir) from e
 
@@ -149,23 +149,57 @@ def infer_env(env_spec_id: str | None, dataset_id: str | None, *, file=None) -> 
     )
 
 
+def check_dense_reward(spec, *, file=None) -> None:
+    """Refuse sparse-reward Adroit data (an ``AdroitHand*Sparse`` id or ``reward_type="sparse"``), whatever
+    ``--env`` says: its rewards cannot be mapped to D4RL's dense reward."""
+    if spec is None:
+        return
+    m = _ADROIT_ID.match(spec.id or "")
+    sparse = bool(m and m.group(2)) or str((spec.kwargs or {}).get("reward_type", "dense")).lower() == "sparse"
+    if sparse:
+        raise DataError(f"'{spec.id}' with reward_type {(spec.kwargs or {}).get('reward_type', 'sparse')!r} is "
+                        "sparse-reward Adroit data: its rewards cannot be mapped to D4RL's dense reward, so the "
+                        "D4RL scores would not apply", file=file, key="env_spec")
+
+
 def env_spec_version(env_spec_id: str | None) -> int | None:
     """The ``-vN`` of a gymnasium env id (None when there is no id or no version)."""
     m = re.search(r"-v(\d+)$", env_spec_id or "")
     return int(m.group(1)) if m else None
 
 
-def pinned_gymnasium_robotics(requirements) -> tuple[int, ...] | None:
-    """The ``gymnasium-robotics==X`` release pinned in a Minari dataset's ``requirements``, if any."""
-    for req in requirements or ():
-        m = _REQUIREMENT.match(str(req))
-        if m:
-            return tuple(int(x) for x in m.group(1).split("."))
+def gymnasium_robotics_flipped(requirements) -> bool | None:
+    """Whether a Minari dataset's ``requirements`` (pip specifiers) allow only gymnasium-robotics releases with
+    the flipped -v1 reward (True: all >= 1.2.1), only releases without it (False: all < 1.2.1), or both or
+    none are named (None)."""
+    from packaging.requirements import InvalidRequirement, Requirement
+    from packaging.version import Version
+
+    if isinstance(requirements, str):
+        requirements = [requirements]
+    for text in requirements or ():
+        try:
+            req = Requirement(str(text))
+        except InvalidRequirement:
+            continue
+        if req.name.replace("_", "-").lower() != "gymnasium-robotics" or not req.specifier:
+            continue
+        since = Version(".".join(map(str, FLIPPED_SINCE)))
+        below = [Version(v) for v in ("1.0.0", "1.1.0", "1.2.0", "1.2.0.post1")]
+        above = [v for v in (Version(f"1.{m}.{p}") for m in range(2, 10) for p in range(10)) if v >= since]
+        above.append(Version("2.0.0"))
+        allows_below = any(req.specifier.contains(v, prereleases=True) for v in below)
+        allows_above = any(req.specifier.contains(v, prereleases=True) for v in above)
+        if allows_above and not allows_below:
+            return True
+        if allows_below and not allows_above:
+            return False
+        return None
     return None
 
 
 def source_reward_convention(env: str, env_version: int | None, requested: str, *,
-                             gymnasium_robotics: tuple[int, ...] | None = None, env_spec_id: str | None = None,
+                             flipped: bool | None = None, requirement: str = "", env_spec_id: str | None = None,
                              file=None) -> tuple[str, str]:
     """(convention, what it was read from) of the dataset's rewards; convention ``d4rl`` or ``gymnasium``.
 
@@ -180,14 +214,11 @@ def source_reward_convention(env: str, env_version: int | None, requested: str, 
         return requested, "--source-reward"
     if env_version is not None and env_version >= 2:
         return "d4rl", f"env id {env_spec_id} (-v2 and later use D4RL's reward)"
-    if env_version == 1 and gymnasium_robotics is not None:
-        release = ".".join(map(str, gymnasium_robotics))
-        flipped = gymnasium_robotics >= FLIPPED_SINCE
-        source = f"env id {env_spec_id} and requirement gymnasium-robotics=={release}"
-        return ("gymnasium" if flipped else "d4rl"), source
+    if env_version == 1 and flipped is not None:
+        return ("gymnasium" if flipped else "d4rl"), f"env id {env_spec_id} and requirement {requirement}"
     raise DataError(
-        f"cannot tell the reward convention of this {env} dataset (env id {env_spec_id!r}, no gymnasium-robotics "
-        "release pinned in its requirements): gymnasium-robotics 1.2.1 and later flip the sign of the "
+        f"cannot tell the reward convention of this {env} dataset (env id {env_spec_id!r}, and its requirements do "
+        "not confine gymnasium-robotics to one side of 1.2.1): gymnasium-robotics 1.2.1 and later flip the sign of the "
         "hand-to-object term of AdroitHand{Door,Hammer,Relocate}-v1, 1.2.0 does not. Pass --source-reward "
         "gymnasium (made with gymnasium-robotics >= 1.2.1, as Minari's D4RL Adroit datasets are) or "
         "--source-reward d4rl (rewards already in D4RL's convention)",
@@ -261,10 +292,11 @@ class _EpisodeReader:
     """Validates one Minari episode and maps it to a LeRobot :class:`Episode`."""
 
     def __init__(self, env: str, data_file: Path, convention: str, has_success: bool, task: str,
-                 tasks: tuple[str, ...] = ()):
+                 tasks: tuple[str, ...] = (), markovian_kitchen_reward: bool = True):
         self.env, self.file, self.convention, self.has_success, self.task, self.tasks = (
             env, data_file, convention, has_success, task, tasks,
         )
+        self.markovian_kitchen_reward = markovian_kitchen_reward
         if env == KITCHEN:
             self.obs_dim, self.act_dim = KITCHEN_GYMNASIUM_OBS_DIM, KITCHEN_ACTION_DIM
         else:
@@ -330,7 +362,10 @@ class _EpisodeReader:
             rewards = to_d4rl_reward(self.env, rewards, obs[1:], self.convention) if self.env in (
                 "door", "hammer", "relocate") else rewards
         frames[ACTION] = actions.astype(np.float32)
-        terminal = kitchen_terminal(rewards, len(self.tasks)) if self.env == KITCHEN else bool(terminations[-1])
+        if self.env == KITCHEN and self.markovian_kitchen_reward:
+            terminal = kitchen_terminal(rewards, len(self.tasks))
+        else:  # Adroit; FrankaKitchen-v1 removing completed tasks (its reward counts new completions only)
+            terminal = bool(terminations[-1])
         frames.update(reward_done_success(rewards, terminal, self.success(ep, n)))
         return Episode(frames=frames, task=self.task, source_id=ep.id)
 
@@ -357,12 +392,20 @@ def convert(
     meta_file = data_dir / "metadata.json"
     dataset = load_dataset(data_dir)
     spec_id = dataset.env_spec.id if dataset.env_spec is not None else None
+    check_dense_reward(dataset.env_spec, file=meta_file)
     if env is None:
         env, version = infer_env(spec_id, dataset.id, file=meta_file)
     elif env not in D4RL_ENVS:
         raise DataError(f"unknown env '{env}'; supported: {', '.join(D4RL_ENVS)}", file=data_dir)
     else:
         version = env_spec_version(spec_id)
+        try:
+            inferred = infer_env(spec_id, None, file=meta_file)[0]  # from the env spec only: the id can be anything
+        except DataError:
+            inferred = None
+        if inferred is not None and inferred != env:
+            raise DataError(f"--env {env} disagrees with the dataset's env spec {spec_id!r} ({inferred})",
+                            file=meta_file, key="env_spec")
     n_episodes = dataset.total_episodes
     if n_episodes == 0:
         raise DataError("the dataset holds no episodes", file=data_file)
@@ -372,12 +415,15 @@ def convert(
         raise DataError(f"cannot read episodes (truncated or corrupt file?): {type(e).__name__}: {e}",
                         file=data_file) from e
     has_success = env in ADROIT_TASKS and SUCCESS_INFO in (first.infos or {})
-    release = pinned_gymnasium_robotics(dataset.storage.metadata.get("requirements"))
+    requirements = dataset.storage.metadata.get("requirements")
     convention, convention_from = source_reward_convention(
-        env, version, source_reward, gymnasium_robotics=release, env_spec_id=spec_id, file=meta_file)
+        env, version, source_reward, flipped=gymnasium_robotics_flipped(requirements),
+        requirement=f"requirements {requirements!r}", env_spec_id=spec_id, file=meta_file)
     tasks = _kitchen_tasks(dataset, kitchen_tasks, file=meta_file) if env == KITCHEN else ()
     task = kitchen_task_text(tasks) if env == KITCHEN else adroit_task_text(env)
-    reader = _EpisodeReader(env, data_file, convention, has_success, task, tasks)
+    spec_kwargs = (dataset.env_spec.kwargs or {}) if dataset.env_spec is not None else {}
+    markovian = not bool(spec_kwargs.get("remove_task_when_completed", True))  # FrankaKitchen-v1's default: True
+    reader = _EpisodeReader(env, data_file, convention, has_success, task, tasks, markovian)
 
     def episodes() -> Iterator[Episode]:
         it = dataset.iterate_episodes()
@@ -411,6 +457,9 @@ def convert(
     if env == KITCHEN:
         meta["kitchen_tasks"] = list(tasks)
         meta["observation_noise"] = _kitchen_noise(dataset.env_spec)
+        meta["kitchen_reward"] = ("subtasks complete on the frame (remove_task_when_completed=False, as D4RL's)"
+                                  if markovian else "subtasks newly completed on the step "
+                                  "(remove_task_when_completed=True: not D4RL's reward; next.done from terminations)")
     if convention != "d4rl":
         log.info("%s: rewards of %s are gymnasium-robotics v1's (%s); converted to D4RL's convention",
                  data_dir, spec_id or env, convention_from)
