@@ -310,6 +310,9 @@ class GralpConfig(PreTrainedConfig):
                "one of 'auto', 'terminal', 'timeout'", self.episode_end)
         _check(self.reward_from in ("dataset", "success", "episode_end"), "reward_from",
                "one of 'dataset', 'success', 'episode_end'", self.reward_from)
+        _check(self.reward_from == "dataset" or self.episode_end == "auto", "episode_end",
+               f"'auto' with reward_from={self.reward_from!r} (the derived reward decides the episode ends)",
+               self.episode_end)
         _check(isinstance(self.stage1_steps, int) and self.stage1_steps >= 0, "stage1_steps",
                "an integer >= 0", self.stage1_steps)
         _check(isinstance(self.stage2_steps, int) and self.stage2_steps >= 0, "stage2_steps",

@@ -60,7 +60,8 @@ def kitchen_data_mismatches(checkpoint, env_cfg) -> list[str]:
             warnings.append(f"{data} has observation noise robot {noise['robot']:g} / object {noise['object']:g} "
                             f"({noise.get('from', 'recorded')}), the eval env adds robot {robot:g} / object {obj:g}: "
                             f"pass --env.robot_noise_ratio={noise['robot']:g} "
-                            f"--env.object_noise_ratio={noise['object']:g} to evaluate under the data's noise")
+                            f"--env.object_noise_ratio={noise['object']:g} to evaluate under about the data's noise "
+                            "(the object ratio scales D4RL's per-joint amplitudes, gymnasium-robotics' differ)")
     return warnings
 
 

@@ -89,6 +89,8 @@ def test_episode_tables_from_a_dataset_without_reward(tmp_path):
     policy = GralpPolicy(config(input_features=state_only, reward_from="episode_end"), dataset_meta=meta)
     assert policy._episode_bounds[2].tolist() == [True, True, True]
     assert policy.config.reward_delta_indices is None  # no reward window is loaded
+    with pytest.raises(ValueError, match="episode_end must be 'auto' with reward_from='success'"):
+        config(reward_from="success", episode_end="terminal")
     meta = _tiny_dataset(tmp_path / "s", with_reward=False, with_success=False)
     with pytest.raises(ValueError, match="needs a 'next.success' feature.*reward_from=episode_end"):
         GralpPolicy(config(input_features=state_only, reward_from="success"), dataset_meta=meta)

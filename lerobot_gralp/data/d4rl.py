@@ -18,8 +18,9 @@ terminal or when its step count reaches the env's ``max_episode_steps`` (Kitchen
 ``qlearning_dataset``, the loader behind D4RL's, CQL's and IQL's Kitchen numbers, treats that step as a
 time-out (its transition is dropped, no terminal). So by default (``--split-at-horizon``) each demo is cut
 into pieces of at most ``max_episode_steps`` frames, counted from the demo's start, each piece but the last
-ending in a time-out, and no episode runs longer than the eval horizon. (D4RL's ``sequence_dataset``
-counts from 1 after its first cut, so its later pieces have 279 frames; the pieces here all have 280.)
+ending in a time-out, and no episode runs longer than the eval horizon. (D4RL's loaders restart their count
+at 1 after a terminal, and ``sequence_dataset`` after every cut, so some of their pieces have 279 frames; the
+pieces here all have 280.)
 ``--no-split-at-horizon`` keeps whole demos, split on ``terminals`` only. Files with ``timeouts`` are split on
 them and the option changes nothing.
 
@@ -37,9 +38,11 @@ Mapping (:mod:`lerobot_gralp.data.layout`):
   kitchen files hold the relabelled Markovian reward (number of subtasks in their goal state on the
   frame, ``generate_kitchen_datasets.py``).
 * ``next.done``: Adroit, the file's terminals (pen: the pen fell); Kitchen, True on an episode's last frame
-  when all of its subtasks are complete there (``kitchen_terminal``: where the eval env terminates), not on
-  every demo end as D4RL's kitchen generator writes ``terminals`` (a demo that stops short of its subtasks
-  ends in a time-out). The Minari converter applies the same rule, so both formats mark the same frames.
+  when all of its subtasks are complete there (``kitchen_terminal``: the state in which the eval env
+  terminates), not on every demo end as D4RL's kitchen generator writes ``terminals`` (a demo that stops
+  short of its subtasks ends in a time-out). Frames after the subtasks were completed are kept: the eval env
+  would have ended the episode at the first such frame, so a horizon piece that starts after it begins in a
+  state the eval env never shows. The Minari converter applies the same rule, so both formats mark the same frames.
 * ``next.success``: ``infos/goal_achieved`` when the file has it (D4RL's ``goal_achieved`` env info);
   otherwise the feature is omitted for the whole dataset (D4RL's released Adroit and kitchen files do
   not record it).
