@@ -561,6 +561,16 @@ def test_collector_fails_on_fewer_successes_unless_allowed(tmp_path, capsys):
     assert len(lengths(load(tmp_path / "fewer")[0])) == 1
 
 
+def test_collector_removes_what_a_killed_raw_hdf5_run_left(tmp_path):
+    raw = tmp_path / "raw" / "demo.hdf5"
+    raw.parent.mkdir()
+    (raw.parent / ".demo.hdf5.partial-999").write_bytes(b"half a file")  # a killed run's unfinished demo.hdf5
+    (raw.parent / ".demo.hdf5.raw-abc").mkdir()  # and its DataCollectionWrapper folder
+    code = collect_main(["robosuite", "--task", "Lift", "--episodes", "1", "--raw-hdf5", str(raw),
+                         "--repo-id", "local/test", "--root", str(tmp_path / "ds")])
+    assert code == 0 and raw.is_file() and entries(raw.parent) == ["demo.hdf5"]
+
+
 def test_collector_kill_mid_write_leaves_nothing_at_root(tmp_path):
     root = tmp_path / "out"
     partial = kill_while_writing([str(BIN / "gralp-collect"), "robosuite", "--task", "Lift", "--episodes", "40",

@@ -50,7 +50,15 @@ import numpy as np
 
 from . import robosuite_common as rc
 from .layout import robosuite_layout
-from .writer import DataError, DatasetSummary, Episode, TargetExistsError, check_target, write_lerobot_dataset
+from .writer import (
+    DataError,
+    DatasetSummary,
+    Episode,
+    TargetExistsError,
+    check_target,
+    target_lock,
+    write_lerobot_dataset,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -114,11 +122,12 @@ class CollectionStats:
 class RawDemoRecorder:
     """Records rollouts with RoboSuite's ``DataCollectionWrapper`` into a folder.
 
-    The folder is temporary (beside the hdf5) unless ``keep_dir`` is given: then the wrapper's episode
-    folders stay there, with ``demos.json`` mapping ``demo_<n>`` to its folder.
+    The folder is temporary (``.<name>.raw-*`` beside the hdf5; a killed run's is removed by the next) unless
+    ``keep_dir`` is given: then the wrapper's episode folders stay there, with ``demos.json`` mapping
+    ``demo_<n>`` to its folder.
     """
 
-    def __init__(self, parent: Path, keep_dir: Path | None = None):
+    def __init__(self, parent: Path, keep_dir: Path | None = None, name: str = "demo.hdf5"):
         self.keep = keep_dir is not None
         if keep_dir is not None:
             if keep_dir.exists() and any(keep_dir.iterdir()):
@@ -127,7 +136,7 @@ class RawDemoRecorder:
             self.directory = keep_dir
         else:
             parent.mkdir(parents=True, exist_ok=True)
-            self.directory = Path(tempfile.mkdtemp(prefix=".gralp-robosuite-raw-", dir=parent))
+            self.directory = Path(tempfile.mkdtemp(prefix=f".{name}.raw-", dir=parent))
         self.wrapper = None
         self.kept: list[str] = []  # episode folders of successful episodes, in order
 
@@ -235,6 +244,20 @@ def collect_episodes(
 
 
 def run(args: argparse.Namespace) -> DatasetSummary:
+    if not args.raw_hdf5:
+        return _run(args)
+    raw_path = Path(args.raw_hdf5).resolve()
+    with target_lock(raw_path):  # held while the raw file is made: what a killed run left can be removed
+        for leftover in [*raw_path.parent.glob(f".{raw_path.name}.partial-*"),
+                         *raw_path.parent.glob(f".{raw_path.name}.raw-*")]:
+            if leftover.is_dir():
+                shutil.rmtree(leftover)
+            else:
+                leftover.unlink()
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> DatasetSummary:
     from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
 
     from .scripted import make_expert
@@ -256,7 +279,7 @@ def run(args: argparse.Namespace) -> DatasetSummary:
     raw_dir = getattr(args, "raw_dir", None)
     if raw_dir and raw_path is None:
         raise DataError("--raw-dir needs --raw-hdf5")
-    recorder = RawDemoRecorder(raw_path.parent, Path(raw_dir) if raw_dir else None) if raw_path else None
+    recorder = RawDemoRecorder(raw_path.parent, Path(raw_dir) if raw_dir else None, raw_path.name) if raw_path else None
     env = RobosuiteGymEnv(
         task=task,
         episode_length=horizon,
