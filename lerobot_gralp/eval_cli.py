@@ -7,7 +7,8 @@ LeRobot's), then writes ``d4rl_score.json`` beside ``eval_info.json``
 types it is plain ``lerobot-eval``. With ``--env.type=kitchen`` it first compares the subtasks the
 checkpoint's training data was made for (``kitchen_tasks`` in ``meta/gralp.json`` of the dataset named in
 the ``train_config.json`` beside the checkpoint) with the subtasks of ``--env.task``, and the data's
-observation-noise ratios with the env's, and warns, naming both, when they differ: kitchen-mixed data
+observation-noise ratios with the env's (taking the data's ratios when the command sets none), and warns,
+naming both, when they differ: kitchen-mixed data
 evaluated with the default ``--env.task=complete`` would otherwise score other subtasks than the data's
 without a word, and Minari's kitchen data (noise 0.01 / 0.0005) be evaluated under D4RL's 0.1. Example::
 
@@ -28,19 +29,43 @@ from .envs.scores import SCORE_FILE, d4rl_env_of, summary_line, write_score_file
 D4RL_ENV_TYPES = ("adroit", "kitchen")
 
 
-def kitchen_data_mismatches(checkpoint, env_cfg) -> list[str]:
-    """Warnings for a kitchen checkpoint whose training data differs from the eval env ``env_cfg``: other
-    subtasks than ``env_cfg.task``'s, or other observation-noise ratios. Empty when they agree, and when the
-    checkpoint names no dataset, the dataset is not on this machine or records neither."""
+def _data_meta(checkpoint) -> tuple[dict, dict | None, str | None]:
+    """(``meta/gralp.json`` of the checkpoint's training data, its train_config dataset record, its root); empty
+    when the checkpoint names no dataset or the dataset is not on this machine."""
     from .data.writer import read_gralp_meta
     from .diagnostics import training_record
-    from .envs.d4rl_specs import kitchen_noise_ratios, kitchen_tasks, order_kitchen_tasks
 
     record = training_record(checkpoint) if checkpoint else None
     root = (record or {}).get("root")
     if not root or not Path(root).is_dir():
+        return {}, record, None
+    return read_gralp_meta(root), record, root
+
+
+def adopt_data_noise(checkpoint, env_cfg) -> bool:
+    """Set the kitchen env's observation-noise ratios to the training data's (``meta/gralp.json``) when the
+    command left both unset and the data records them; True when it did (logged)."""
+    noise = _data_meta(checkpoint)[0].get("observation_noise")
+    if not noise or not env_cfg.observation_noise:
+        return False
+    if env_cfg.robot_noise_ratio is not None or env_cfg.object_noise_ratio is not None:
+        return False
+    env_cfg.robot_noise_ratio, env_cfg.object_noise_ratio = float(noise["robot"]), float(noise["object"])
+    logging.info("kitchen observation noise taken from the training data: robot %g, object %g (%s)",
+                 env_cfg.robot_noise_ratio, env_cfg.object_noise_ratio, noise.get("from", "meta/gralp.json"))
+    return True
+
+
+def kitchen_data_mismatches(checkpoint, env_cfg) -> list[str]:
+    """Warnings for a kitchen checkpoint whose training data differs from the eval env ``env_cfg``: other
+    subtasks than ``env_cfg.task``'s, or other observation-noise ratios. Empty when they agree, and when the
+    checkpoint names no dataset, the dataset is not on this machine or records neither."""
+    from .envs.d4rl_specs import kitchen_noise_ratios, kitchen_tasks, order_kitchen_tasks
+
+    meta, record, root = _data_meta(checkpoint)
+    if root is None:
         return []
-    meta, data = read_gralp_meta(root), f"the checkpoint's training data ({record.get('repo_id')} at {root})"
+    data = f"the checkpoint's training data ({record.get('repo_id')} at {root})"
     warnings = []
     recorded = meta.get("kitchen_tasks")
     if recorded:
@@ -70,7 +95,9 @@ def gralp_eval(cfg: EvalPipelineConfig):
     from lerobot.scripts.lerobot_eval import eval_main
 
     if cfg.env is not None and cfg.env.type == "kitchen":
-        for warning in kitchen_data_mismatches(cfg.policy.pretrained_path if cfg.policy else None, cfg.env):
+        checkpoint = cfg.policy.pretrained_path if cfg.policy else None
+        adopt_data_noise(checkpoint, cfg.env)
+        for warning in kitchen_data_mismatches(checkpoint, cfg.env):
             logging.warning(warning)
     eval_main(cfg)
     if cfg.env is None or cfg.env.type not in D4RL_ENV_TYPES:

@@ -55,7 +55,7 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
 
 def test_gralp_eval_warns_when_kitchen_tasks_or_noise_differ_from_the_data(tmp_path):
     from lerobot_gralp.envs.kitchen import KitchenEnvConfig
-    from lerobot_gralp.eval_cli import kitchen_data_mismatches
+    from lerobot_gralp.eval_cli import adopt_data_noise, kitchen_data_mismatches
 
     data, ckpt = tmp_path / "data", tmp_path / "ckpt"
     (data / "meta").mkdir(parents=True)
@@ -77,4 +77,9 @@ def test_gralp_eval_warns_when_kitchen_tasks_or_noise_differ_from_the_data(tmp_p
     assert "--env.robot_noise_ratio=0.01 --env.object_noise_ratio=0.0005" in warning
     matched = KitchenEnvConfig(task="mixed", robot_noise_ratio=0.01, object_noise_ratio=0.0005)
     assert kitchen_data_mismatches(ckpt, matched) == []
+    unset = KitchenEnvConfig(task="mixed")  # no ratios on the command line: the data's are taken
+    assert adopt_data_noise(ckpt, unset) and (unset.robot_noise_ratio, unset.object_noise_ratio) == (0.01, 0.0005)
+    assert kitchen_data_mismatches(ckpt, unset) == [] and unset.gym_kwargs["robot_noise_ratio"] == 0.01
+    explicit = KitchenEnvConfig(task="mixed", robot_noise_ratio=0.1)  # an explicit ratio is kept, and warned about
+    assert not adopt_data_noise(ckpt, explicit) and len(kitchen_data_mismatches(ckpt, explicit)) == 1
     assert kitchen_data_mismatches(tmp_path / "no-ckpt", KitchenEnvConfig()) == []  # nothing to compare with

@@ -47,7 +47,7 @@ class KitchenEnvConfig(EnvConfig):
     robot_noise_ratio / object_noise_ratio: the noise's ratios (``None``: D4RL's 0.1 each; the object ratio
         scales D4RL's per-joint amplitudes). Minari's FrankaKitchen-v1 datasets were made with
         gymnasium-robotics' defaults, 0.01 and 0.0005: the converters record the data's ratios in
-        ``meta/gralp.json`` and ``gralp-eval`` warns when these differ from them.
+        ``meta/gralp.json``; ``gralp-eval`` takes them when both are left unset and warns when set ones differ.
     render_width / render_height: size of the rgb frames of the eval videos.
     fast_render: render without shadows and reflections (about 10x faster software rendering on a CPU;
         ``lerobot-eval`` renders every step of the first 10 episodes). Physics is unaffected.
