@@ -49,3 +49,21 @@ def write_synthetic_dataset(root: Path, n_episodes: int = 8, seed: int = 0, repo
     layout = Layout(state_dim=STATE_DIM, action_dim=ACTION_DIM, environment_state_dim=ENV_DIM)
     return write_lerobot_dataset(synthetic_episodes(n_episodes, seed), repo_id=repo_id, root=root, fps=10,
                                  layout=layout)
+
+
+def optimize(policy, batches) -> list[dict]:
+    """Train ``policy`` on ``batches`` as lerobot-train does (forward, backward, Adam step, ``update()``);
+    the info dict of every step."""
+    import torch
+
+    opt = torch.optim.Adam(policy.get_optim_params())
+    policy.train()
+    infos = []
+    for batch in batches:
+        loss, info = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+        infos.append(info)
+    return infos

@@ -7,6 +7,7 @@ import re
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
+from synthetic import optimize
 
 from lerobot_gralp.cdae import fixed_starts, zforce_loss
 from lerobot_gralp.cem import cem_refine
@@ -60,17 +61,7 @@ def obs(b: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
 
 
 def train_steps(policy: GralpPolicy, n: int, seed: int = 0) -> list[dict]:
-    opt = torch.optim.Adam(policy.get_optim_params())
-    policy.train()
-    infos = []
-    for i in range(n):
-        loss, info = policy.forward(make_batch(policy.config, seed=seed + i))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        policy.update()
-        infos.append(info)
-    return infos
+    return optimize(policy, (make_batch(policy.config, seed=seed + i) for i in range(n)))
 
 
 # ---- config ------------------------------------------------------------------------------------

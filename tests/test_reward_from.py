@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
-from synthetic import ACTION_DIM, ENV_DIM, STATE_DIM, synthetic_episodes
+from synthetic import ACTION_DIM, ENV_DIM, STATE_DIM, optimize, synthetic_episodes
 
 from lerobot_gralp.configuration_gralp import GralpConfig
 from lerobot_gralp.data.layout import Layout
@@ -103,17 +103,8 @@ def _train(cfg: GralpConfig, root: Path, steps: int = 5) -> list[dict]:
     torch.manual_seed(0)
     policy = GralpPolicy(cfg, dataset_meta=dataset.meta)
     windows = InMemoryWindows(dataset, policy_delta_indices(cfg, dataset))
-    opt = torch.optim.Adam(policy.get_optim_params())
     g = torch.Generator().manual_seed(1)
-    infos = []
-    for _ in range(steps):
-        loss, info = policy.forward(windows.sample(16, generator=g))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        policy.update()
-        infos.append(info)
-    return infos
+    return optimize(policy, (windows.sample(16, generator=g) for _ in range(steps)))
 
 
 @pytest.mark.parametrize("mode", ["success", "episode_end"])
