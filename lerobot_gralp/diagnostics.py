@@ -229,10 +229,8 @@ def dataset_returns(policy: GralpPolicy, windows) -> tuple[Tensor, Tensor]:
         terminal = torch.full((int(episode_of.max()) + 1,), c.episode_end == "terminal")
     if c.reward_from == "dataset":
         rewards = windows.columns["next.reward"].float().view(-1) * c.reward_scale
-    else:  # 1 on the last frame of each successful episode (GralpPolicy.derived_reward_windows)
-        _, last, success = (t.cpu() for t in policy._episode_bounds)
-        frame = windows.columns["index"].long().view(-1)
-        rewards = ((frame == last[episode_of]) & success[episode_of]).float() * c.reward_scale
+    else:  # 1 on the last frame of each successful episode
+        rewards = policy.derived_frame_rewards(windows.columns["index"].long().view(-1), episode_of) * c.reward_scale
     return discounted_returns(rewards, episode_of, terminal, c.discount), terminal[episode_of]
 
 

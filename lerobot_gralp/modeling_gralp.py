@@ -80,6 +80,16 @@ class Window:
         return ~self.boundary_is_pad[:, :-1]
 
 
+def _episode_table(dataset_meta, columns: list[str]) -> tuple[Tensor, dict[str, Tensor]]:
+    """(episode indices, {column: (n_episodes, k) tensor}) from a dataset's per-episode metadata (meta/episodes)."""
+    from lerobot.datasets.io_utils import load_nested_dataset
+    from lerobot.datasets.utils import EPISODES_DIR
+
+    episodes = load_nested_dataset(Path(dataset_meta.root) / EPISODES_DIR).select_columns(["episode_index", *columns])
+    index = torch.as_tensor(episodes["episode_index"]).long()
+    return index, {col: torch.as_tensor(episodes[col]).reshape(len(index), -1) for col in columns}
+
+
 class GralpPolicy(PreTrainedPolicy):
     config_class = GralpConfig
     name = "gralp"
@@ -409,15 +419,20 @@ class GralpPolicy(PreTrainedPolicy):
         for key in ("index", "episode_index"):
             if key not in batch:
                 raise KeyError(f"GRALP with reward_from={self.config.reward_from!r} needs '{key}' in the batch")
-        first, last, success = (t.to(batch["index"].device) for t in self._episode_bounds)
+        first, last, _ = (t.to(batch["index"].device) for t in self._episode_bounds)
         ep = batch["episode_index"].long().view(-1)
         offsets = torch.as_tensor(self.config.reward_offsets, device=ep.device)
         query = batch["index"].long().view(-1, 1) + offsets
         lo, hi = first[ep][:, None], last[ep][:, None]
         is_pad = (query < lo) | (query > hi)
         clamped = torch.minimum(torch.maximum(query, lo), hi)
-        rewards = ((clamped == hi) & success[ep][:, None]).float()
-        return rewards, is_pad
+        return self.derived_frame_rewards(clamped, ep[:, None]), is_pad
+
+    def derived_frame_rewards(self, frame: Tensor, episode: Tensor) -> Tensor:
+        """The derived reward (``reward_from``) of global frames ``frame`` of episodes ``episode``: 1 on the last
+        frame of a successful episode, else 0 (float, the shape of ``frame``)."""
+        _, last, success = (t.to(frame.device) for t in self._episode_bounds)
+        return ((frame == last[episode]) & success[episode]).float()
 
     def _derived_reward_table(self, dataset_meta) -> tuple[Tensor, Tensor, Tensor] | None:
         """(first frame, last frame, success) per episode for ``reward_from`` = success / episode_end, else None.
@@ -427,27 +442,20 @@ class GralpPolicy(PreTrainedPolicy):
         mode = self.config.reward_from
         if mode == "dataset" or dataset_meta is None:
             return None
-        from lerobot.datasets.io_utils import load_nested_dataset
-        from lerobot.datasets.utils import EPISODES_DIR
-
-        columns = ["episode_index", "dataset_from_index", "dataset_to_index"]
+        columns = ["dataset_from_index", "dataset_to_index"]
         if mode == "success":
             if SUCCESS not in dataset_meta.features:
                 raise ValueError(f"GralpConfig.reward_from='success' needs a '{SUCCESS}' feature; dataset "
                                  f"{dataset_meta.repo_id} has {sorted(dataset_meta.features)}. Use "
                                  "--policy.reward_from=episode_end to take every episode as a successful demonstration")
             columns.append(f"stats/{SUCCESS}/max")
-        episodes = load_nested_dataset(Path(dataset_meta.root) / EPISODES_DIR).select_columns(columns)
-        index = torch.as_tensor(episodes["episode_index"]).long()
+        index, table = _episode_table(dataset_meta, columns)
         n = int(index.max()) + 1
         first, last = torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.long)
-        first[index] = torch.as_tensor(episodes["dataset_from_index"]).long()
-        last[index] = torch.as_tensor(episodes["dataset_to_index"]).long() - 1
+        first[index] = table["dataset_from_index"][:, 0].long()
+        last[index] = table["dataset_to_index"][:, 0].long() - 1
         success = torch.zeros(n, dtype=torch.bool)
-        if mode == "success":
-            success[index] = torch.as_tensor(episodes[f"stats/{SUCCESS}/max"]).reshape(len(index), -1).amax(1) > 0
-        else:
-            success[index] = True
+        success[index] = table[f"stats/{SUCCESS}/max"].amax(1) > 0 if mode == "success" else True
         logger.info("GRALP: reward_from=%s: %d of %d episodes end in a success (reward 1, terminal), the others in "
                     "a time-out", mode, int(success[index].sum()), len(index))
         return first, last, success
@@ -471,20 +479,14 @@ class GralpPolicy(PreTrainedPolicy):
                 "success reward. Say which it is: --policy.episode_end=terminal (every episode ends when the task "
                 "ends, e.g. at success or failure) or --policy.episode_end=timeout (episodes are cut by a step limit)"
             )
-        from lerobot.datasets.io_utils import load_nested_dataset
-        from lerobot.datasets.utils import EPISODES_DIR
-
         columns = [f"stats/{DONE}/max"] + ([f"stats/{TRUNCATED}/max"] if TRUNCATED in dataset_meta.features else [])
-        episodes = load_nested_dataset(Path(dataset_meta.root) / EPISODES_DIR).select_columns(
-            ["episode_index", *columns]
-        )
-        index = torch.as_tensor(episodes["episode_index"]).long()
-        ended = [torch.as_tensor(episodes[col]).reshape(len(index), -1).amax(dim=1) > 0 for col in columns]
+        index, table = _episode_table(dataset_meta, columns)
+        ended = [table[col].amax(dim=1) > 0 for col in columns]
         flags = torch.zeros(int(index.max()) + 1, dtype=torch.bool)
         flags[index] = ended[0] & ~ended[1] if len(ended) > 1 else ended[0]
         n_terminal = int(flags[index].sum())
         logger.info("GRALP: %d of %d episodes end in a terminal state (no bootstrap), %d in a time-out (bootstrap "
-                    "from the last state)", n_terminal, len(episodes), len(episodes) - n_terminal)
+                    "from the last state)", n_terminal, len(index), len(index) - n_terminal)
         return flags
 
     # ------------------------------------------------------------------------------------------

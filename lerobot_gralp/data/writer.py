@@ -203,12 +203,19 @@ def check_target(root: str | os.PathLike, overwrite: bool) -> Path:
     under the lock, before it starts and before its final rename. Interrupted writes to ``root`` are
     recovered first, so a dataset restored from an interrupted swap counts as existing.
     """
+    with _locked_target(root, overwrite) as root:
+        return root
+
+
+@contextlib.contextmanager
+def _locked_target(root: str | os.PathLike, overwrite: bool):
+    """The absolute ``root``, checked as :func:`check_target` does, with :func:`target_lock` held while in use."""
     root = _target(root)
     _check_parents(root)
     with target_lock(root):
         recover_interrupted_writes(root)
         _check_replaceable(root, overwrite)
-    return root
+        yield root
 
 
 def _swap_into_place(tmp: Path, root: Path, overwrite: bool) -> None:
@@ -254,17 +261,14 @@ def write_lerobot_dataset(
         source: the input file, used in error messages.
         total: number of episodes, for the progress bar.
     """
-    root = _target(root)
-    _check_parents(root)
-    with target_lock(root):
-        recover_interrupted_writes(root)
-        _check_replaceable(root, overwrite)
+    with _locked_target(root, overwrite) as root:
         return _write_locked(episodes, repo_id=repo_id, root=root, fps=fps, layout=layout, overwrite=overwrite,
                              robot_type=robot_type, gralp_meta=gralp_meta, source=source, total=total, desc=desc)
 
 
 def _write_locked(episodes, *, repo_id, root: Path, fps, layout: Layout, overwrite, robot_type, gralp_meta, source,
                   total, desc) -> DatasetSummary:
+    """The write itself, with ``root`` checked and locked by the caller."""
     from lerobot.datasets import LeRobotDataset
 
     tmp = _partial_dir(root)
