@@ -20,7 +20,7 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 from torch.distributions import Independent, kl_divergence
 
-from .nn_utils import gaussian_head, mlp
+from .nn_utils import Mish, gaussian_head, mlp
 
 
 def fixed_starts(m: int, horizon: int, action_dim: int) -> Tensor:
@@ -82,13 +82,15 @@ class FiLMBlock(nn.Module):
         self.fc1 = nn.Linear(hidden_dim, hidden_dim)
         self.film = nn.Linear(cond_dim, 2 * hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.act = Mish()
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)
 
-    def forward(self, h: Tensor, cond: Tensor) -> Tensor:
-        gamma, beta = self.film(cond).chunk(2, dim=-1)
+    def forward(self, h: Tensor, film: Tensor) -> Tensor:
+        """h (..., hidden), film = ``self.film(cond)`` (..., 2 hidden), broadcastable to h's leading dims."""
+        gamma, beta = film.chunk(2, dim=-1)
         x = (1.0 + gamma) * self.fc1(self.norm(h)) + beta
-        return h + self.fc2(F.mish(x))
+        return h + self.fc2(self.act(x))
 
 
 class FiLMDenoiser(nn.Module):
@@ -110,11 +112,19 @@ class FiLMDenoiser(nn.Module):
 
     def forward(self, noisy_actions: Tensor, k: Tensor, state: Tensor, z: Tensor, keep_state: Tensor) -> Tensor:
         """noisy_actions (N, H, A), k (N,), state (N, S), z (N, Dz), keep_state (N, 1) -> eps (N, H, A)."""
+        return self.denoise(noisy_actions, self.film(k, state, z, keep_state))
+
+    def film(self, k: Tensor, state: Tensor, z: Tensor, keep_state: Tensor) -> list[Tensor]:
+        """Each block's FiLM parameters [gamma, beta] (..., 2 hidden) for inputs with leading dims (...)."""
         c = self.cond(torch.cat([timestep_embedding(k, self.k_dim), state * keep_state, keep_state, z], dim=-1))
-        h = self.inp(noisy_actions.flatten(1))
-        for block in self.blocks:
-            h = block(h, c)
-        return self.out(h).view(-1, self.horizon, self.action_dim)
+        return [block.film(c) for block in self.blocks]
+
+    def denoise(self, noisy_actions: Tensor, film: list[Tensor]) -> Tensor:
+        """eps for noisy chunks (..., H, A) under FiLM parameters that broadcast to their leading dims (...)."""
+        h = self.inp(noisy_actions.flatten(-2))
+        for block, f in zip(self.blocks, film, strict=True):
+            h = block(h, f)
+        return self.out(h).unflatten(-1, (self.horizon, self.action_dim))
 
 
 class CDAE(nn.Module):
@@ -193,16 +203,43 @@ class CDAE(nn.Module):
         Returns (N, H, A) in normalised action units.
         """
         starts = self.decode_noise if starts is None else starts
-        n, m = state.shape[0], starts.shape[0]
-        x = starts.repeat(n, 1, 1)  # (N * M, H, A): sample i uses rows i*M .. i*M + M - 1
-        state, z = state.repeat_interleave(m, dim=0), z.repeat_interleave(m, dim=0)
-        keep = torch.ones(n * m, 1, device=state.device)
-        self._schedule_on(state.device)
-        self.scheduler.set_timesteps(self.config.num_inference_steps, device=state.device)
-        for k in self.scheduler.timesteps:
-            eps = self.denoiser(x, k.expand(n * m).to(state.device), state, z, keep)
-            x = self.scheduler.step(eps, k, x, eta=0.0).prev_sample
-        return x.view(n, m, *x.shape[1:]).mean(dim=1)
+        n = state.shape[0]
+        ks, coefficients = self._ddim_schedule(state.device)
+        # The conditioning depends on (k, s, z) only: computed once for all K steps and N samples, in one
+        # batch, and broadcast over the M chains of each sample.
+        steps = len(ks)
+        film = self.denoiser.film(ks.repeat_interleave(n), state.repeat(steps, 1), z.repeat(steps, 1),
+                                  torch.ones(steps * n, 1, device=state.device))
+        film = [f.view(steps, n, 1, -1) for f in film]
+        x = starts.expand(n, *starts.shape)  # (N, M, H, A)
+        clip = self.scheduler.config.clip_sample_range
+        for i, (sqrt_abar, sqrt_1m_abar, sqrt_abar_prev, sqrt_1m_abar_prev) in enumerate(coefficients):
+            eps = self.denoiser.denoise(x, [f[i] for f in film])
+            x0 = ((x - sqrt_1m_abar * eps) / sqrt_abar).clamp_(-clip, clip)
+            x = x0.mul_(sqrt_abar_prev).add_(eps, alpha=sqrt_1m_abar_prev)
+        return x.mean(dim=1)
+
+    def _ddim_schedule(self, device: torch.device) -> tuple[Tensor, list[tuple[float, float, float, float]]]:
+        """The DDIM steps k of ``scheduler.set_timesteps(num_inference_steps)`` and, per step, the scalars of
+        diffusers' ``DDIMScheduler.step`` at eta = 0 (epsilon prediction, x0 clipped to +-clip_sample_range):
+        x0 = clip((x - sqrt(1 - abar_k) eps) / sqrt(abar_k)), x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps,
+        abar_prev taken at k - T / K as diffusers does (its ``final_alpha_cumprod`` below step 0). The same update
+        as ``scheduler.step``, with the scalars as Python floats instead of a dozen 0-d tensor ops per step."""
+        key = (self.config.num_inference_steps, device)
+        if getattr(self, "_ddim_cache", (None,))[0] != key:
+            sch = self.scheduler
+            if sch.config.prediction_type != "epsilon" or not sch.config.clip_sample or sch.config.thresholding:
+                raise NotImplementedError("decode implements DDIM for epsilon prediction with clip_sample only")
+            sch.set_timesteps(self.config.num_inference_steps)
+            abar = sch.alphas_cumprod.cpu()  # float32, as diffusers computes these scalars
+            stride = sch.config.num_train_timesteps // sch.num_inference_steps
+            coefficients = []
+            for k in sch.timesteps.tolist():
+                a, a_prev = abar[k], abar[k - stride] if k - stride >= 0 else torch.as_tensor(sch.final_alpha_cumprod)
+                coefficients.append(tuple(float(v) for v in (a.sqrt(), (1 - a).sqrt(), a_prev.sqrt(),
+                                                              (1 - a_prev).sqrt())))
+            self._ddim_cache = (key, sch.timesteps.to(device), coefficients)
+        return self._ddim_cache[1], self._ddim_cache[2]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -18,7 +18,7 @@ from .optim import GralpAdamConfig, GralpSchedulerConfig
 
 #: Fields that change only how a trained policy acts, not its weights (``GralpPolicy.set_acting``).
 ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std",
-                           "decode_starts"})
+                           "decode_starts", "traced_acting"})
 
 #: Fields that stage 1 never reads (critics, planner, CEM, their schedule): models that differ only in these
 #: can share one trained CDAE (``scripts/sweep.py`` does).
@@ -163,6 +163,10 @@ class GralpConfig(PreTrainedConfig):
         cem_elite_fraction: fraction of the population refitted as the next Gaussian. Authors' code: 0.2;
             ours: 0.1.
         cem_min_std: floor of the CEM standard deviation.
+        traced_acting: run the chunk boundary's modules (the posterior of the executed chunk, planner, CEM,
+            DDIM decode) as TorchScript traces, one per batch size, made on first use
+            (:mod:`lerobot_gralp.traced`): the same operations and actions, about twice as fast on a CPU at
+            batch 1. False runs them eagerly.
 
     Ablations (Table 2): ``use_zforce`` (W/O Z-force), ``use_state_dropout`` (W/O State Dropout), both
     False (W/O Both), ``use_cql`` (W/O CQL), ``use_cem`` (Critic Ignore), ``horizon=1`` (H=1).
@@ -250,6 +254,7 @@ class GralpConfig(PreTrainedConfig):
     cem_population: int = 64
     cem_elite_fraction: float = 0.1
     cem_min_std: float = 0.05
+    traced_acting: bool = True
 
     # ---- ablation switches (Table 2) ---------------------------------------------------------
     use_zforce: bool = True

@@ -14,10 +14,11 @@ decoder is never used to make training transitions.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 from torch.distributions import Independent
 
-from .nn_utils import mlp, sample_n
+from .nn_utils import Mish, mlp, sample_n
 
 
 class LatentCritic(nn.Module):
@@ -35,7 +36,7 @@ class LatentCritic(nn.Module):
             raise ValueError(f"LatentCritic needs num_layers >= 2 (a shared trunk layer and an output layer); "
                              f"got {num_layers}")
         hidden = [hidden_dim] * (num_layers - 2)
-        self.trunk = nn.Sequential(nn.Linear(state_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Mish())
+        self.trunk = nn.Sequential(nn.Linear(state_dim, hidden_dim), nn.LayerNorm(hidden_dim), Mish())
         self.q1 = mlp(hidden_dim + latent_dim, hidden, 1)
         self.q2 = mlp(hidden_dim + latent_dim, hidden, 1)
         self.v_head = mlp(hidden_dim, hidden, 1)
@@ -48,6 +49,22 @@ class LatentCritic(nn.Module):
     def q_min(self, state: Tensor, z: Tensor) -> Tensor:
         """min(Q1, Q2), the conservative score used for advantages and by CEM."""
         return torch.minimum(*self.q(state, z))
+
+    def q_min_candidates(self, state: Tensor, z: Tensor) -> Tensor:
+        """min(Q1, Q2) of N candidate latents per state: state (B, S), z (B, N, Dz) -> (B, N).
+
+        The same values as ``q_min`` on the state repeated N times, computed for CEM without repeating it:
+        the trunk phi(s) and the state's share of each head's first layer, W [phi(s); z] + b =
+        (W_phi phi(s) + b) + W_z z, are computed once per state, and only W_z z per candidate.
+        """
+        phi = self.trunk(state)
+        qs = []
+        for head in (self.q1, self.q2):
+            first, rest = head[0], head[1:]
+            w_phi, w_z = first.weight.split([phi.shape[-1], z.shape[-1]], dim=1)
+            h = F.linear(phi, w_phi, first.bias).unsqueeze(1) + F.linear(z, w_z)
+            qs.append(rest(h).squeeze(-1))
+        return torch.minimum(*qs)
 
     def v(self, state: Tensor) -> Tensor:
         return self.v_head(self.trunk(state)).squeeze(-1)

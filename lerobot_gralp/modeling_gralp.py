@@ -47,7 +47,6 @@ from torch import Tensor
 from torch.distributions import Independent
 
 from .cdae import CDAE, diffusion_loss, fixed_starts, kl_loss, zforce_loss
-from .cem import cem_refine
 from .configuration_gralp import ACTING_FIELDS, GralpConfig
 from .critics import (
     LatentCritic,
@@ -60,6 +59,7 @@ from .critics import (
 )
 from .nn_utils import detached
 from .planner import CausalPlanner, ProposalHead, awr_planner_loss, awr_weights, proposal_matching_loss
+from .traced import CriticCEM, Decode, PlannerLast, PosteriorMean, TracedCalls
 
 logger = logging.getLogger(__name__)
 
@@ -131,6 +131,8 @@ class GralpPolicy(PreTrainedPolicy):
                                       else None)
         self._warned_past_schedule = False
         self._warned_untrained_stage2 = False
+        self._traced = TracedCalls()
+        self._build_acting_modules()
         self.reset()
 
     # ------------------------------------------------------------------------------------------
@@ -164,7 +166,31 @@ class GralpPolicy(PreTrainedPolicy):
         starts = self.cdae.decode_noise
         if starts.shape[0] != self.config.decode_starts:
             self.cdae.decode_noise = fixed_starts(self.config.decode_starts, *starts.shape[1:]).to(starts.device)
+        self._build_acting_modules()
         self.reset()
+
+    def train(self, mode: bool = True):
+        """As ``nn.Module.train``; also drops the acting traces, which hold the mode (dropout) fixed."""
+        self._traced.clear()
+        return super().train(mode)
+
+    def _build_acting_modules(self) -> None:
+        """The modules a chunk boundary runs (:mod:`lerobot_gralp.traced`), with the current acting settings."""
+        c = self.config
+        self._traced.clear()
+        self._acting = {
+            "planner": PlannerLast(self.planner),
+            "cem": CriticCEM(self.critic, c.cem_iterations, c.cem_population, c.cem_elite_fraction, c.cem_min_std),
+            "decode": Decode(self.cdae),
+            "posterior": PosteriorMean(self.cdae.posterior),
+        }
+
+    def _act(self, name: str, *inputs: Tensor):
+        """Run one acting module: traced (``config.traced_acting``) unless the policy is training."""
+        module = self._acting[name]
+        if self.config.traced_acting and not self.training:
+            return self._traced(name, module, *inputs)
+        return module(*inputs)
 
     @property
     def stage(self) -> int:
@@ -234,25 +260,26 @@ class GralpPolicy(PreTrainedPolicy):
         states seen and actions emitted by ``select_action`` over the last chunk; when the chunk was not run
         through ``select_action``, the latent chosen at the previous call stands in.
         """
-        c = self.config
         self._warn_untrained_stage2()
         state = self._acting_state(batch)
+        mean, std = self.plan_skill(state)
+        z = self.refine_skill(state, mean, std)
+        self._last_z = z
+        return self._act("decode", state, z)
+
+    def plan_skill(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """Push this chunk boundary onto the planner context; the planner's Gaussian (mean, std), each (B, Dz)."""
+        c = self.config
         ctx = self._push_context(state, self._executed_skill())
         self._executed = []
-        plan = self.planner(ctx["states"], ctx["prev"], ctx["has_prev"], ctx["pad"],
-                            rtg=ctx["rtg"] if c.use_rtg else None)
-        mean, std = plan.mean[:, -1], plan.stddev[:, -1]
-        if c.use_cem:
-            def score(candidates: Tensor) -> Tensor:
-                s = state.unsqueeze(1).expand(-1, candidates.shape[1], -1)
-                return self.critic.q_min(s, candidates)
+        rtg = [ctx["rtg"]] if c.use_rtg else []
+        return self._act("planner", ctx["states"], ctx["prev"], ctx["has_prev"], ctx["pad"], *rtg)
 
-            z, _ = cem_refine(score, mean, std, c.cem_iterations, c.cem_population, c.cem_elite_fraction,
-                              c.cem_min_std)
-        else:  # "Critic Ignore" ablation: decode the planner mean.
-            z = mean
-        self._last_z = z
-        return self.cdae.decode(state, z)
+    def refine_skill(self, state: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+        """CEM from the planner's Gaussian, scored by min(Q1, Q2): the skill to decode (B, Dz)."""
+        if not self.config.use_cem:  # "Critic Ignore" ablation: decode the planner mean.
+            return mean
+        return self._act("cem", state, mean, std)
 
     # ------------------------------------------------------------------------------------------
     # Stage 1: CDAE (Eq. 5-7)
@@ -550,7 +577,7 @@ class GralpPolicy(PreTrainedPolicy):
         if len(self._executed) == self.config.horizon:  # select_action resets on batch-size changes
             states = torch.stack([s for s, _ in self._executed], dim=1)
             actions = torch.stack([a for _, a in self._executed], dim=1)
-            return self.cdae.posterior(states, actions).mean
+            return self._act("posterior", states, actions)
         return self._last_z
 
     def _push_context(self, state: Tensor, prev_skill: Tensor | None) -> dict[str, Tensor]:

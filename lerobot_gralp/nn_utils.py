@@ -2,9 +2,35 @@
 
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 from torch.distributions import Independent, Normal
+
+
+class Mish(nn.Mish):
+    """Mish, x tanh(softplus(x)), computed in eval mode on large inputs as x n / (n + 2) with n = e^x (e^x + 2).
+
+    The two are the same function (tanh(log(1 + e^x)) = ((1 + e^x)^2 - 1) / ((1 + e^x)^2 + 1)); they differ in
+    float rounding only (< 2e-6 here). PyTorch's CPU kernel evaluates three transcendental functions per element
+    (about 10 ns each on this project's CPU), which dominated CEM's candidate scoring at batch 10; the form with
+    one exponential is 2-4x faster on tensors of thousands of elements and slower on small ones, where
+    dispatching its six kernels costs more. Training (``self.training``) always uses PyTorch's kernel, so its
+    numbers do not change. For x > 20, n / (n + 2) is 1 in float32; the clamp keeps e^x finite.
+    """
+
+    #: inputs with fewer elements use PyTorch's kernel
+    MIN_NUMEL = 4096
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.mish(x) if self.training or x.numel() < self.MIN_NUMEL else mish_one_exp(x)
+
+
+def mish_one_exp(x: Tensor) -> Tensor:
+    """Mish with one exponential (see :class:`Mish`)."""
+    n = torch.exp(x.clamp(max=20.0))
+    n.mul_(n + 2.0)
+    return n.div_(n + 2.0).mul_(x)
 
 
 def mlp(in_dim: int, hidden: list[int], out_dim: int, layer_norm: bool = True) -> nn.Sequential:
@@ -15,7 +41,7 @@ def mlp(in_dim: int, hidden: list[int], out_dim: int, layer_norm: bool = True) -
         layers.append(nn.Linear(d, h))
         if layer_norm:
             layers.append(nn.LayerNorm(h))
-        layers.append(nn.Mish())
+        layers.append(Mish())
         d = h
     layers.append(nn.Linear(d, out_dim))
     return nn.Sequential(*layers)

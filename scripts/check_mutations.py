@@ -31,6 +31,7 @@ ZFORCE_ABLATION = f"{POLICY}::test_zforce_has_gradient_wrt_decoder_and_ablation_
 ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN = f"{METHOD}::test_acting_decodes_the_cem_latent_or_the_planner_mean"
 AWR_WEIGHTS_ARE_EXP_ADVANTAGE_OVER_TEMPERATURE = f"{METHOD}::test_awr_weights_are_exp_advantage_over_temperature"
 CEM_FIRST_ROUND_USES_THE_STD_FLOOR = f"{METHOD}::test_cem_first_round_uses_the_std_floor"
+CEM_SCORES = f"{METHOD}::test_cem_scores_each_candidate_by_q_min_of_its_state"
 CEM_RETURNS_ITS_BEST_CANDIDATE = f"{METHOD}::test_cem_returns_its_best_candidate"
 CONSERVATIVE_GAP_VALUES_AND_GRADIENTS = f"{METHOD}::test_conservative_gap_values_and_gradients"
 DECODE_IS_DDIM_OF_THE_DENOISER_GIVEN_S_AND_Z = f"{METHOD}::test_decode_is_ddim_of_the_denoiser_given_s_and_z"
@@ -48,6 +49,9 @@ RTG_TOKEN = f"{METHOD}::test_rtg_token_is_the_target_in_training_and_v_when_acti
 STAGE1_LOSS_IS_DIFFUSION_PLUS_KL_PLUS_ZFORCE = f"{METHOD}::test_stage1_loss_is_diffusion_plus_kl_plus_zforce"
 STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS = f"{METHOD}::test_stage2_loss_is_the_papers_equations"
 STATE_DROPOUT_MASKS_THE_DECODERS_STATE = f"{METHOD}::test_state_dropout_masks_the_decoders_state"
+MISH = f"{METHOD}::test_mish_is_mish_in_training_and_on_large_inputs_when_acting"
+TRACED_ACTS_AS_EAGER = "tests/test_traced.py::test_traced_acting_gives_the_eager_actions"
+TRACES_FOLLOW = "tests/test_traced.py::test_traces_follow_new_weights_and_acting_settings"
 ZFORCE_IGNORES_PADDED_STEPS = f"{METHOD}::test_zforce_ignores_padded_steps"
 
 
@@ -79,6 +83,17 @@ MUTATIONS = [
     Mutation("expectile_is_mse", "lerobot_gralp/critics.py",
              "w = torch.where(u < 0, 1.0 - expectile, expectile)", "w = torch.full_like(u, 0.5)",
              (EXPECTILE_LOSS_WEIGHTS_THE_TWO_SIDES, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
+    Mutation("tracing_advances_the_rng", "lerobot_gralp/traced.py",
+             "with warnings.catch_warnings(), torch.random.fork_rng(devices=cuda):", "with warnings.catch_warnings():",
+             (TRACED_ACTS_AS_EAGER,)),
+    Mutation("traces_kept_across_acting_settings", "lerobot_gralp/modeling_gralp.py",
+             "        self._traced.clear()\n        self._acting = {", "        self._acting = {", (TRACES_FOLLOW,)),
+    Mutation("mish_one_exp_wrong", "lerobot_gralp/nn_utils.py", "return n.div_(n + 2.0).mul_(x)",
+             "return n.div_(n + 1.0).mul_(x)", (MISH,)),
+    Mutation("cem_scores_with_max", "lerobot_gralp/critics.py",
+             "        return torch.minimum(*qs)", "        return torch.maximum(*qs)", (CEM_SCORES,)),
+    Mutation("cem_scores_without_the_state", "lerobot_gralp/critics.py",
+             "h = F.linear(phi, w_phi, first.bias).unsqueeze(1)", "h = first.bias", (CEM_SCORES,)),
     Mutation("q_min_is_max", "lerobot_gralp/critics.py",
              "return torch.minimum(*self.q(state, z))", "return torch.maximum(*self.q(state, z))",
              (Q_MIN_IS_THE_ELEMENTWISE_MINIMUM, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
@@ -126,17 +141,18 @@ MUTATIONS = [
              "best_z = torch.where(improved.unsqueeze(-1), elites[:, 0], best_z)", "best_z = best_z",
              (CEM_RETURNS_ITS_BEST_CANDIDATE,
               ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN)),
-    Mutation("acting_ignores_cems_latent", "lerobot_gralp/modeling_gralp.py",
-             "            z, _ = cem_refine(", "            z, _ = mean, cem_refine(",
+    Mutation("acting_ignores_cems_latent", "lerobot_gralp/traced.py",
+             "        z, _ = cem_refine(", "        z, _ = mean, cem_refine(",
              (ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN,)),
-    Mutation("use_cem_ignored", "lerobot_gralp/modeling_gralp.py", "        if c.use_cem:\n", "        if True:\n",
+    Mutation("use_cem_ignored", "lerobot_gralp/modeling_gralp.py",
+             "        if not self.config.use_cem:  #", "        if False:  #",
              (ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN,)),
     Mutation("cem_first_round_without_floor", "lerobot_gralp/cem.py",
              "    std = std.clamp(min=min_std)  # the planner's std", "    std = std  # the planner's std",
              (CEM_FIRST_ROUND_USES_THE_STD_FLOOR,)),
     Mutation("ddim_ignores_z", "lerobot_gralp/cdae.py",
-             "eps = self.denoiser(x, k.expand(n * m).to(state.device), state, z, keep)",
-             "eps = self.denoiser(x, k.expand(n * m).to(state.device), state, torch.zeros_like(z), keep)",
+             "state.repeat(steps, 1), z.repeat(steps, 1),",
+             "state.repeat(steps, 1), torch.zeros_like(z).repeat(steps, 1),",
              (DECODE_IS_DDIM_OF_THE_DENOISER_GIVEN_S_AND_Z,)),
     Mutation("zforce_unmasked", "lerobot_gralp/cdae.py",
              "v = v * (~action_is_pad).unsqueeze(-1).to(v.dtype)", "v = v",

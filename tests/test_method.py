@@ -2,7 +2,7 @@
 
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
-change again in a scratch copy of the repository and checks that its tests fail (31 of 31 caught).
+change again in a scratch copy of the repository and checks that its tests fail (36 of 36 caught).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
@@ -18,6 +18,16 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_stage2_loss_is_the_papers_equations``
 - ``q_min_is_max``, ``q_min`` takes the max of Q1 and Q2: ``test_q_min_is_the_elementwise_minimum``,
   ``test_stage2_loss_is_the_papers_equations``
+- ``cem_scores_with_max``, CEM's candidate scores take the max of Q1 and Q2:
+  ``test_cem_scores_each_candidate_by_q_min_of_its_state``
+- ``cem_scores_without_the_state``, CEM's candidate scores drop the state's share of the first layer:
+  ``test_cem_scores_each_candidate_by_q_min_of_its_state``
+- ``tracing_advances_the_rng``, making an acting trace consumes CEM's random draws:
+  ``test_traced_acting_gives_the_eager_actions`` (test_traced.py)
+- ``traces_kept_across_acting_settings``, ``set_acting`` keeps the traces made with the old settings:
+  ``test_traces_follow_new_weights_and_acting_settings`` (test_traced.py)
+- ``mish_one_exp_wrong``, the one-exponential Mish off by its constant:
+  ``test_mish_is_mish_in_training_and_on_large_inputs_when_acting``
 - ``q_target_from_the_online_critic``, V and the advantages read the online critic instead of the target:
   ``test_stage2_loss_is_the_papers_equations``
 - ``awr_weights_one``, AWR weights all 1: ``test_awr_weights_are_exp_advantage_over_temperature``,
@@ -71,6 +81,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F  # noqa: N812
 from test_policy import A, E, S, make_batch, obs, small_config, train_steps
 from torch import nn
 
@@ -85,7 +96,7 @@ from lerobot_gralp.critics import (
     polyak_update,
 )
 from lerobot_gralp.modeling_gralp import GralpPolicy
-from lerobot_gralp.nn_utils import diag_gaussian
+from lerobot_gralp.nn_utils import Mish, diag_gaussian
 from lerobot_gralp.planner import awr_planner_loss, awr_weights
 
 
@@ -145,6 +156,23 @@ def test_q_min_is_the_elementwise_minimum():
     critic = LatentCritic(state_dim=2, latent_dim=1, hidden_dim=4, num_layers=3)
     critic.q = lambda s, z: (torch.tensor([1.0, 5.0]), torch.tensor([3.0, 2.0]))
     assert critic.q_min(torch.zeros(2, 2), torch.zeros(2, 1)).tolist() == [1.0, 2.0]
+
+
+def test_cem_scores_each_candidate_by_q_min_of_its_state():
+    torch.manual_seed(0)
+    critic = LatentCritic(state_dim=3, latent_dim=2, hidden_dim=8, num_layers=3)
+    state, z = torch.randn(4, 3), torch.randn(4, 5, 2)
+    q1, q2 = critic.q(state.unsqueeze(1).expand(-1, 5, -1), z)
+    assert (q1 - q2).abs().min() > 1e-4  # the two heads differ, so min vs max shows
+    torch.testing.assert_close(critic.q_min_candidates(state, z), torch.minimum(q1, q2), rtol=1e-5, atol=1e-6)
+
+
+def test_mish_is_mish_in_training_and_on_large_inputs_when_acting():
+    x = torch.cat([torch.linspace(-100.0, 100.0, 5001), torch.randn(5000) * 3])  # above Mish.MIN_NUMEL
+    mish = Mish()
+    assert torch.equal(mish.train()(x), F.mish(x))  # training: PyTorch's kernel, bit for bit
+    torch.testing.assert_close(mish.eval()(x), F.mish(x), rtol=1e-5, atol=1e-6)
+    assert torch.equal(mish.eval()(x[:10]), F.mish(x[:10]))
 
 
 def test_critic_paths_have_critic_layers_linear_layers_and_share_the_first():
@@ -395,6 +423,15 @@ def test_decode_is_ddim_of_the_denoiser_given_s_and_z():
             x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
     torch.testing.assert_close(cdae.decode(s, z), x, rtol=1e-5, atol=1e-6)
     assert (cdae.decode(s, z) - cdae.decode(s, z + 1.0)).abs().max() > 1e-3
+    # ... which is diffusers' DDIMScheduler.step at eta = 0, from every start of a multi-start decode
+    policy.set_acting(decode_starts=3)
+    x = cdae.decode_noise.repeat(3, 1, 1)  # sample i uses rows 3i .. 3i + 2
+    cdae.scheduler.set_timesteps(4)
+    with torch.no_grad():
+        for k in cdae.scheduler.timesteps:
+            eps = cdae.denoiser(x, k.expand(9), s.repeat_interleave(3, 0), z.repeat_interleave(3, 0), torch.ones(9, 1))
+            x = cdae.scheduler.step(eps, k, x, eta=0.0).prev_sample
+    torch.testing.assert_close(cdae.decode(s, z), x.view(3, 3, *x.shape[1:]).mean(1), rtol=1e-5, atol=1e-6)
 
 
 def test_cem_returns_its_best_candidate():
@@ -431,7 +468,7 @@ def test_acting_decodes_the_cem_latent_or_the_planner_mean(monkeypatch, use_cem)
     torch.manual_seed(0)
     policy = GralpPolicy(small_config(use_cem=use_cem, cem_min_std=0.5)).eval()
     target = torch.full((policy.config.latent_dim,), 2.0)
-    monkeypatch.setattr(policy.critic, "q_min", lambda s, z: -((z - target) ** 2).sum(-1))
+    monkeypatch.setattr(policy.critic, "q_min_candidates", lambda s, z: -((z - target) ** 2).sum(-1))
     decoded = []
     original = policy.cdae.decode
     monkeypatch.setattr(policy.cdae, "decode", lambda s, z, **k: decoded.append(z) or original(s, z, **k))
