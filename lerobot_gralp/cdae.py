@@ -112,9 +112,9 @@ class FiLMDenoiser(nn.Module):
 
     def forward(self, noisy_actions: Tensor, k: Tensor, state: Tensor, z: Tensor, keep_state: Tensor) -> Tensor:
         """noisy_actions (N, H, A), k (N,), state (N, S), z (N, Dz), keep_state (N, 1) -> eps (N, H, A)."""
-        return self.denoise(noisy_actions, self.film(k, state, z, keep_state))
+        return self.denoise(noisy_actions, self.film_params(k, state, z, keep_state))
 
-    def film(self, k: Tensor, state: Tensor, z: Tensor, keep_state: Tensor) -> list[Tensor]:
+    def film_params(self, k: Tensor, state: Tensor, z: Tensor, keep_state: Tensor) -> list[Tensor]:
         """Each block's FiLM parameters [gamma, beta] (..., 2 hidden) for inputs with leading dims (...)."""
         c = self.cond(torch.cat([timestep_embedding(k, self.k_dim), state * keep_state, keep_state, z], dim=-1))
         return [block.film(c) for block in self.blocks]
@@ -153,6 +153,8 @@ class CDAE(nn.Module):
         # The M = decode_starts fixed starting points x_K of every decode (see :meth:`decode`); a buffer, so
         # it is checkpointed.
         self.register_buffer("decode_noise", fixed_starts(config.decode_starts, config.horizon, action_dim))
+        # (num_inference_steps, device) -> DDIM steps and scalars, see _ddim_schedule
+        self._ddim_cache: tuple = (None, None, None)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         key = prefix + "decode_noise"
@@ -208,7 +210,7 @@ class CDAE(nn.Module):
         # The conditioning depends on (k, s, z) only: computed once for all K steps and N samples, in one
         # batch, and broadcast over the M chains of each sample.
         steps = len(ks)
-        film = self.denoiser.film(ks.repeat_interleave(n), state.repeat(steps, 1), z.repeat(steps, 1),
+        film = self.denoiser.film_params(ks.repeat_interleave(n), state.repeat(steps, 1), z.repeat(steps, 1),
                                   torch.ones(steps * n, 1, device=state.device))
         film = [f.view(steps, n, 1, -1) for f in film]
         x = starts.expand(n, *starts.shape)  # (N, M, H, A)
@@ -226,7 +228,7 @@ class CDAE(nn.Module):
         abar_prev taken at k - T / K as diffusers does (its ``final_alpha_cumprod`` below step 0). The same update
         as ``scheduler.step``, with the scalars as Python floats instead of a dozen 0-d tensor ops per step."""
         key = (self.config.num_inference_steps, device)
-        if getattr(self, "_ddim_cache", (None,))[0] != key:
+        if self._ddim_cache[0] != key:
             sch = self.scheduler
             if sch.config.prediction_type != "epsilon" or not sch.config.clip_sample or sch.config.thresholding:
                 raise NotImplementedError("decode implements DDIM for epsilon prediction with clip_sample only")
@@ -235,7 +237,8 @@ class CDAE(nn.Module):
             stride = sch.config.num_train_timesteps // sch.num_inference_steps
             coefficients = []
             for k in sch.timesteps.tolist():
-                a, a_prev = abar[k], abar[k - stride] if k - stride >= 0 else torch.as_tensor(sch.final_alpha_cumprod)
+                a = abar[k]
+                a_prev = abar[k - stride] if k - stride >= 0 else torch.as_tensor(sch.final_alpha_cumprod)
                 coefficients.append(tuple(float(v) for v in (a.sqrt(), (1 - a).sqrt(), a_prev.sqrt(),
                                                               (1 - a_prev).sqrt())))
             self._ddim_cache = (key, sch.timesteps.to(device), coefficients)

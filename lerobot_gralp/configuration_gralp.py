@@ -165,8 +165,8 @@ class GralpConfig(PreTrainedConfig):
         cem_min_std: floor of the CEM standard deviation.
         traced_acting: run the chunk boundary's modules (the posterior of the executed chunk, planner, CEM,
             DDIM decode) as TorchScript traces, one per batch size, made on first use
-            (:mod:`lerobot_gralp.traced`): the same operations and actions, about twice as fast on a CPU at
-            batch 1. False runs them eagerly.
+            (:mod:`lerobot_gralp.traced`): the same operations and actions, a chunk boundary in about two thirds
+            of the eager time on a CPU at batch 1. False runs them eagerly.
 
     Ablations (Table 2): ``use_zforce`` (W/O Z-force), ``use_state_dropout`` (W/O State Dropout), both
     False (W/O Both), ``use_cql`` (W/O CQL), ``use_cem`` (Critic Ignore), ``horizon=1`` (H=1).

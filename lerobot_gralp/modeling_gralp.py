@@ -156,7 +156,8 @@ class GralpPolicy(PreTrainedPolicy):
 
     def set_acting(self, **overrides) -> None:
         """Change how this trained policy acts, leaving its weights as they are: the ``ACTING_FIELDS`` of
-        GralpConfig (``use_cem``, ``cem_*``, ``decode_starts``), validated as the config validates them.
+        GralpConfig (``use_cem``, ``cem_*``, ``decode_starts``, ``traced_acting``), validated as the config
+        validates them.
         ``decode_starts`` rebuilds the fixed DDIM starts. Clears the action queue and planner context."""
         if unknown := sorted(set(overrides) - ACTING_FIELDS):
             raise ValueError(f"set_acting: {unknown} are not acting-time fields (allowed: {sorted(ACTING_FIELDS)})")
@@ -169,27 +170,24 @@ class GralpPolicy(PreTrainedPolicy):
         self._build_acting_modules()
         self.reset()
 
-    def train(self, mode: bool = True):
-        """As ``nn.Module.train``; also drops the acting traces, which hold the mode (dropout) fixed."""
-        self._traced.clear()
-        return super().train(mode)
-
     def _build_acting_modules(self) -> None:
-        """The modules a chunk boundary runs (:mod:`lerobot_gralp.traced`), with the current acting settings."""
+        """The modules a chunk boundary runs (:mod:`lerobot_gralp.traced`); drops their traces."""
         c = self.config
         self._traced.clear()
         self._acting = {
             "planner": PlannerLast(self.planner),
-            "cem": CriticCEM(self.critic, c.cem_iterations, c.cem_population, c.cem_elite_fraction, c.cem_min_std),
+            "cem": CriticCEM(self.critic, c),
             "decode": Decode(self.cdae),
             "posterior": PosteriorMean(self.cdae.posterior),
         }
 
     def _act(self, name: str, *inputs: Tensor):
         """Run one acting module: traced (``config.traced_acting``) unless the policy is training."""
-        module = self._acting[name]
-        if self.config.traced_acting and not self.training:
-            return self._traced(name, module, *inputs)
+        module, c = self._acting[name], self.config
+        if c.traced_acting and not self.training:  # a trace holds the eval mode (no dropout) fixed
+            settings = (c.cem_iterations, c.cem_population, c.cem_elite_fraction, c.cem_min_std,
+                        c.num_inference_steps)
+            return self._traced(name, module, *inputs, settings=settings)
         return module(*inputs)
 
     @property

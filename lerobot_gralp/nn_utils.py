@@ -9,21 +9,24 @@ from torch.distributions import Independent, Normal
 
 
 class Mish(nn.Mish):
-    """Mish, x tanh(softplus(x)), computed in eval mode on large inputs as x n / (n + 2) with n = e^x (e^x + 2).
+    """Mish, x tanh(softplus(x)); in eval mode on large inputs computed as x n / (n + 2), n = e^x (e^x + 2).
 
     The two are the same function (tanh(log(1 + e^x)) = ((1 + e^x)^2 - 1) / ((1 + e^x)^2 + 1)); they differ in
     float rounding only (< 2e-6 here). PyTorch's CPU kernel evaluates three transcendental functions per element
     (about 10 ns each on this project's CPU), which dominated CEM's candidate scoring at batch 10; the form with
     one exponential is 2-4x faster on tensors of thousands of elements and slower on small ones, where
-    dispatching its six kernels costs more. Training (``self.training``) always uses PyTorch's kernel, so its
-    numbers do not change. For x > 20, n / (n + 2) is 1 in float32; the clamp keeps e^x finite.
+    dispatching its six kernels costs more. Training (``self.training``) and anything that records gradients
+    use PyTorch's kernel, so training's numbers do not change. For x > 20, n / (n + 2) is 1 in float32; the
+    clamp keeps e^x finite.
     """
 
     #: inputs with fewer elements use PyTorch's kernel
     MIN_NUMEL = 4096
 
     def forward(self, x: Tensor) -> Tensor:
-        return F.mish(x) if self.training or x.numel() < self.MIN_NUMEL else mish_one_exp(x)
+        if self.training or torch.is_grad_enabled() or x.numel() < self.MIN_NUMEL:
+            return F.mish(x, inplace=self.inplace)
+        return mish_one_exp(x)
 
 
 def mish_one_exp(x: Tensor) -> Tensor:

@@ -4,16 +4,19 @@ At batch 1 a chunk boundary (planner, CEM, DDIM decode) is a few hundred small t
 CPU most of its time is not their arithmetic but the Python around them: ``nn.Module`` calls,
 ``nn.TransformerEncoder``'s fast-path checks, argument parsing, for each of about 300 operations. A trace
 (``torch.jit.trace``) records the same ATen operations once and replays them from C++: the same
-operations on the same tensors, so the same numbers bit for bit (``tests/test_traced.py``), in about half
-the time here (``docs/RESULTS.md``, "Acting speed").
+operations on the same tensors, so the same numbers (``tests/test_traced.py``), and a chunk boundary takes
+about two thirds of the eager time here (``docs/RESULTS.md``, "Acting speed").
 
 :class:`TracedCalls` makes one trace per module and input signature (shapes, dtypes, devices) on first use,
 so a new batch size costs one trace (a fraction of a second). The traced modules are small wrappers that
 hold the policy's own submodules, so the traces read the live parameters and buffers: training or loading
 weights in place does not make them stale. What a trace does hold fixed is its Python values (the CEM
-settings, the number of DDIM steps, tensors assigned anew such as ``decode_noise``):
-``GralpPolicy`` clears the traces when those can change (``set_acting``, ``train()``/``eval()``).
-Where tracing fails, the call runs eagerly and a warning says so once.
+settings, the number of DDIM steps) and tensors assigned anew (``decode_noise``): those settings are part of
+each trace's signature, and ``GralpPolicy.set_acting``, which assigns new starts, drops the traces. Where
+tracing fails, the call runs eagerly and a warning says so once.
+
+On a CPU the traces give the eager numbers bit for bit. On a GPU, TorchScript may fuse chains of elementwise
+operations, which can round differently in the last bits (not tested here: no GPU).
 
 TorchScript is deprecated in favour of ``torch.compile`` and ``torch.export``, which on this CPU gave no
 speed-up at this size (measured: the compiled decode took as long as the eager one, after 35 s of compiling;
@@ -49,16 +52,18 @@ class TracedCalls:
     def __getstate__(self) -> dict:
         return {"_traces": {}, "_failed": set(self._failed)}
 
-    def __call__(self, name: str, module: nn.Module, *inputs: Tensor):
+    def __call__(self, name: str, module: nn.Module, *inputs: Tensor, settings: tuple = ()):
+        """``settings``: the Python values the module reads (held fixed by a trace), part of the signature."""
         if name in self._failed:
             return module(*inputs)
-        key = (name, *((tuple(x.shape), x.dtype, x.device) for x in inputs))
+        key = (name, settings, torch.is_autocast_enabled(), *((tuple(x.shape), x.dtype, x.device) for x in inputs))
         trace = self._traces.get(key)
         if trace is None:
-            cuda = sorted({x.device.index or 0 for x in inputs if x.device.type == "cuda"})
+            accelerators = sorted({x.device for x in inputs if x.device.type != "cpu"}, key=str)
+            device_type = accelerators[0].type if accelerators else "cuda"
             try:
                 # Tracing runs the module once: its random draws (CEM's) must not advance the generators.
-                with warnings.catch_warnings(), torch.random.fork_rng(devices=cuda):
+                with warnings.catch_warnings(), torch.random.fork_rng(devices=accelerators, device_type=device_type):
                     warnings.simplefilter("ignore")  # TorchScript's deprecation notice and tracer hints
                     trace = torch.jit.trace(module, inputs, check_trace=False)
             except Exception as err:  # noqa: BLE001  (an untraceable module still acts, eagerly)
@@ -86,15 +91,15 @@ class PlannerLast(nn.Module):
 class CriticCEM(nn.Module):
     """CEM from the planner's Gaussian, scored by the critic's min(Q1, Q2): the best latent (B, Dz)."""
 
-    def __init__(self, critic: nn.Module, iterations: int, population: int, elite_fraction: float,
-                 min_std: float):
+    def __init__(self, critic: nn.Module, config):
         super().__init__()
         self.critic = critic
-        self.settings = (iterations, population, elite_fraction, min_std)
+        self.config = config
 
     def forward(self, state: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+        c = self.config
         z, _ = cem_refine(lambda candidates: self.critic.q_min_candidates(state, candidates), mean, std,
-                          *self.settings)
+                          c.cem_iterations, c.cem_population, c.cem_elite_fraction, c.cem_min_std)
         return z
 
 

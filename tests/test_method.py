@@ -2,7 +2,7 @@
 
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
-change again in a scratch copy of the repository and checks that its tests fail (36 of 36 caught).
+change again in a scratch copy of the repository and checks that its tests fail (37 of 37 caught).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
@@ -25,6 +25,8 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``tracing_advances_the_rng``, making an acting trace consumes CEM's random draws:
   ``test_traced_acting_gives_the_eager_actions`` (test_traced.py)
 - ``traces_kept_across_acting_settings``, ``set_acting`` keeps the traces made with the old settings:
+  ``test_traces_follow_new_weights_and_acting_settings`` (test_traced.py)
+- ``trace_key_without_settings``, a trace reused after a CEM setting changed:
   ``test_traces_follow_new_weights_and_acting_settings`` (test_traced.py)
 - ``mish_one_exp_wrong``, the one-exponential Mish off by its constant:
   ``test_mish_is_mish_in_training_and_on_large_inputs_when_acting``
@@ -423,10 +425,13 @@ def test_decode_is_ddim_of_the_denoiser_given_s_and_z():
             x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
     torch.testing.assert_close(cdae.decode(s, z), x, rtol=1e-5, atol=1e-6)
     assert (cdae.decode(s, z) - cdae.decode(s, z + 1.0)).abs().max() > 1e-3
-    # ... which is diffusers' DDIMScheduler.step at eta = 0, from every start of a multi-start decode
+    # ... which is diffusers' DDIMScheduler.step at eta = 0, from every start of a multi-start decode, also where
+    # the steps are uneven (3 of 20: steps 19, 12, 6, whose "previous" steps in diffusers are 13, 6, 0)
+    policy.config.num_inference_steps = 3
     policy.set_acting(decode_starts=3)
     x = cdae.decode_noise.repeat(3, 1, 1)  # sample i uses rows 3i .. 3i + 2
-    cdae.scheduler.set_timesteps(4)
+    cdae.scheduler.set_timesteps(3)
+    assert cdae.scheduler.timesteps.tolist() == [19, 12, 6]
     with torch.no_grad():
         for k in cdae.scheduler.timesteps:
             eps = cdae.denoiser(x, k.expand(9), s.repeat_interleave(3, 0), z.repeat_interleave(3, 0), torch.ones(9, 1))

@@ -14,6 +14,7 @@ import torch
 from test_policy import obs, small_config, train_steps
 
 from lerobot_gralp.modeling_gralp import GralpPolicy
+from lerobot_gralp.nn_utils import Mish
 
 
 def trained(**overrides) -> GralpPolicy:
@@ -24,31 +25,38 @@ def trained(**overrides) -> GralpPolicy:
 
 
 def rollout(policy: GralpPolicy, traced: bool, b: int = 2, calls: int = 13, seed: int = 1) -> torch.Tensor:
-    policy.set_acting(traced_acting=traced)
+    """Actions of ``calls`` select_action calls from a reset; the traces made so far are kept."""
+    policy.config.traced_acting = traced  # read at every call; set_acting would also drop the traces
+    policy.reset()
     torch.manual_seed(seed)  # CEM's draws
     return torch.stack([policy.select_action(obs(b=b, seed=t)) for t in range(calls)])
 
 
-@pytest.mark.parametrize("overrides", [{}, {"decode_starts": 3}, {"use_rtg": True}, {"use_cem": False}],
-                         ids=["defaults", "decode_starts=3", "use_rtg", "no_cem"])
-def test_traced_acting_gives_the_eager_actions(overrides):
+@pytest.mark.parametrize("overrides", [{}, {"decode_starts": 3}, {"use_rtg": True}, {"use_cem": False}, "mish"],
+                         ids=["defaults", "decode_starts=3", "use_rtg", "no_cem", "one-exp-mish"])
+def test_traced_acting_gives_the_eager_actions(overrides, monkeypatch):
+    if overrides == "mish":  # these tiny models never reach Mish's one-exponential size: make them
+        monkeypatch.setattr(Mish, "MIN_NUMEL", 0)
+        overrides = {}
     policy = trained(**overrides)
     eager = rollout(policy, traced=False)
     assert torch.equal(rollout(policy, traced=True), eager)
-    assert torch.equal(rollout(policy, traced=True), eager)  # the second use of each trace (TorchScript
-    # optimizes a graph on its second run)
+    assert torch.equal(rollout(policy, traced=True), eager)  # the same traces again, after TorchScript optimized
+    # them on their second run
     assert torch.equal(rollout(policy, traced=True, b=1), rollout(policy, traced=False, b=1))  # another batch size
+    assert torch.equal(rollout(policy, traced=True), eager)  # and back
 
 
 def test_traces_follow_new_weights_and_acting_settings():
     policy = trained()
     rollout(policy, traced=True)  # traces made
-    policy.train()
-    train_steps(policy, 2, seed=1)  # weights change in place
-    policy.eval()
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.mul_(0.9)  # weights change in place, the traces are kept
     assert torch.equal(rollout(policy, traced=True), rollout(policy, traced=False))
-    rollout(policy, traced=True)
-    policy.set_acting(decode_starts=2, cem_population=5, traced_acting=True)
+    policy.config.cem_population = 5  # a setting a trace holds fixed, changed without set_acting
+    assert torch.equal(rollout(policy, traced=True), rollout(policy, traced=False))
+    policy.set_acting(decode_starts=2, traced_acting=True)  # new DDIM starts: a tensor the decode's trace held
     torch.manual_seed(1)
     traced = torch.stack([policy.select_action(obs(b=2, seed=t)) for t in range(9)])
     policy.set_acting(traced_acting=False)
@@ -60,7 +68,7 @@ def test_traces_follow_new_weights_and_acting_settings():
 def test_a_copied_policy_makes_its_own_traces():
     policy = trained()
     expected = rollout(policy, traced=True)
-    copied = copy.deepcopy(policy)
+    copied = copy.deepcopy(policy)  # after tracing: the copy must not reuse the original's traces
     with torch.no_grad():
         for p in copied.parameters():
             p.mul_(0.5)  # the copy's weights, not the original's, must drive the copy's traces
