@@ -211,7 +211,7 @@ class CDAE(nn.Module):
         # batch, and broadcast over the M chains of each sample.
         steps = len(ks)
         film = self.denoiser.film_params(ks.repeat_interleave(n), state.repeat(steps, 1), z.repeat(steps, 1),
-                                  torch.ones(steps * n, 1, device=state.device))
+                                         torch.ones(steps * n, 1, device=state.device))
         film = [f.view(steps, n, 1, -1) for f in film]
         x = starts.expand(n, *starts.shape)  # (N, M, H, A)
         clip = self.scheduler.config.clip_sample_range

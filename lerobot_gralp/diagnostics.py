@@ -135,7 +135,7 @@ def chunk_values(policy: GralpPolicy, batch: dict[str, Tensor], generator: torch
     z_off = mean + offsupport_sigma * std * eps
 
     def score(candidates: Tensor) -> Tensor:
-        return q(s.unsqueeze(1).expand(-1, candidates.shape[1], -1), candidates)
+        return policy.critic.q_min_candidates(s, candidates)
 
     with torch.random.fork_rng():
         torch.manual_seed(int(torch.randint(0, 2**31 - 1, (), generator=generator)))
