@@ -1,0 +1,307 @@
+#!/usr/bin/env python
+"""Conservative value-guided planning on a multi-modal 2-D ring bandit (the paper's Fig. 4): docs/fig_ring_bandit.png.
+
+    python scripts/fig_ring_bandit.py --seeds $(seq 0 19) --results results/mechanisms/ring_bandit \\
+        --figure docs/fig_ring_bandit.png
+
+The data: one-step episodes from a constant state; the 2-D action lies on a ring of radius 1 in six modes
+(angles 0, 60, ..., 300 degrees, angular spread 0.12 rad, radial 0.04), equally often each. The reward of an
+action is a bump around each mode's centre, mode heights ``HEIGHTS`` (width 0.2), zero elsewhere: the best
+mode (1.0, at 120 degrees) faces the second best (0.8, at 300 degrees) across the ring, so an average of the
+good actions (behaviour cloning, or a unimodal planner that weights them by advantage) lands near the centre,
+off the data's support, where the true reward is 0. Each episode ends in a terminal after its one step, so the
+critic's target is the reward itself.
+
+GRALP is the project's policy, trained by the project's losses (``scripts/inprocess.py``) on a LeRobotDataset
+written by the project's writer, with H = 1 and a 2-D latent (so the latent plane can be drawn) and smaller
+networks than the defaults (``TOY``); stage 1 is shared by both variants of a seed, stage 2 runs with latent
+CQL (the defaults) and without (``use_cql=False``). Each model acts once through ``select_action`` (planner
+Gaussian -> CEM on min(Q1, Q2) -> DDIM decode), and also without CEM (the planner mean decoded: the
+"Critic Ignore" ablation). An action lands in the best in-support mode when its nearest data action belongs
+to the best mode and lies within ``SUPPORT_RADIUS`` of it.
+
+Prints in how many seeds each variant lands in the best mode (the issue's goal: >= 95% with CQL, and the
+no-CQL ablation visibly off support), the true reward and the distance to the data of the final actions,
+and the same for an MLP behaviour-cloning baseline. Each seed's result is written to ``--results`` as JSON
+(seed ``--draw-seed`` also keeps the maps the figure draws); a later run skips finished seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import inprocess  # noqa: E402
+from fig_zforce import git_commit  # noqa: E402
+
+ANGLES = np.deg2rad([0, 60, 120, 180, 240, 300])
+HEIGHTS = np.array([0.3, 0.5, 1.0, 0.4, 0.2, 0.8])
+BEST = int(np.argmax(HEIGHTS))
+CENTRES = np.stack([np.cos(ANGLES), np.sin(ANGLES)], axis=1)
+BUMP_WIDTH, ANGULAR_STD, RADIAL_STD = 0.2, 0.12, 0.04
+SUPPORT_RADIUS = 0.1
+STATE_DIM = 2
+#: the toy model: H = 1, a 2-D latent, networks smaller than the defaults (the task is one 2-D action)
+TOY = {"horizon": 1, "planner_context": 2, "latent_dim": 2, "encoder_hidden_dim": 64, "encoder_layers": 1,
+       "prior_hidden_dim": 64, "decoder_hidden_dim": 128, "film_embed_dim": 64, "critic_hidden_dim": 128,
+       "planner_layers": 2, "planner_heads": 4, "planner_dim": 64}
+VARIANTS = {"cql": {}, "no_cql": {"use_cql": False}}
+#: other critics, run with --extra NAME (diagnostics of why a critic does or does not rank the modes)
+EXTRA = {"cql_mean": {"cql_estimator": "mean"}, "cql_alpha0.05": {"cql_alpha": 0.05},
+         "cql_hinge_value": {"cql_estimator": "hinge_value"}, "cql_T1": {"cql_temperature": 1.0}}
+
+
+def reward(actions: np.ndarray) -> np.ndarray:
+    """The bandit's reward of actions (..., 2): the highest mode bump at each action."""
+    d2 = ((actions[..., None, :] - CENTRES) ** 2).sum(-1)
+    return (HEIGHTS * np.exp(-d2 / (2 * BUMP_WIDTH**2))).max(-1)
+
+
+def ring_actions(per_mode: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(actions (6 per_mode, 2), mode of each)."""
+    modes = np.repeat(np.arange(len(ANGLES)), per_mode)
+    theta = ANGLES[modes] + ANGULAR_STD * rng.standard_normal(len(modes))
+    radius = 1.0 + RADIAL_STD * rng.standard_normal(len(modes))
+    return np.stack([radius * np.cos(theta), radius * np.sin(theta)], axis=1).astype(np.float32), modes
+
+
+def write_dataset(root: Path, per_mode: int, seed: int) -> None:
+    from lerobot_gralp.data.layout import ACTION, OBS_STATE, Layout
+    from lerobot_gralp.data.writer import Episode, reward_done_success, write_lerobot_dataset
+
+    actions, modes = ring_actions(per_mode, np.random.default_rng(seed))
+    rewards = reward(actions)
+    episodes = []
+    for i in np.random.default_rng(seed + 1).permutation(len(actions)):
+        frames = {OBS_STATE: np.zeros((1, STATE_DIM), np.float32), ACTION: actions[i:i + 1],
+                  **reward_done_success(rewards[i:i + 1], terminal_at_end=True, success=modes[i:i + 1] == BEST)}
+        episodes.append(Episode(frames=frames, task="ring bandit", source_id=int(i)))
+    write_lerobot_dataset(episodes, repo_id="local/ring-bandit", root=root, fps=10,
+                          layout=Layout(state_dim=STATE_DIM, action_dim=2), desc="ring episodes")
+
+
+def landing(action: np.ndarray, data: np.ndarray, modes: np.ndarray) -> dict:
+    """Where a final action lands: true reward, distance to the data, its nearest data action's mode."""
+    d = np.linalg.norm(data - action, axis=1)
+    nearest = int(np.argmin(d))
+    return {"action": action.tolist(), "reward": float(reward(action)), "support_distance": float(d[nearest]),
+            "mode": int(modes[nearest]),
+            "best_mode": bool(modes[nearest] == BEST and d[nearest] <= SUPPORT_RADIUS)}
+
+
+def behaviour_cloning(data: np.ndarray, seed: int, steps: int = 500) -> np.ndarray:
+    """An MLP regressing the action on the (constant) state by MSE, the plain BC baseline; its action."""
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(STATE_DIM, 64), torch.nn.ReLU(), torch.nn.Linear(64, 2))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    x, y = torch.zeros(len(data), STATE_DIM), torch.as_tensor(data)
+    for _ in range(steps):
+        loss = (net(x) - y).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        return net(torch.zeros(1, STATE_DIM))[0].numpy()
+
+
+@torch.no_grad()
+def act(policy, pre, post, seed: int, **acting) -> np.ndarray:
+    """One chunk boundary through select_action, with acting overrides; the env-unit action."""
+    trained = {k: getattr(policy.config, k) for k in acting}
+    policy.set_acting(**acting)
+    policy.reset()
+    torch.manual_seed(seed)
+    action = post(policy.select_action(pre({"observation.state": torch.zeros(1, STATE_DIM)})))
+    policy.set_acting(**trained)
+    return action[0].numpy()
+
+
+@torch.no_grad()
+def maps(policy, pre, batches, rewards: np.ndarray, grid: int, seed: int) -> tuple[dict, dict]:
+    """For one model: (scalars, maps). The scalars check the critic on the data: the correlation of min Q at
+    each episode's posterior latent with its reward, mean Q on the data, and how far the highest min Q on a
+    grid over the latent plane (the data's latent range +- 1) lies above the highest on the data (> 0: the
+    critic scores some latent off the data above every data latent). The maps are what the figure draws:
+    data latents, min Q over the grid, the planner's Gaussian and CEM's rounds at the bandit's state."""
+    from lerobot_gralp.cem import cem_refine
+
+    c = policy.config
+    w = policy._window(pre(batches.get(torch.arange(len(batches)))))
+    z_data = policy.encode_window(w)[:, -1]
+    state = pre({"observation.state": torch.zeros(1, STATE_DIM)})["observation.state"]
+    q_data = policy.critic.q_min_candidates(state, z_data.unsqueeze(0))[0].numpy()
+    lo, hi = (z_data.min(0).values - 1.0).tolist(), (z_data.max(0).values + 1.0).tolist()
+    gx, gy = np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid)
+    zz = torch.as_tensor(np.stack(np.meshgrid(gx, gy), -1).reshape(1, -1, 2), dtype=torch.float32)
+    q_map = policy.critic.q_min_candidates(state, zz).view(grid, grid)
+    policy.reset()
+    mean, std = policy.plan_skill(state)
+    rounds = []
+
+    def score(candidates):
+        rounds.append(candidates[0].tolist())
+        return policy.critic.q_min_candidates(state, candidates)
+
+    torch.manual_seed(seed)
+    best, _ = cem_refine(score, mean, std, c.cem_iterations, c.cem_population, c.cem_elite_fraction, c.cem_min_std)
+    scalars = {"q_data_reward_corr": float(np.corrcoef(q_data, rewards)[0, 1]), "q_data_mean": float(q_data.mean()),
+               "reward_mean": float(rewards.mean()), "q_grid_max_above_data": float(q_map.max()) - float(q_data.max())}
+    drawn = {"z_data": z_data.tolist(), "grid_x": gx.tolist(), "grid_y": gy.tolist(), "q_map": q_map.tolist(),
+             "planner_mean": mean[0].tolist(), "planner_std": std[0].tolist(), "cem_rounds": rounds[1:],
+             "cem_best": best[0].tolist()}
+    return scalars, drawn
+
+
+def run_seed(args, seed: int, data) -> dict:
+    actions = data.dataset.hf_dataset.with_format("numpy")["action"]
+    actions = np.stack(actions).astype(np.float32)
+    modes = np.argmin(((actions[:, None] - CENTRES) ** 2).sum(-1), axis=1)
+    row = {"seed": seed, "toy": TOY, "stage1": args.stage1, "stage2": args.stage2, "batch_size": args.batch_size,
+           "per_mode": args.per_mode, "threads": torch.get_num_threads(), "git_commit": git_commit()}
+    policy, pre, post = inprocess.build(data, seed, **TOY, stage1_steps=args.stage1, stage2_steps=args.stage2)
+    batches = inprocess.windows(policy, data, episodes=list(range(data.meta.total_episodes)))
+    gen = torch.Generator().manual_seed(seed)
+    row["train_s_stage1"] = inprocess.train(policy, pre, inprocess.optimizer(policy), batches, range(args.stage1),
+                                            args.batch_size, gen, name=f"seed {seed} stage 1")
+    after_stage1, gen_state = copy.deepcopy(policy.state_dict()), gen.get_state()
+    for variant, overrides in {**VARIANTS, **{k: EXTRA[k] for k in args.extra}}.items():
+        model, pre, post = inprocess.build(data, seed, **TOY, **overrides, stage1_steps=args.stage1,
+                                           stage2_steps=args.stage2)
+        model.load_state_dict(after_stage1)
+        gen.set_state(gen_state)
+        seconds = inprocess.train(model, pre, inprocess.optimizer(model), batches,
+                                  range(args.stage1, args.stage1 + args.stage2), args.batch_size, gen,
+                                  name=f"seed {seed} {variant}")
+        row[variant] = {"train_s_stage2": seconds,
+                        "cem": landing(act(model, pre, post, seed), actions, modes),
+                        "planner_mean": landing(act(model, pre, post, seed, use_cem=False), actions, modes)}
+        scalars, drawn = maps(model, pre, batches, reward(actions), args.grid, seed)
+        row[variant]["critic"] = scalars
+        if seed == args.draw_seed:
+            row[variant]["maps"] = drawn
+    row["bc"] = landing(behaviour_cloning(actions, seed), actions, modes)
+    if seed == args.draw_seed:
+        row["data_actions"] = actions.tolist()
+    return row
+
+
+def report(rows: list[dict]) -> None:
+    n = len(rows)
+    print(f"\nring bandit, {n} training seeds: share landing in the best in-support mode (reward 1.0), mean true "
+          f"reward, median distance to the nearest data action")
+    print("policy | best mode | reward | support distance")
+    entries = [("GRALP (CQL)", "cql", "cem"), ("GRALP without CQL", "no_cql", "cem"),
+               ("planner mean, no CEM (CQL)", "cql", "planner_mean"),
+               ("planner mean, no CEM (no CQL)", "no_cql", "planner_mean"), ("behaviour cloning (MLP)", "bc", None)]
+    entries += [(f"GRALP {k}", k, "cem") for k in EXTRA if all(k in r for r in rows)]
+    for label, key, mode in entries:
+        picks = [r[key] if mode is None else r[key][mode] for r in rows]
+        best = sum(p["best_mode"] for p in picks)
+        print(f"{label} | {best}/{n} ({100 * best / n:.0f}%) | {np.mean([p['reward'] for p in picks]):.2f} | "
+              f"{np.median([p['support_distance'] for p in picks]):.3f}")
+    print("critic on the data | corr(min Q, reward) | mean Q (mean reward) | max Q on the grid - max Q on the data")
+    for key in [k for k in (*VARIANTS, *EXTRA) if all(k in r for r in rows)]:
+        crit = [r[key]["critic"] for r in rows]
+        print(f"{key} | {np.mean([c['q_data_reward_corr'] for c in crit]):.2f} | "
+              f"{np.mean([c['q_data_mean'] for c in crit]):.2f} ({crit[0]['reward_mean']:.2f}) | "
+              f"{np.mean([c['q_grid_max_above_data'] for c in crit]):+.2f}")
+
+
+def figure(rows: list[dict], path: Path, draw_seed: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    drawn = next(r for r in rows if r["seed"] == draw_seed)
+    data = np.asarray(drawn["data_actions"])
+    fig, axes = plt.subplots(2, 3, figsize=(12, 7.6))
+    ax = axes[0, 0]
+    ax.scatter(*data.T, s=3, c="0.7", label="data")
+    for key, colour, label in (("cql", "tab:green", "GRALP"), ("no_cql", "tab:orange", "GRALP without CQL")):
+        pts = np.asarray([r[key]["cem"]["action"] for r in rows])
+        ax.scatter(*pts.T, s=28, c=colour, marker="o" if key == "cql" else "x", label=f"{label} ({len(rows)} seeds)")
+    bc = np.asarray([r["bc"]["action"] for r in rows])
+    ax.scatter(*bc.T, s=28, c="tab:red", marker="s", label="behaviour cloning")
+    ax.set_title("(A) data and final actions", fontsize=10)
+    ax.legend(fontsize=7, loc="lower left")
+    ax = axes[0, 1]
+    g = np.linspace(-1.5, 1.5, 200)
+    gx, gy = np.meshgrid(g, g)
+    im = ax.pcolormesh(gx, gy, reward(np.stack([gx, gy], -1)), shading="auto", cmap="viridis")
+    fig.colorbar(im, ax=ax)
+    ax.scatter(*data.T, s=1, c="w", alpha=0.3)
+    ax.set_title("(B) reward of an action", fontsize=10)
+    for col, (key, label) in enumerate((("cql", "with CQL"), ("no_cql", "without CQL"))):
+        m = drawn[key]["maps"]
+        z = np.asarray(m["z_data"])
+        ax = axes[1, col]
+        im = ax.pcolormesh(m["grid_x"], m["grid_y"], np.asarray(m["q_map"]), shading="auto", cmap="magma")
+        fig.colorbar(im, ax=ax)
+        ax.scatter(*z.T, s=2, c="c", alpha=0.5, label="data latents")
+        ax.set_title(f"(C) min Q(s, z), {label}", fontsize=10)
+        ax.legend(fontsize=7, loc="lower left")
+    for ax, key in ((axes[0, 2], "cql"), (axes[1, 2], "no_cql")):
+        m = drawn[key]["maps"]
+        ax.contour(m["grid_x"], m["grid_y"], np.asarray(m["q_map"]), levels=12, cmap="magma", linewidths=0.6)
+        ax.scatter(*np.asarray(m["z_data"]).T, s=2, c="0.6", alpha=0.5)
+        for i, pop in enumerate(m["cem_rounds"]):
+            ax.scatter(*np.asarray(pop).T, s=8, color=plt.cm.cool(i / max(1, len(m["cem_rounds"]) - 1)),
+                       label=f"CEM round {i + 1}")
+        ax.scatter(*m["planner_mean"], marker="+", s=120, c="k", label="planner mean")
+        ax.scatter(*m["cem_best"], marker="*", s=160, c="tab:green" if key == "cql" else "tab:orange",
+                   label="CEM's pick")
+        ax.set_title(f"(D) CEM rounds, {'with' if key == 'cql' else 'without'} CQL", fontsize=10)
+        ax.legend(fontsize=7, loc="lower left")
+    for ax in axes.flat:
+        ax.set_aspect("equal", adjustable="datalim")
+    fig.suptitle(f"Ring bandit: (A) over {len(rows)} training seeds; (C), (D) in the latent plane, seed {draw_seed}",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print(f"figure: {path}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(20)))
+    parser.add_argument("--per-mode", type=int, default=100, help="episodes per ring mode")
+    parser.add_argument("--data-seed", type=int, default=0)
+    parser.add_argument("--stage1", type=int, default=1500)
+    parser.add_argument("--stage2", type=int, default=1500)
+    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument("--grid", type=int, default=60)
+    parser.add_argument("--draw-seed", type=int, default=0)
+    parser.add_argument("--extra", nargs="*", choices=sorted(EXTRA), default=[],
+                        help="other critics to train beside the two of the figure")
+    parser.add_argument("--results", type=Path, required=True)
+    parser.add_argument("--figure", type=Path, default=None)
+    args = parser.parse_args()
+
+    args.results.mkdir(parents=True, exist_ok=True)
+    todo = [s for s in args.seeds if not (args.results / f"seed{s}.json").exists()]
+    if todo:
+        with tempfile.TemporaryDirectory() as tmp:
+            write_dataset(Path(tmp) / "ring", args.per_mode, args.data_seed)
+            data = inprocess.load("local/ring-bandit", str(Path(tmp) / "ring"), eval_split=0.0)
+            for seed in todo:
+                out = args.results / f"seed{seed}.json"
+                out.with_suffix(".tmp").write_text(json.dumps(run_seed(args, seed, data)))
+                out.with_suffix(".tmp").rename(out)
+                print(f"wrote {out}", flush=True)
+    rows = [json.loads(p.read_text()) for p in sorted(args.results.glob("seed*.json"))]
+    report(rows)
+    if args.figure:
+        figure(rows, args.figure, args.draw_seed)
+
+
+if __name__ == "__main__":
+    main()
