@@ -226,9 +226,12 @@ def figure(rows: list[dict], path: Path, draw_seed: int) -> None:
     fig, axes = plt.subplots(2, 3, figsize=(12, 7.6))
     ax = axes[0, 0]
     ax.scatter(*data.T, s=3, c="0.7", label="data")
-    for key, colour, label in (("cql", "tab:green", "GRALP"), ("no_cql", "tab:orange", "GRALP without CQL")):
+    for key, colour, marker, label in (("cql", "tab:green", "o", "GRALP"), ("no_cql", "tab:orange", "x", "without CQL"),
+                                       ("cql_alpha0.05", "tab:blue", "^", "cql_alpha=0.05")):
+        if not all(key in r for r in rows):
+            continue
         pts = np.asarray([r[key]["cem"]["action"] for r in rows])
-        ax.scatter(*pts.T, s=28, c=colour, marker="o" if key == "cql" else "x", label=f"{label} ({len(rows)} seeds)")
+        ax.scatter(*pts.T, s=28, c=colour, marker=marker, label=f"{label} ({len(rows)} seeds)")
     bc = np.asarray([r["bc"]["action"] for r in rows])
     ax.scatter(*bc.T, s=28, c="tab:red", marker="s", label="behaviour cloning")
     ax.set_title("(A) data and final actions", fontsize=10)
