@@ -80,7 +80,8 @@ def collect(root: Path, episodes: int, seed: int) -> None:
 
     try:
         write_lerobot_dataset(recorded(), repo_id=REPO_ID, root=root, fps=env.control_freq,
-                              layout=robosuite_layout(TASK, ()), robot_type=env.robot.lower(), total=episodes, overwrite=True,
+                              layout=robosuite_layout(TASK, ()), robot_type=env.robot.lower(), total=episodes,
+                              overwrite=True,
                               gralp_meta={"source": "scripts/fig_latent_pca.py", "task": TASK, "seed": seed},
                               desc=f"collect {TASK}")
     finally:
