@@ -34,7 +34,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import inprocess  # noqa: E402
-from fig_zforce import git_commit  # noqa: E402
+from sweep import git_commit  # noqa: E402
 
 TASK = "PickPlaceCan"
 REPO_ID = "local/pca-can"

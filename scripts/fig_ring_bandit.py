@@ -40,7 +40,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import inprocess  # noqa: E402
-from fig_zforce import git_commit  # noqa: E402
+from sweep import git_commit  # noqa: E402
 
 ANGLES = np.deg2rad([0, 60, 120, 180, 240, 300])
 HEIGHTS = np.array([0.3, 0.5, 1.0, 0.4, 0.2, 0.8])

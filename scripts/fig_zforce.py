@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import inprocess  # noqa: E402
+from sweep import git_commit  # noqa: E402
 
 VARIANTS = {"zforce": {}, "no_zforce": {"use_zforce": False}}
 #: the quickstart preset's architecture (configs/policy/gralp_quickstart.yaml)
@@ -85,14 +85,6 @@ def run(args, variant: str, seed: int, data) -> dict:
            "train_s": seconds, "threads": torch.get_num_threads(), "git_commit": git_commit(),
            **sensitivity(policy, pre, post, data, args.radii, args.directions, args.segments, seed=10_000 + seed)}
     return row
-
-
-def git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def at(row: dict, radius: float) -> float:

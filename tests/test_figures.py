@@ -81,16 +81,23 @@ def test_ring_landing_needs_the_best_mode_and_the_support():
     assert second["mode"] == 5 and not second["best_mode"]
 
 
-def test_zforce_sensitivity_is_zero_for_a_decoder_that_ignores_z(tmp_path):
-    write_synthetic_dataset(tmp_path / "ds", n_episodes=10)
-    data = inprocess.load("local/synthetic", str(tmp_path / "ds"), eval_split=0.2)
+def _decoder_that_reads_z(root):
+    """A fresh GRALP (H = 4) on the synthetic dataset, its decoder's weights perturbed: the zero-initialised output
+    layers of a fresh decoder ignore z."""
+    write_synthetic_dataset(root, n_episodes=10)
+    data = inprocess.load("local/synthetic", str(root), eval_split=0.2)
     policy, pre, post = inprocess.build(data, 0, horizon=4, planner_context=2, latent_dim=4, stage1_steps=1,
                                         stage2_steps=0)
     policy.eval()
     torch.manual_seed(0)
-    with torch.no_grad():  # the zero-initialised output layers of a fresh decoder ignore z
+    with torch.no_grad():
         for p in policy.cdae.denoiser.parameters():
             p.add_(0.1 * torch.randn_like(p))
+    return data, policy, pre, post
+
+
+def test_zforce_sensitivity_is_zero_for_a_decoder_that_ignores_z(tmp_path):
+    data, policy, pre, post = _decoder_that_reads_z(tmp_path / "ds")
     radii = [0.0, 1.0, 2.0]
     out = zforce.sensitivity(policy, pre, post, data, radii, directions=3, segments=16, seed=0)
     assert out["delta_a"][0] == 0.0 and 0 < out["delta_a"][1] < out["delta_a"][2]
@@ -110,15 +117,7 @@ def test_zforce_sensitivity_is_zero_for_a_decoder_that_ignores_z(tmp_path):
 
 def test_zforce_measures_in_env_action_units(tmp_path):
     """Doubling the dataset's action spread doubles the decoded chunk's change for the same model."""
-    write_synthetic_dataset(tmp_path / "ds", n_episodes=10)
-    data = inprocess.load("local/synthetic", str(tmp_path / "ds"), eval_split=0.2)
-    policy, pre, post = inprocess.build(data, 0, horizon=4, planner_context=2, latent_dim=4, stage1_steps=1,
-                                        stage2_steps=0)
-    policy.eval()
-    torch.manual_seed(0)
-    with torch.no_grad():
-        for p in policy.cdae.denoiser.parameters():
-            p.add_(0.1 * torch.randn_like(p))
+    data, policy, pre, post = _decoder_that_reads_z(tmp_path / "ds")
     base = zforce.sensitivity(policy, pre, post, data, [1.0], 3, 16, seed=0)["delta_a"][0]
     stats = {k: dict(v) for k, v in data.meta.stats.items()}
     for key in ("std", "min", "max"):
