@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Latent structure against the skill horizon H (the paper's Fig. 2): docs/fig_latent_pca.png.
 
-    python scripts/fig_latent_pca.py --data runs/pca_can --horizons 1 4 8 12 --seeds 0 1 2 \\
+    python scripts/fig_latent_pca.py --data runs/pca_can --horizons 1 4 8 12 --seeds 0 1 2 --stage1 1000 \\
         --results results/mechanisms/latent_pca --figure docs/fig_latent_pca.png
 
 The data: scripted PickPlaceCan demos (``--episodes``, env seeds from ``--data-seed``), collected as

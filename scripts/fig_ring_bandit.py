@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Conservative value-guided planning on a multi-modal 2-D ring bandit (the paper's Fig. 4): docs/fig_ring_bandit.png.
 
-    python scripts/fig_ring_bandit.py --seeds $(seq 0 19) --results results/mechanisms/ring_bandit \\
-        --figure docs/fig_ring_bandit.png
+    python scripts/fig_ring_bandit.py --seeds $(seq 0 19) --stage1 300 --stage2 600 --batch-size 256 \\
+        --extra cql_alpha0.05 --results results/mechanisms/ring_bandit --figure docs/fig_ring_bandit.png
 
 The data: one-step episodes from a constant state; the 2-D action lies on a ring of radius 1 in six modes
 (angles 0, 60, ..., 300 degrees, angular spread 0.12 rad, radial 0.04), equally often each. The reward of an
@@ -14,8 +14,9 @@ critic's target is the reward itself.
 
 GRALP is the project's policy, trained by the project's losses (``scripts/inprocess.py``) on a LeRobotDataset
 written by the project's writer, with H = 1 and a 2-D latent (so the latent plane can be drawn) and smaller
-networks than the defaults (``TOY``); stage 1 is shared by both variants of a seed, stage 2 runs with latent
-CQL (the defaults) and without (``use_cql=False``). Each model acts once through ``select_action`` (planner
+networks than the defaults (``TOY``); stage 1 is shared by the variants of a seed, stage 2 runs with latent
+CQL (the defaults) and without (``use_cql=False``), and with each critic named by ``--extra`` (``EXTRA``).
+Each model acts once through ``select_action`` (planner
 Gaussian -> CEM on min(Q1, Q2) -> DDIM decode), and also without CEM (the planner mean decoded: the
 "Critic Ignore" ablation). An action lands in the best in-support mode when its nearest data action belongs
 to the best mode and lies within ``SUPPORT_RADIUS`` of it.
