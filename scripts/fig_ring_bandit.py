@@ -298,6 +298,8 @@ def main() -> None:
             data = inprocess.load("local/ring-bandit", str(Path(tmp) / "ring"), eval_split=0.0)
             for seed in todo:
                 out = args.results / f"seed{seed}.json"
+                if out.exists():  # finished meanwhile by another run of the same command
+                    continue
                 out.with_suffix(".tmp").write_text(json.dumps(run_seed(args, seed, data)))
                 out.with_suffix(".tmp").rename(out)
                 print(f"wrote {out}", flush=True)
