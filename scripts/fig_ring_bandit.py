@@ -168,7 +168,7 @@ def run_seed(args, seed: int, data) -> dict:
     row = {"seed": seed, "toy": TOY, "stage1": args.stage1, "stage2": args.stage2, "batch_size": args.batch_size,
            "per_mode": args.per_mode, "threads": torch.get_num_threads(), "git_commit": git_commit()}
     policy, pre, post = inprocess.build(data, seed, **TOY, stage1_steps=args.stage1, stage2_steps=args.stage2)
-    batches = inprocess.windows(policy, data, episodes=list(range(data.meta.total_episodes)))
+    batches = inprocess.windows(policy, data)  # every episode: the dataset is loaded with eval_split 0
     gen = torch.Generator().manual_seed(seed)
     row["train_s_stage1"] = inprocess.train(policy, pre, inprocess.optimizer(policy), batches, range(args.stage1),
                                             args.batch_size, gen, name=f"seed {seed} stage 1")

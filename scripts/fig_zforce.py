@@ -45,9 +45,7 @@ def unnormalize_actions(post, chunk: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def sensitivity(policy, pre, post, data, radii: list[float], directions: int, segments: int, seed: int) -> dict:
-    from lerobot_gralp.windows import InMemoryWindows, policy_delta_indices
-
-    held = InMemoryWindows(data.dataset, policy_delta_indices(policy.config, data.dataset), episodes=data.held_out)
+    held = inprocess.windows(policy, data, episodes=data.held_out)
     gen = torch.Generator().manual_seed(seed)
     frames = held.sample_frames[torch.randperm(len(held.sample_frames), generator=gen)[:segments]]
     batch = pre(held.get(frames))
