@@ -80,6 +80,12 @@ class Window:
         return ~self.boundary_is_pad[:, :-1]
 
 
+def _process_rank() -> int:
+    """This process's rank in a torch.distributed run (accelerate's DDP), 0 outside one."""
+    dist = torch.distributed
+    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+
+
 def _episode_table(dataset_meta, columns: list[str]) -> tuple[Tensor, dict[str, Tensor]]:
     """(episode indices, {column: (n_episodes, k) tensor}) from a dataset's per-episode metadata (meta/episodes)."""
     from lerobot.datasets.io_utils import load_nested_dataset
@@ -221,12 +227,15 @@ class GralpPolicy(PreTrainedPolicy):
         Training randomness (latent samples, diffusion noise and steps, state dropout, CQL proposals,
         Transformer dropout) is then a function of the checkpointed step counter and the batch alone, and
         lerobot-train's data order is sample-exact on resume: ``--resume`` reproduces the losses of an
-        uninterrupted run with the same seed.
+        uninterrupted run with the same seed. In a multi-process run (``accelerate launch``) each rank draws its
+        own stream (rank 0's is the single-process one), so a global batch of N ranks x B samples gets N x B
+        independent draws rather than N copies of B.
         """
         device = self.train_step.device
         devices = [device] if device.type == "cuda" else []
         with torch.random.fork_rng(devices=devices, device_type=device.type if devices else "cuda"):
-            torch.manual_seed(int(self.rng_seed) * 1_000_003 + int(self.train_step))
+            torch.manual_seed(int(self.rng_seed) * 1_000_003 + int(self.train_step)
+                              + _process_rank() * 1_000_000_007)  # CPU seeds are taken mod 2**32
             yield
 
     def update(self) -> None:

@@ -225,6 +225,30 @@ def test_h_step_target_at_episode_ends():
     torch.testing.assert_close(weight, torch.tensor([1.0, 1.0, 1.0, 0.0]))
 
 
+def test_training_noise_is_a_function_of_seed_step_and_rank(monkeypatch):
+    """The step's stream is seeded by (rng_seed, train_step) alone in one process, and every rank of a
+    multi-process run draws its own: rank 1's draws differ from rank 0's, rank 0's are the single-process ones."""
+    import lerobot_gralp.modeling_gralp as modeling
+
+    policy = GralpPolicy(small_config())
+    policy.train_step.fill_(5)
+
+    def draws(rank: int) -> torch.Tensor:
+        monkeypatch.setattr(modeling, "_process_rank", lambda: rank)
+        with policy._step_rng():
+            return torch.randn(4)
+
+    torch.manual_seed(int(policy.rng_seed) * 1_000_003 + 5)
+    expected = torch.randn(4)
+    torch.manual_seed(123)
+    before = torch.randn(3)
+    torch.manual_seed(123)
+    assert torch.equal(draws(0), expected)
+    assert torch.equal(torch.randn(3), before)  # the global stream is left as it was
+    assert not torch.allclose(draws(1), expected)
+    assert not torch.equal(draws(1), draws(2))
+
+
 def test_stage1_forward_under_no_grad_skips_zforce():
     policy = GralpPolicy(small_config()).eval()
     with torch.no_grad():

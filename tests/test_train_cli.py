@@ -1,11 +1,13 @@
 """End-to-end: the real ``lerobot-train`` console script trains GRALP (found by plugin discovery alone)
-across the stage switch, resumes exactly from a checkpoint of either stage, pushes through LeRobot's Hub
-path, and the checkpoint loads back with ``from_pretrained``."""
+across the stage switch, in one process and in two (``accelerate launch``, gloo on the CPU), resumes exactly
+from a checkpoint of either stage, pushes through LeRobot's Hub path, and the checkpoint loads back with
+``from_pretrained``."""
 
 from __future__ import annotations
 
 import re
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -68,15 +70,16 @@ def test_lerobot_train_discovers_gralp_and_crosses_the_stage_switch(trained):
     assert not torch.equal(weights["critic.q1.0.weight"], weights["critic_target.q1.0.weight"])
 
 
-def _resume(trained: Path, step: int, out: Path) -> str:
-    """Resume ``lerobot-train`` in a fresh ``out`` from the fixture run's checkpoint ``step`` (as after an
-    interruption there) up to the same total steps; the run's log."""
+def _resume(trained: Path, step: int, out: Path, launcher: tuple[str, ...] = ()) -> str:
+    """Resume ``lerobot-train`` (under ``launcher``, if given) in a fresh ``out`` from the fixture run's
+    checkpoint ``step`` (as after an interruption there) up to the same total steps; the run's log."""
     name = f"{step:06d}"
     (out / "checkpoints").mkdir(parents=True)
     shutil.copytree(trained / "checkpoints" / name, out / "checkpoints" / name)
     (out / "checkpoints" / "last").symlink_to(name)
     config = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    return run([str(BIN / "lerobot-train"), "--resume=true", f"--config_path={config}", f"--output_dir={out}"])
+    return run([*launcher, str(BIN / "lerobot-train"), "--resume=true", f"--config_path={config}",
+                f"--output_dir={out}"])
 
 
 def _logged_stages(log: str) -> dict[int, float]:
@@ -108,6 +111,50 @@ def test_resume_in_stage1_crosses_the_stage_switch_and_reproduces_the_uninterrup
     assert "step:3 " in log and "step:2 " not in log
     assert _logged_stages(log) == {3: 1.0, 4: 2.0, 5: 2.0, 6: 2.0}, log[-3000:]
     _assert_final_weights_equal(trained, tmp_path / "resumed")
+
+
+def two_processes() -> tuple[str, ...]:
+    """``accelerate launch`` of two training processes on this machine, as README's multi-GPU command. On a
+    machine without GPUs ``--multi_gpu`` starts two CPU processes on gloo (``--cpu --num_processes 2`` would
+    start only one)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    return (str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes=2", "--num_machines=1",
+            "--mixed_precision=no", "--dynamo_backend=no", f"--main_process_port={port}")
+
+
+@pytest.fixture(scope="module")
+def trained_2proc(dataset, tmp_path_factory) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp("runs") / "two_processes"
+    log = run([*two_processes(), str(BIN / "lerobot-train"), *train_args(dataset, out), "--policy.push_to_hub=false"])
+    return out, log
+
+
+def test_two_processes_train_across_the_stage_switch(trained_2proc, trained):
+    """Two ranks ran (the global batch is 2 x 8 from the first step: rank 0 alone could not log 16 samples a
+    step), both stages ran under DDP (the parameters idle in one stage break nothing: LeRobot wraps with
+    find_unused_parameters=True), and rank 1's data changed the result."""
+    out, log = trained_2proc
+    assert "Effective batch size: 8 x 2 = 16" in log, log[-3000:]
+    assert re.search(r"step:1 smpl:16 ", log) and re.search(r"step:6 smpl:96 ", log), log[-3000:]
+    assert _logged_stages(log) == {1: 1.0, 2: 1.0, 3: 1.0, 4: 2.0, 5: 2.0, 6: 2.0}, log[-3000:]
+    two = load_file(out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+    one = load_file(trained / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+    assert int(two["train_step"]) == 6
+    assert not torch.equal(two["critic.q1.0.weight"], two["critic_target.q1.0.weight"])
+    assert not torch.equal(two["cdae.denoiser.inp.weight"], one["cdae.denoiser.inp.weight"])
+
+
+@pytest.mark.parametrize("step", [2, 4])
+def test_two_processes_resume_and_reproduce_the_uninterrupted_run(trained_2proc, tmp_path, step):
+    """Resumed with two processes from a checkpoint of either stage, the run ends with bitwise the weights of
+    the uninterrupted two-process run (every rank restores the same RNG state and its shard of the data)."""
+    out, _ = trained_2proc
+    log = _resume(out, step, tmp_path / "resumed", launcher=two_processes())
+    assert "Effective batch size: 8 x 2 = 16" in log, log[-3000:]
+    assert _logged_stages(log) == {s: 1.0 if s <= 3 else 2.0 for s in range(step + 1, 7)}, log[-3000:]
+    _assert_final_weights_equal(out, tmp_path / "resumed")
 
 
 def _load_and_act(path: Path) -> torch.Tensor:
