@@ -67,3 +67,54 @@ def test_floor_stats_copies_the_dataset_with_state_std_and_range_floored(tmp_pat
     assert (tmp_path / "floored" / "data" / "frames.parquet").read_bytes() == b"frames"
     assert json.loads((source / "meta" / "stats.json").read_text()) == stats  # the source is not modified
     assert not (tmp_path / "floored.tmp").exists()
+
+
+# lerobot-train's log lines (LeRobot 0.6.1's MetricsTracker format), GRALP's with its stage metric
+LOG = "\n".join([
+    "INFO ot_train.py:447 num_learnable_params=4874539 (5M)",
+    "INFO ot_train.py:641 step:10 smpl:640 ep:5 epch:0.05 loss:1.500 grdn:2.9 lr:3.0e-04 updt_s:0.500 "
+    "data_s:2.000 smp/s:26 diffusion_loss:1.4 kl:0.6 stage:1.000",
+    "INFO ot_train.py:641 step:20 smpl:1K ep:9 epch:0.1 loss:1.200 grdn:2.1 lr:3.0e-04 updt_s:0.200 "
+    "data_s:0.800 smp/s:64 diffusion_loss:1.1 kl:0.5 stage:1.000",
+    "INFO ot_train.py:641 step:30 smpl:2K ep:14 epch:0.15 loss:1.000 grdn:2.0 lr:3.0e-04 updt_s:0.400 "
+    "data_s:1.200 smp/s:40 diffusion_loss:0.9 kl:0.4 stage:1.000",
+    "INFO ot_train.py:641 step:40 smpl:3K ep:18 epch:0.2 loss:9.000 grdn:90 lr:3.0e-04 updt_s:0.300 "
+    "data_s:0.700 smp/s:64 diffusion_loss:0.0 kl:0.0 stage:1.500 td_loss:0.4",
+    "INFO ot_train.py:641 step:1K smpl:3K ep:23 epch:0.25 loss:8.000 grdn:80 lr:3.0e-04 updt_s:0.250 "
+    "data_s:0.750 smp/s:64 diffusion_loss:0.0 kl:0.0 stage:2.000 td_loss:0.3 planner_loss:7.5",
+])
+
+
+def test_training_throughput_takes_medians_after_the_warmup_window_per_stage():
+    import benchmark_training as bt
+
+    windows, params = bt.parse_log(LOG)
+    assert params == 4874539 and [w["stage"] for w in windows] == [1.0, 1.0, 1.0, 1.5, 2.0]
+    stage1, stage2 = bt.summarize(windows, batch_size=64)
+    # stage 1: the windows at steps 20 and 30 (the first is warm-up); the straddling window is in neither stage
+    assert stage1["stage"] == 1 and stage1["windows"] == 2
+    assert stage1["smp_s"] == pytest.approx(52.0) and stage1["updt_s"] == pytest.approx(0.3)
+    assert stage1["data_s"] == pytest.approx(1.0)
+    assert stage1["update_alone_smp_s"] == pytest.approx(64 / 0.3)
+    assert stage1["loading_alone_smp_s"] == pytest.approx(64.0)
+    assert stage2["stage"] == 2 and stage2["windows"] == 1 and stage2["updt_s"] == pytest.approx(0.25)
+    act = bt.summarize(bt.parse_log(LOG.replace(" stage:1.000", "").replace(" stage:1.500", "")
+                                    .replace(" stage:2.000", ""))[0], batch_size=64)
+    assert len(act) == 1 and act[0]["stage"] is None and act[0]["windows"] == 4
+
+
+def test_ddp_curves_count_steps_and_compare_log_losses_within_a_stage():
+    import math
+
+    import fig_ddp_loss as ddp
+
+    windows = ddp.parse(LOG, log_freq=10)
+    assert [w["step"] for w in windows] == [10, 20, 30, 40, 50]  # "1K" is the 5th window, step 50
+    assert windows[4]["planner_loss"] == 7.5 and windows[0]["loss"] == 1.5
+    other = [{**w, "loss": w["loss"] * (2.0 if w["step"] == 20 else 1.0)} for w in windows]
+    a, b = {"windows": windows}, {"windows": other}
+    # stage 1 windows at steps 10, 20, 30: |log ratio| 0, log 2, 0 -> median 0; with two doubled, log 2
+    assert ddp.distance(a, b, stage=1) == 0.0
+    other[2]["loss"] *= 2.0
+    assert ddp.distance(a, b, stage=1) == pytest.approx(math.log(2.0))
+    assert ddp.distance(a, b, stage=2) == 0.0
