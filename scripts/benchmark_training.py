@@ -183,7 +183,8 @@ def print_table(runs: list[dict]) -> None:
     print(f"\nlerobot-train on {first['repo_id']}, batch {first['batch_size']}, "
           f"OMP_NUM_THREADS={first['omp_threads']}, {first['cpus']} CPUs")
     print("| policy | parameters | steps | " + " | ".join(f"samples/s, {w} workers" for w in workers)
-          + " | update alone, samples/s | loading alone, samples/s | peak RSS, MiB |")
+          + " | update alone, samples/s | loading alone, samples/s | peak RSS MiB, "
+          + " / ".join(str(w) for w in workers) + " workers |")
     print("|---|---|---|" + "---|" * len(workers) + "---|---|---|")
     for (policy, stage), row in rows.items():
         by = row["by_workers"]
@@ -191,10 +192,10 @@ def print_table(runs: list[dict]) -> None:
         cells = [f"{by[w][0]['smp_s']:.0f}" if w in by else "-" for w in workers]
         update = f"{alone['update_alone_smp_s']:.0f}" if alone else "-"
         loading = f"{alone['loading_alone_smp_s']:.0f}" if alone and alone["loading_alone_smp_s"] else "-"
-        peak = max(m for _, m in by.values())
+        peak = " / ".join(f"{by[w][1]:.0f}" if w in by else "-" for w in workers)
         label = f"{policy}, stage {stage}" if stage else policy
         print(f"| {label} | {row['params_M']:.2f}M | {row['steps']} | " + " | ".join(cells)
-              + f" | {update} | {loading} | {peak:.0f} |")
+              + f" | {update} | {loading} | {peak} |")
 
 
 def table(args) -> None:

@@ -36,8 +36,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from sweep import git_commit  # noqa: E402
 
 LINE = re.compile(r"step:\S+ smpl:\S+ .*?loss:([-0-9.]+) .*?smp/s:([0-9.]+)(.*)")
-#: per-stage losses plotted beside the total (GRALP's logged metrics)
-PARTS = {1: ("diffusion_loss", "kl"), 2: ("td_loss", "value_loss", "planner_loss")}
+#: (stage, logged metric, compared on a log scale): stage 2's total and planner losses go negative (the AWR-
+#: weighted negative log-likelihood of a sharpening Gaussian)
+KEYS = [(1, "loss", True), (1, "diffusion_loss", True), (1, "kl", True),
+        (2, "td_loss", True), (2, "value_loss", True), (2, "planner_loss", False), (2, "q_mean", False)]
+#: lerobot-train logs metrics with 3 decimals: log ratios are taken only where both values are >= 10x that
+RESOLUTION = 0.001
 
 
 def free_port() -> int:
@@ -87,27 +91,32 @@ def run(args, processes: int, seed: int) -> dict:
             "train_s": time.perf_counter() - start, "windows": parse(log, args.log_freq)}
 
 
-def distance(a: dict, b: dict, stage: int, key: str = "loss") -> float:
-    """Median over the log windows of one stage of |log a - log b| (windows at the same steps)."""
+def distance(a: dict, b: dict, stage: int, key: str = "loss", log: bool = True) -> float:
+    """Median over the log windows of one stage of |log a - log b| (``log``; for positive losses, windows where
+    both are at least 10x the log's resolution) or of |a - b| (for metrics that go negative, as the planner's
+    likelihood loss), windows at the same steps."""
     import math
 
     wb = {w["step"]: w for w in b["windows"]}
-    d = [abs(math.log(w[key]) - math.log(wb[w["step"]][key])) for w in a["windows"]
-         if w.get("stage") == stage and w["step"] in wb and wb[w["step"]].get("stage") == stage
-         and w[key] > 0 and wb[w["step"]][key] > 0]
+    pairs = [(w[key], wb[w["step"]][key]) for w in a["windows"]
+             if w.get("stage") == stage and wb.get(w["step"], {}).get("stage") == stage and key in w]
+    floor = 10 * RESOLUTION
+    d = [abs(math.log(x) - math.log(y)) if log else abs(x - y) for x, y in pairs
+         if not log or (x >= floor and y >= floor)]
     return statistics.median(d) if d else float("nan")
 
 
 def report(runs: dict[tuple[int, int], dict]) -> None:
     seeds = sorted({s for _, s in runs})
-    for stage in (1, 2):
-        for key in ("loss", *PARTS[stage]):
-            same = [distance(runs[(2, s)], runs[(1, s)], stage, key) for s in seeds if (1, s) in runs and (2, s) in runs]
-            noise = [distance(runs[(1, a)], runs[(1, b)], stage, key) for i, a in enumerate(seeds)
-                     for b in seeds[i + 1:] if (1, a) in runs and (1, b) in runs]
-            print(f"stage {stage} {key:<15} median |log ratio|: 2 vs 1 process (same seed) "
-                  f"{', '.join(f'{d:.3f}' for d in same) or '-'}; 1 process, seed vs seed "
-                  f"{', '.join(f'{d:.3f}' for d in noise) or '-'}")
+    for stage, key, log in KEYS:
+        same = [distance(runs[(2, s)], runs[(1, s)], stage, key, log) for s in seeds
+                if (1, s) in runs and (2, s) in runs]
+        noise = [distance(runs[(1, a)], runs[(1, b)], stage, key, log) for i, a in enumerate(seeds)
+                 for b in seeds[i + 1:] if (1, a) in runs and (1, b) in runs]
+        what = "|log ratio|" if log else "|difference|"
+        print(f"stage {stage} {key:<15} median {what}: 2 vs 1 process (same seed) "
+              f"{', '.join(f'{d:.3f}' for d in same) or '-'}; 1 process, seed vs seed "
+              f"{', '.join(f'{d:.3f}' for d in noise) or '-'}")
     for (procs, seed), r in sorted(runs.items()):
         rate = statistics.median(w["smp_s"] for w in r["windows"][1:]) if len(r["windows"]) > 1 else float("nan")
         print(f"{procs} process(es), seed {seed}: {r['train_s']:.0f} s, median {rate:.0f} samples/s")
@@ -119,18 +128,19 @@ def figure(runs: dict[tuple[int, int], dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [(1, "loss", "stage 1 loss (CDAE)"), (2, "td_loss", "stage 2: TD loss"),
-              (2, "planner_loss", "stage 2: planner (AWR) loss")]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4))
+    panels = [(1, "loss", "stage 1 loss (CDAE)", True), (2, "td_loss", "stage 2: TD loss", True),
+              (2, "planner_loss", "stage 2: planner (AWR) loss", False),
+              (2, "q_mean", "stage 2: mean Q on the batch", False)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     seeds = sorted({s for _, s in runs})
-    for ax, (stage, key, title) in zip(axes, panels, strict=True):
+    for ax, (stage, key, title, log) in zip(axes, panels, strict=True):
         for (procs, seed), r in sorted(runs.items()):
             ws = [w for w in r["windows"] if w.get("stage") == stage and key in w]
             ax.plot([w["step"] for w in ws], [w[key] for w in ws], color=colors[seeds.index(seed) % len(colors)],
                     ls="-" if procs == 1 else "--", lw=1.2,
                     label=f"seed {seed}, {procs} process{'es' if procs > 1 else ''}")
-        ax.set_yscale("log")
+        ax.set_yscale("log" if log else "linear")
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("step")
     axes[0].legend(fontsize=7)

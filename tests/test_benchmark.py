@@ -118,3 +118,24 @@ def test_ddp_curves_count_steps_and_compare_log_losses_within_a_stage():
     other[2]["loss"] *= 2.0
     assert ddp.distance(a, b, stage=1) == pytest.approx(math.log(2.0))
     assert ddp.distance(a, b, stage=2) == 0.0
+
+
+def test_ddp_distance_of_losses_that_go_negative_is_their_absolute_difference():
+    import math
+
+    import fig_ddp_loss as ddp
+
+    windows = ddp.parse(LOG, log_freq=10)
+    a = {"windows": [{**w, "planner_loss": -2.0} for w in windows if w.get("stage") == 2.0]}
+    b = {"windows": [{**w, "planner_loss": -3.5} for w in windows if w.get("stage") == 2.0]}
+    assert ddp.distance(a, b, stage=2, key="planner_loss", log=False) == pytest.approx(1.5)
+    assert math.isnan(ddp.distance(a, b, stage=2, key="planner_loss", log=True))  # no log of a negative loss
+
+
+def test_ddp_log_ratios_skip_values_the_log_rounds_away():
+    import fig_ddp_loss as ddp
+
+    windows = [{"step": 10 * (i + 1), "stage": 2.0, "td_loss": v} for i, v in enumerate([0.05, 0.002, 0.001])]
+    other = [{**w, "td_loss": {0.05: 0.1, 0.002: 0.001, 0.001: 0.004}[w["td_loss"]]} for w in windows]
+    # only the first window is above 10x the log's 3-decimal resolution: |log(0.05 / 0.1)|
+    assert ddp.distance({"windows": windows}, {"windows": other}, 2, "td_loss") == pytest.approx(0.6931, abs=1e-4)
