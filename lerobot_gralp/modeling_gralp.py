@@ -235,7 +235,7 @@ class GralpPolicy(PreTrainedPolicy):
         devices = [device] if device.type == "cuda" else []
         with torch.random.fork_rng(devices=devices, device_type=device.type if devices else "cuda"):
             torch.manual_seed(int(self.rng_seed) * 1_000_003 + int(self.train_step)
-                              + _process_rank() * 1_000_000_007)  # CPU seeds are taken mod 2**32
+                              + _process_rank() * 1_000_000_007)  # CPU generators keep 32 bits of a seed
             yield
 
     def update(self) -> None:

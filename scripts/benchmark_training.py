@@ -117,7 +117,7 @@ def summarize(windows: list[dict], batch_size: int) -> list[dict]:
 
 def train_run(args, name: str, workers: int) -> dict:
     flags = list(POLICIES[name])
-    if "gralp" in name:
+    if name.startswith("gralp"):  # GRALP's entries: half the steps in each stage
         flags += [f"--policy.stage1_steps={args.steps // 2}", f"--policy.stage2_steps={args.steps - args.steps // 2}"]
     out = Path(tempfile.mkdtemp(prefix="gralp_tp_")) / "run"
     cmd = [str(BIN / "lerobot-train"), *flags, f"--dataset.repo_id={args.repo_id}", f"--dataset.root={args.root}",
@@ -251,6 +251,8 @@ def loading(args) -> None:
     print(f"\nGRALP's __getitem__ ({gralp['getitem_ms']:.2f} ms, {gralp['columns']} dataset columns), split:")
     for part, ms in gralp["split_ms"].items():
         print(f"  {part:<48}{ms:>7.2f} ms")
+    parts = sum(ms for part, ms in gralp["split_ms"].items() if not part.startswith("(comparison)"))
+    print(f"  {'the rest (LeRobot bookkeeping: dict merges, task lookup)':<48}{gralp['getitem_ms'] - parts:>7.2f} ms")
     summary = {"repo_id": args.repo_id, "samples": args.samples, "rows": rows}
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

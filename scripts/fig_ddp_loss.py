@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import socket
 import statistics
 import subprocess
@@ -74,8 +75,7 @@ def parse(log: str, log_freq: int) -> list[dict]:
 
 def run(args, processes: int, seed: int) -> dict:
     out = Path(args.work) / f"procs{processes}__seed{seed}"
-    if out.exists():
-        subprocess.run(["rm", "-rf", str(out)], check=True)
+    shutil.rmtree(out, ignore_errors=True)
     cmd = command(args, processes, seed, out)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"}
     start = time.perf_counter()
@@ -91,32 +91,40 @@ def run(args, processes: int, seed: int) -> dict:
             "train_s": time.perf_counter() - start, "windows": parse(log, args.log_freq)}
 
 
-def distance(a: dict, b: dict, stage: int, key: str = "loss", log: bool = True) -> float:
-    """Median over the log windows of one stage of |log a - log b| (``log``; for positive losses, windows where
-    both are at least 10x the log's resolution) or of |a - b| (for metrics that go negative, as the planner's
-    likelihood loss), windows at the same steps."""
+def differences(a: dict, b: dict, stage: int, key: str = "loss", log: bool = True) -> list[float]:
+    """Per log window of one stage (windows at the same steps): |log a - log b| (``log``; for positive losses,
+    windows where both are at least 10x the log's resolution) or |a - b| (for metrics that go negative, as the
+    planner's likelihood loss)."""
     import math
 
     wb = {w["step"]: w for w in b["windows"]}
     pairs = [(w[key], wb[w["step"]][key]) for w in a["windows"]
              if w.get("stage") == stage and wb.get(w["step"], {}).get("stage") == stage and key in w]
     floor = 10 * RESOLUTION
-    d = [abs(math.log(x) - math.log(y)) if log else abs(x - y) for x, y in pairs
-         if not log or (x >= floor and y >= floor)]
+    return [abs(math.log(x) - math.log(y)) if log else abs(x - y) for x, y in pairs
+            if not log or (x >= floor and y >= floor)]
+
+
+def distance(a: dict, b: dict, stage: int, key: str = "loss", log: bool = True) -> float:
+    """The median of ``differences`` (nan when no window qualifies)."""
+    d = differences(a, b, stage, key, log)
     return statistics.median(d) if d else float("nan")
 
 
 def report(runs: dict[tuple[int, int], dict]) -> None:
     seeds = sorted({s for _, s in runs})
     for stage, key, log in KEYS:
-        same = [distance(runs[(2, s)], runs[(1, s)], stage, key, log) for s in seeds
+        same = [differences(runs[(2, s)], runs[(1, s)], stage, key, log) for s in seeds
                 if (1, s) in runs and (2, s) in runs]
-        noise = [distance(runs[(1, a)], runs[(1, b)], stage, key, log) for i, a in enumerate(seeds)
+        noise = [differences(runs[(1, a)], runs[(1, b)], stage, key, log) for i, a in enumerate(seeds)
                  for b in seeds[i + 1:] if (1, a) in runs and (1, b) in runs]
+
+        def show(ds: list[list[float]]) -> str:
+            return ", ".join(f"{statistics.median(d):.3f} ({len(d)} windows)" if d else "-" for d in ds) or "-"
+
         what = "|log ratio|" if log else "|difference|"
-        print(f"stage {stage} {key:<15} median {what}: 2 vs 1 process (same seed) "
-              f"{', '.join(f'{d:.3f}' for d in same) or '-'}; 1 process, seed vs seed "
-              f"{', '.join(f'{d:.3f}' for d in noise) or '-'}")
+        print(f"stage {stage} {key:<15} median {what}: 2 vs 1 process (same seed) {show(same)}; "
+              f"1 process, seed vs seed {show(noise)}")
     for (procs, seed), r in sorted(runs.items()):
         rate = statistics.median(w["smp_s"] for w in r["windows"][1:]) if len(r["windows"]) > 1 else float("nan")
         print(f"{procs} process(es), seed {seed}: {r['train_s']:.0f} s, median {rate:.0f} samples/s")

@@ -135,7 +135,8 @@ def test_ddp_distance_of_losses_that_go_negative_is_their_absolute_difference():
 def test_ddp_log_ratios_skip_values_the_log_rounds_away():
     import fig_ddp_loss as ddp
 
-    windows = [{"step": 10 * (i + 1), "stage": 2.0, "td_loss": v} for i, v in enumerate([0.05, 0.002, 0.001])]
-    other = [{**w, "td_loss": {0.05: 0.1, 0.002: 0.001, 0.001: 0.004}[w["td_loss"]]} for w in windows]
-    # only the first window is above 10x the log's 3-decimal resolution: |log(0.05 / 0.1)|
+    windows = [{"step": 10 * (i + 1), "stage": 2.0, "td_loss": v} for i, v in enumerate([0.05, 0.002, 0.02])]
+    other = [{**w, "td_loss": {0.05: 0.1, 0.002: 0.001, 0.02: 0.004}[w["td_loss"]]} for w in windows]
+    # only the first window has both values above 10x the log's 3-decimal resolution: |log(0.05 / 0.1)|
     assert ddp.distance({"windows": windows}, {"windows": other}, 2, "td_loss") == pytest.approx(0.6931, abs=1e-4)
+    assert len(ddp.differences({"windows": windows}, {"windows": other}, 2, "td_loss")) == 1

@@ -232,9 +232,14 @@ def test_training_noise_is_a_function_of_seed_step_and_rank(monkeypatch):
 
     policy = GralpPolicy(small_config())
     policy.train_step.fill_(5)
+    assert modeling._process_rank() == 0  # no process group here
 
     def draws(rank: int) -> torch.Tensor:
-        monkeypatch.setattr(modeling, "_process_rank", lambda: rank)
+        # as inside a torch.distributed process group (accelerate's DDP) of which this process is `rank`
+        monkeypatch.setattr(torch.distributed, "is_available", lambda: True)
+        monkeypatch.setattr(torch.distributed, "is_initialized", lambda: True)
+        monkeypatch.setattr(torch.distributed, "get_rank", lambda group=None: rank)
+        assert modeling._process_rank() == rank
         with policy._step_rng():
             return torch.randn(4)
 

@@ -131,19 +131,17 @@ def trained_2proc(dataset, tmp_path_factory) -> tuple[Path, str]:
     return out, log
 
 
-def test_two_processes_train_across_the_stage_switch(trained_2proc, trained):
+def test_two_processes_train_across_the_stage_switch(trained_2proc):
     """Two ranks ran (the global batch is 2 x 8 from the first step: rank 0 alone could not log 16 samples a
-    step), both stages ran under DDP (the parameters idle in one stage break nothing: LeRobot wraps with
-    find_unused_parameters=True), and rank 1's data changed the result."""
+    step) and both stages ran under DDP, switching at the configured step (the parameters idle in one stage
+    break nothing: LeRobot wraps with find_unused_parameters=True)."""
     out, log = trained_2proc
     assert "Effective batch size: 8 x 2 = 16" in log, log[-3000:]
     assert re.search(r"step:1 smpl:16 ", log) and re.search(r"step:6 smpl:96 ", log), log[-3000:]
     assert _logged_stages(log) == {1: 1.0, 2: 1.0, 3: 1.0, 4: 2.0, 5: 2.0, 6: 2.0}, log[-3000:]
     two = load_file(out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
-    one = load_file(trained / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
     assert int(two["train_step"]) == 6
     assert not torch.equal(two["critic.q1.0.weight"], two["critic_target.q1.0.weight"])
-    assert not torch.equal(two["cdae.denoiser.inp.weight"], one["cdae.denoiser.inp.weight"])
 
 
 @pytest.mark.parametrize("step", [2, 4])

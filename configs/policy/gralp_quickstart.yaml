@@ -2,9 +2,10 @@
 #   lerobot-train --config_path=configs/policy/gralp_quickstart.yaml \
 #       --dataset.repo_id=local/lift-scripted --dataset.root=DATA --output_dir=OUT
 # Command-line flags override any value here; --steps must be stage1_steps + stage2_steps.
-# On 2 CPU cores LeRobotDataset loading is the bottleneck (~10 ms per 25-frame window and sample): two loader
-# workers with one torch thread per process (OMP_NUM_THREADS=1, set by the quickstart) give ~3 steps/s. The
-# planner context is 2 chunks (a 25-frame window); configs/policy/gralp_robosuite.yaml is the paper-sized run.
+# On 2 CPU cores LeRobotDataset loading is the bottleneck (~14 ms per sample for this 17-frame window): two loader
+# workers with one torch thread per process (OMP_NUM_THREADS=1, set by the quickstart) give ~2 steps/s
+# (docs/RESULTS.md, "Training throughput"). The planner context is 2 chunks; configs/policy/gralp_robosuite.yaml
+# is the paper-sized run.
 policy:
   type: gralp
   device: cpu
