@@ -63,7 +63,8 @@ POLICIES: dict[str, list[str]] = {
     "diffusion": ["--policy.type=diffusion"],
     "diffusion cpu-sized": list(METHODS["diffusion"].flags),
 }
-LOG_LINE = re.compile(r"step:\S+ .*?updt_s:([0-9.]+) data_s:([0-9.]+) smp/s:([0-9.]+)(.*)")  # steps print as 1K
+#: a training log line of lerobot-train: step, samples, episodes, epochs (printed rounded, as 1K), then metrics
+LOG_LINE = re.compile(r"step:\S+ smpl:\S+ ep:\S+ epch:\S+ (.*)")
 PARAMS = re.compile(r"num_learnable_params=(\d+)")
 
 
@@ -90,13 +91,17 @@ class PeakMemory:
         return self.peak
 
 
+def log_windows(log: str) -> list[dict[str, float]]:
+    """Every log window of a lerobot-train log: its metrics by name (loss, grdn, lr, updt_s, data_s, smp/s as
+    ``smp_s``, and the policy's own, as GRALP's ``stage``)."""
+    return [{name.replace("/", "_"): float(value) for name, value in re.findall(r"([\w/]+):(\S+)", m[1])}
+            for m in LOG_LINE.finditer(log)]
+
+
 def parse_log(log: str) -> tuple[list[dict], int | None]:
-    """The log windows of a lerobot-train log (updt_s, data_s, smp/s, GRALP's stage) and its parameters."""
-    windows = []
-    for m in LOG_LINE.finditer(log):
-        stage = re.search(r"stage:([0-9.]+)", m[4])
-        windows.append({"updt_s": float(m[1]), "data_s": float(m[2]), "smp_s": float(m[3]),
-                        "stage": float(stage[1]) if stage else None})
+    """The log windows of a lerobot-train log (updt_s, data_s, smp/s, GRALP's stage or None) and its
+    parameters."""
+    windows = [{"stage": None, **w} for w in log_windows(log)]
     params = PARAMS.search(log)
     return windows, int(params[1]) if params else None
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import shutil
 import socket
 import statistics
@@ -34,9 +33,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmark_training import log_windows  # noqa: E402
 from sweep import git_commit  # noqa: E402
 
-LINE = re.compile(r"step:\S+ smpl:\S+ .*?loss:([-0-9.]+) .*?smp/s:([0-9.]+)(.*)")
 #: (stage, logged metric, compared on a log scale): stage 2's total and planner losses go negative (the AWR-
 #: weighted negative log-likelihood of a sharpening Gaussian)
 KEYS = [(1, "loss", True), (1, "diffusion_loss", True), (1, "kl", True),
@@ -66,11 +65,7 @@ def command(args, processes: int, seed: int, out: Path) -> list[str]:
 def parse(log: str, log_freq: int) -> list[dict]:
     """Every log window of a fresh lerobot-train run's log: its last step (the log prints steps rounded, as
     1K, so they are counted), loss, smp/s and GRALP's per-stage metrics."""
-    windows = []
-    for i, m in enumerate(LINE.finditer(log)):
-        metrics = {k: float(v) for k, v in re.findall(r"(\w+):([-0-9.]+)", m[3])}
-        windows.append({"step": (i + 1) * log_freq, "loss": float(m[1]), "smp_s": float(m[2]), **metrics})
-    return windows
+    return [{"step": (i + 1) * log_freq, **w} for i, w in enumerate(log_windows(log))]
 
 
 def run(args, processes: int, seed: int) -> dict:
