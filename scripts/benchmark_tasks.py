@@ -47,12 +47,13 @@ class Data:
     """A benchmark dataset: how it is made (``gralp-collect`` arguments, or parts merged / filtered)."""
 
     task: str
-    collect: tuple[str, ...] = ()  # gralp-collect robosuite arguments (besides --root / --repo-id)
+    collect: tuple[str, ...] = ()  # gralp-collect arguments (besides --root / --repo-id), after the collector
     merge: tuple[str, ...] = ()  # names of datasets merged into this one
     successes_of: str = ""  # the successful episodes of this dataset
     #: (dataset, floor): that dataset with the std (and half the min-max range) of its state features floored in
     #: meta/stats.json, which is what LeRobot's normalizers read: GRALP's state_std_floor for every method
     stats_floor_of: tuple[str, float] | None = None
+    collector: str = "robosuite"  # gralp-collect's source: robosuite | pointmaze
 
     def repo_id(self, name: str) -> str:
         return f"local/{name}"
@@ -77,6 +78,16 @@ DATASETS: dict[str, Data] = {
     "can-clean-floor": Data("PickPlaceCan", stats_floor_of=("can-clean", 0.01)),
     "lift-varied": Data("Lift", ("--task", "Lift", "--episodes", "50", "--varied", "--seed", "0")),
     "can-varied": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--varied", "--seed", "0")),
+    # the stitching test (docs/RESULTS.md "Stitching"): random goal cells at most 4 moves apart, 100 x 1000 steps
+    "maze-medium": Data("PointMazeMedium", ("--maze", "medium", "--episodes", "100", "--steps-per-episode", "1000",
+                                            "--seed", "0"), collector="pointmaze"),
+}
+
+#: lerobot-eval's env flags per task
+EVAL_ENV: dict[str, tuple[str, ...]] = {
+    "Lift": ("--env.type=robosuite", "--env.task=Lift"),
+    "PickPlaceCan": ("--env.type=robosuite", "--env.task=PickPlaceCan"),
+    "PointMazeMedium": ("--env.type=pointmaze", "--env.maze=medium"),
 }
 
 
@@ -99,7 +110,7 @@ class Method:
 
 #: GRALP with its defaults (the quickstart preset), half the steps per stage; stage-2 checkpoints are the candidates
 GRALP = Method(("--config_path=configs/policy/gralp_quickstart.yaml", "--policy.stage1_steps={half}",
-                "--policy.stage2_steps={rest}"), {"Lift": 3000, "PickPlaceCan": 5000},
+                "--policy.stage2_steps={rest}"), {"Lift": 3000, "PickPlaceCan": 5000, "PointMazeMedium": 4000},
                checkpoints=8, candidates_from=0.5)
 
 #: CPU-sized LeRobot baselines (their defaults are sized for a GPU: ACT 100-step chunks; diffusion 249M parameters
@@ -109,14 +120,18 @@ METHODS: dict[str, Method] = {
     "gralp": GRALP,
     # GRALP as it was before state_std_floor (plain standardization): the benchmark's first GRALP row
     "gralp_floor0": replace(GRALP, flags=(*GRALP.flags, "--policy.state_std_floor=0")),
+    # Table 2's ablations (docs/method.md "Table 2 ablations")
+    "gralp_no_cql": replace(GRALP, flags=(*GRALP.flags, "--policy.use_cql=false")),
+    "gralp_critic_ignore": replace(GRALP, flags=(*GRALP.flags, "--policy.use_cem=false")),
+    "gralp_h1": replace(GRALP, flags=(*GRALP.flags, "--policy.horizon=1")),
     "act": Method(("--policy.type=act", "--policy.chunk_size=20", "--policy.n_action_steps=10",
                    "--policy.dim_model=256", "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2",
                    "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4"),
-                  {"Lift": 2000, "PickPlaceCan": 3200}),
+                  {"Lift": 2000, "PickPlaceCan": 3200, "PointMazeMedium": 2700}),
     "diffusion": Method(("--policy.type=diffusion", "--policy.horizon=16", "--policy.n_action_steps=8",
                          "--policy.down_dims=[64,128,256]", "--policy.noise_scheduler_type=DDIM",
                          "--policy.num_inference_steps=10"),
-                        {"Lift": 3000, "PickPlaceCan": 5000}),
+                        {"Lift": 3000, "PickPlaceCan": 5000, "PointMazeMedium": 4000}),
 }
 
 ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1",
@@ -149,7 +164,7 @@ def build_data(args, name: str) -> Path:
     if (root / "meta" / "info.json").exists():
         return root
     if spec.collect:
-        sh([str(BIN / "gralp-collect"), "robosuite", *spec.collect, "--root", str(root), "--repo-id",
+        sh([str(BIN / "gralp-collect"), spec.collector, *spec.collect, "--root", str(root), "--repo-id",
             spec.repo_id(name)])
     elif spec.merge:
         parts = [build_data(args, p) for p in spec.merge]
@@ -230,7 +245,7 @@ def evaluate(args, ckpt: Path, task: str, first_seed: int, episodes: int, out: P
             shutil.rmtree(out)
         out.mkdir(parents=True)  # lerobot-eval makes it only when it writes videos
         cli = [str(BIN / "lerobot-eval")] if videos else [sys.executable, "-c", LEROBOT_EVAL_NO_VIDEO]
-        seconds = sh([*cli, f"--policy.path={ckpt}", "--env.type=robosuite", f"--env.task={task}",
+        seconds = sh([*cli, f"--policy.path={ckpt}", *EVAL_ENV[task],
                       f"--eval.n_episodes={episodes}", f"--eval.batch_size={args.eval_batch}",
                       "--eval.use_async_envs=false", f"--seed={first_seed}", f"--output_dir={out}"],
                      log=out.parent / f"{out.name}.log")

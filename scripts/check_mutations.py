@@ -53,6 +53,14 @@ MISH = f"{METHOD}::test_mish_is_mish_in_training_and_on_large_inputs_when_acting
 TRACED_ACTS_AS_EAGER = "tests/test_traced.py::test_traced_acting_gives_the_eager_actions"
 TRACES_FOLLOW = "tests/test_traced.py::test_traces_follow_new_weights_and_acting_settings"
 ZFORCE_IGNORES_PADDED_STEPS = f"{METHOD}::test_zforce_ignores_padded_steps"
+MAZE = "tests/test_pointmaze.py"
+DICT_OBSERVATION_RULE = f"{MAZE}::test_dict_observation_rule"
+GOAL_RADIUS = f"{MAZE}::test_goal_radius_is_half_a_cell_by_hand"
+COLLECTOR_SEGMENTS = f"{MAZE}::test_collector_frames_reward_and_segments"
+MINARI_ROUND_TRIP = f"{MAZE}::test_minari_round_trip_is_the_collected_data_frame_for_frame"
+WAYPOINT_CONTROLLER = f"{MAZE}::test_waypoint_controller_by_hand"
+UMAZE_BY_HAND = f"{MAZE}::test_umaze_distances_path_and_starts_by_hand"
+STITCHING_CHECK = f"{MAZE}::test_stitching_check_by_hand"
 
 
 @dataclass(frozen=True)
@@ -185,6 +193,25 @@ MUTATIONS = [
     Mutation("rtg_token_not_v_when_acting", "lerobot_gralp/modeling_gralp.py",
              'ctx["rtg"][:, -1] = self.critic.v(state)', 'ctx["rtg"][:, -1] = 0.0',
              (RTG_TOKEN,)),
+    # the stitching test's data and env (tests/test_pointmaze.py)
+    Mutation("goal_keys_swapped", "lerobot_gralp/data/layout.py",
+             "rest = [k for k in GOAL_KEYS if k in keys]", "rest = [k for k in reversed(GOAL_KEYS) if k in keys]",
+             (DICT_OBSERVATION_RULE,)),
+    Mutation("goal_radius_045", "lerobot_gralp/envs/pointmaze_env.py", "GOAL_RADIUS = 0.5", "GOAL_RADIUS = 0.45",
+             (GOAL_RADIUS,)),
+    Mutation("collector_segments_too_long", "lerobot_gralp/data/pointmaze.py",
+             "if 1 <= d <= self.max_segment)", "if 1 <= d <= self.max_segment + 3)", (COLLECTOR_SEGMENTS,)),
+    Mutation("minari_reset_info_kept", "lerobot_gralp/data/minari.py",
+             "success = success[1:] if len(success) == n + 1 else success",
+             "success = success[:-1] if len(success) == n + 1 else success", (MINARI_ROUND_TRIP,)),
+    Mutation("waypoint_damping_sign", "lerobot_gralp/envs/maze.py",
+             "self.kp * (target - position) - self.kd * velocity", "self.kp * (target - position) + self.kd * velocity",
+             (WAYPOINT_CONTROLLER,)),
+    Mutation("evaluation_starts_at_the_segment_length", "lerobot_gralp/envs/maze.py",
+             "if d > limit)", "if d >= limit)", (UMAZE_BY_HAND,)),
+    Mutation("stitching_check_by_segment_ends", "lerobot_gralp/data/pointmaze.py",
+             "reach, length = max(reach, *farthest), max(length, *to_end)",
+             "reach, length = max(reach, *to_end), max(length, *to_end)", (STITCHING_CHECK,)),
 ]
 
 COPIED = ("lerobot_gralp", "lerobot_policy_gralp", "tests", "pyproject.toml")

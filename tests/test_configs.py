@@ -16,11 +16,13 @@ import lerobot_policy_gralp  # noqa: F401  (what lerobot's plugin discovery impo
 from lerobot_gralp.configuration_gralp import GralpConfig
 from lerobot_gralp.envs.adroit import AdroitEnvConfig
 from lerobot_gralp.envs.kitchen import KitchenEnvConfig
+from lerobot_gralp.envs.pointmaze import PointMazeEnvConfig
 from lerobot_gralp.envs.robosuite import RobosuiteEnvConfig
 
 POLICY_YAMLS = sorted((REPO_ROOT / "configs" / "policy").glob("*.yaml"))
 ENV_YAMLS = sorted((REPO_ROOT / "configs" / "env").glob("*.yaml"))
-ENV_CLASSES = {"adroit": AdroitEnvConfig, "kitchen": KitchenEnvConfig, "robosuite": RobosuiteEnvConfig}
+ENV_CLASSES = {"adroit": AdroitEnvConfig, "kitchen": KitchenEnvConfig, "pointmaze": PointMazeEnvConfig,
+               "robosuite": RobosuiteEnvConfig}
 
 
 def _ids(paths: list[Path]) -> list[str]:
@@ -56,8 +58,8 @@ def _assert_written_values_parsed(written: dict, parsed, where: str) -> None:
 
 def test_every_preset_is_found():
     assert {p.name for p in POLICY_YAMLS} >= {"gralp_d4rl.yaml", "gralp_quickstart.yaml", "gralp_robosuite.yaml"}
-    assert {p.name for p in ENV_YAMLS} >= {"adroit_pen.yaml", "kitchen.yaml", "robosuite_can.yaml",
-                                          "robosuite_lift.yaml"}
+    assert {p.name for p in ENV_YAMLS} >= {"adroit_pen.yaml", "kitchen.yaml", "pointmaze_medium.yaml",
+                                          "robosuite_can.yaml", "robosuite_lift.yaml"}
 
 
 @pytest.mark.parametrize("path", POLICY_YAMLS, ids=_ids(POLICY_YAMLS))

@@ -346,8 +346,10 @@ def test_minari_env_inference():
     assert minari_conv.infer_env("FrankaKitchen-v1", "D4RL/kitchen/mixed-v2") == ("kitchen", 1)
     assert minari_conv.infer_env(None, "D4RL/door/expert-v2") == ("door", None)
     assert minari_conv.infer_env(None, "pen-human-v1") == ("pen", None)
-    with pytest.raises(DataError, match="cannot tell which env"):
-        minari_conv.infer_env("HalfCheetah-v5", "mujoco/halfcheetah/expert-v0")
+    assert minari_conv.infer_env("HalfCheetah-v5", "mujoco/halfcheetah/expert-v0") == ("generic", None)
+    assert minari_conv.infer_env("PointMaze_MediumDense-v3", None) == ("pointmaze", 3)
+    assert minari_conv.infer_env("gralp/PointMaze_Large-v0", None) == ("pointmaze", 0)
+    assert minari_conv.infer_env(None, "D4RL/pointmaze/umaze-v2") == ("pointmaze", None)
     with pytest.raises(DataError, match="sparse-reward"):
         minari_conv.infer_env("AdroitHandPenSparse-v1", None)
     convention = minari_conv.source_reward_convention
@@ -393,12 +395,10 @@ def test_minari_kitchen_removing_completed_tasks_takes_done_from_terminations(fx
 
 
 def test_minari_env_override_skips_inference(fx, tmp_path):
-    """--env wins over an env spec the inference cannot read (it used to raise before --env was looked at)."""
+    """--env wins over an env spec read otherwise (--env used to be looked at only after the inference raised)."""
     d = _copy_minari(fx, tmp_path, "pen")
-    _set_minari_metadata(d, dataset_id="gralp-test/maze/random-v0", env_spec=json.loads(
-        (d / "data" / "metadata.json").read_text())["env_spec"].replace("AdroitHandPen-v1", "PointMaze_UMaze-v3"))
-    with pytest.raises(DataError, match="cannot tell which env"):
-        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "x")
+    _set_minari_metadata(d, dataset_id="gralp-test/arm/random-v0", env_spec=json.loads(
+        (d / "data" / "metadata.json").read_text())["env_spec"].replace("AdroitHandPen-v1", "SomeLab/Arm-v0"))
     minari_conv.convert(d, repo_id="local/x", root=tmp_path / "x", env="pen")
     assert read_gralp_meta(tmp_path / "x")["env"] == "pen"
 
@@ -500,16 +500,25 @@ def _copy_minari(fx, tmp_path, env) -> Path:
     return dst
 
 
-def test_minari_unknown_env(fx, tmp_path):
+def test_minari_unknown_env_is_converted_generically(fx, tmp_path):
+    """An env the converter has no layout for: a Box observation becomes observation.state, rewards and success
+    are kept, the keys are recorded, and the fps is the env's render_fps (HalfCheetah-v5: 20) or --fps."""
     d = _copy_minari(fx, tmp_path, "pen")
-    meta_path = d / "data" / "metadata.json"
-    meta = json.loads(meta_path.read_text())
-    meta["env_spec"] = meta["env_spec"].replace("AdroitHandPen-v1", "HalfCheetah-v5")
-    meta["dataset_id"] = "mujoco/halfcheetah/random-v0"
-    meta_path.write_text(json.dumps(meta))
-    with pytest.raises(DataError, match="cannot tell which env") as info:
-        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out")
-    assert "metadata.json" in str(info.value)
+    spec = json.loads(json.loads((d / "data" / "metadata.json").read_text())["env_spec"])
+    spec.update(id="HalfCheetah-v5", entry_point="gymnasium.envs.mujoco.half_cheetah_v5:HalfCheetahEnv", kwargs={})
+    _set_minari_metadata(d, env_spec=json.dumps(spec), dataset_id="mujoco/halfcheetah/random-v0")
+    minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out")
+    ds, src = load(tmp_path / "out", "local/x"), _minari_episodes(minari_dir(fx, "pen"))
+    np.testing.assert_array_equal(column(ds, "observation.state"),
+                                  np.concatenate([e.observations[:-1] for e in src]).astype(np.float32))
+    np.testing.assert_array_equal(column(ds, "next.reward"),
+                                  np.concatenate([e.rewards for e in src]).astype(np.float32))
+    np.testing.assert_array_equal(column(ds, "next.success"), np.concatenate([e.infos["success"][1:] for e in src]))
+    got = read_gralp_meta(tmp_path / "out")
+    assert (ds.fps, got["env"], got["observation_keys"]["observation.state"]) == (20, "generic", [[None, [45]]])
+    assert got["fps_from"] == "render_fps of HalfCheetah-v5"
+    minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out25", fps=25)
+    assert load(tmp_path / "out25", "local/x").fps == 25
 
 
 def _edit_minari_episode(d: Path, episode: int, key: str, fn) -> None:

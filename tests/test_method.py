@@ -2,7 +2,8 @@
 
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
-change again in a scratch copy of the repository and checks that its tests fail (37 of 37 caught).
+change again in a scratch copy of the repository and checks that its tests fail (44 of 44 caught; the last
+seven are the stitching test's data and env, in ``tests/test_pointmaze.py``).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
@@ -75,6 +76,18 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_rtg_token_is_the_target_in_training_and_v_when_acting``
 - ``rtg_token_not_v_when_acting``, ``use_rtg=true``: the acting RTG token is not V(s):
   ``test_rtg_token_is_the_target_in_training_and_v_when_acting``
+- ``goal_keys_swapped``, the Dict rule puts ``desired_goal`` before ``achieved_goal``: ``test_dict_observation_rule``
+- ``goal_radius_045``, PointMaze's goal radius 0.45 (gymnasium-robotics') instead of maze2d's 0.5:
+  ``test_goal_radius_is_half_a_cell_by_hand``
+- ``collector_segments_too_long``, new goal cells up to 3 moves farther than ``--max-segment``:
+  ``test_collector_frames_reward_and_segments``
+- ``minari_reset_info_kept``, the Minari reset's success flag taken as the first step's:
+  ``test_minari_round_trip_is_the_collected_data_frame_for_frame``
+- ``waypoint_damping_sign``, the PD controller's damping term added: ``test_waypoint_controller_by_hand``
+- ``evaluation_starts_at_the_segment_length``, evaluation starts as near the goal as the longest segment:
+  ``test_umaze_distances_path_and_starts_by_hand``
+- ``stitching_check_by_segment_ends``, the check measures where segments end, not how far they reach:
+  ``test_stitching_check_by_hand``
 """
 
 from __future__ import annotations

@@ -33,6 +33,16 @@ Suites:
   ``observation.environment_state`` = object qpos (21). The D4RL goal block is dropped: it is the same
   constant for every frame of a D4RL kitchen dataset (the fixed four-task goal), so it carries no
   information a policy could use, and the live env does not expose it in that form.
+* **PointMaze** (gymnasium-robotics ``PointMaze_*-v3`` and the ``pointmaze`` eval env): the Dict-observation rule
+  below, which gives ``observation.state`` = ``observation`` (x, y, vx, vy) and
+  ``observation.environment_state`` = ``achieved_goal`` (x, y) + ``desired_goal`` (the goal's x, y); action = the
+  force (2,).
+* **Any other Minari dataset** (``gralp-convert minari``, Box or Dict-of-Box spaces): a Box observation is
+  ``observation.state``. A Dict observation is flattened by :func:`dict_observation_keys`, gymnasium-robotics'
+  GoalEnv convention: ``observation.state`` = the ``observation`` entry (the agent's own state), and
+  ``observation.environment_state`` = ``achieved_goal``, then ``desired_goal``, then every other entry in
+  alphabetical order; without an ``observation`` entry, every entry in alphabetical order is
+  ``observation.state``. Each entry is flattened (C order) before it is concatenated.
 """
 
 from __future__ import annotations
@@ -153,6 +163,45 @@ def kitchen_from_gymnasium(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------------------------
+# Dict observations (PointMaze, any Minari dataset)
+# ----------------------------------------------------------------------------------------------
+GOAL_KEYS: tuple[str, ...] = ("achieved_goal", "desired_goal")
+POINTMAZE_ACTION_DIM = 2
+
+
+def dict_observation_keys(keys) -> tuple[list[str], list[str]]:
+    """(keys of ``observation.state``, keys of ``observation.environment_state``), in concatenation order, of a
+    Dict observation with entries ``keys`` (the rule in the module docstring)."""
+    keys = list(keys)
+    if "observation" not in keys:
+        return sorted(keys), []
+    rest = [k for k in GOAL_KEYS if k in keys] + sorted(k for k in keys if k != "observation" and k not in GOAL_KEYS)
+    return ["observation"], rest
+
+
+def flatten_dict_observation(obs: Mapping[str, np.ndarray],
+                             batch_dims: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
+    """(state, environment_state or None) of a Dict observation; ``batch_dims`` leading dims are kept (1 for the
+    (T, ...) arrays of a recorded episode)."""
+    state_keys, env_keys = dict_observation_keys(obs)
+
+    def cat(keys):
+        parts = [np.asarray(obs[k], dtype=np.float32) for k in keys]
+        return np.concatenate([p.reshape(*p.shape[:batch_dims], -1) for p in parts], axis=-1)
+
+    return cat(state_keys), (cat(env_keys) if env_keys else None)
+
+
+def pointmaze_observation(obs: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(state (4,), environment_state (4,)) of one PointMaze observation dict."""
+    state, env_state = flatten_dict_observation(obs)
+    if state.shape != (4,) or env_state is None or env_state.shape != (4,):
+        raise ValueError(f"PointMaze observation must have observation (4,), achieved_goal (2,) and desired_goal (2,); "
+                         f"got { {k: np.shape(v) for k, v in obs.items()} }")
+    return state, env_state
+
+
+# ----------------------------------------------------------------------------------------------
 # LeRobot feature specs
 # ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
@@ -206,6 +255,10 @@ def adroit_layout(env: str) -> Layout:
     if env not in ADROIT_OBS_DIMS:
         raise ValueError(f"unknown Adroit env '{env}'; supported: {sorted(ADROIT_OBS_DIMS)}")
     return Layout(state_dim=ADROIT_OBS_DIMS[env], action_dim=ADROIT_ACTION_DIMS[env])
+
+
+def pointmaze_layout() -> Layout:
+    return Layout(state_dim=4, action_dim=POINTMAZE_ACTION_DIM, environment_state_dim=4)
 
 
 def kitchen_layout() -> Layout:

@@ -1,4 +1,4 @@
-"""``gralp-convert minari DATASET_DIR``: a local Minari dataset (Adroit or Kitchen) -> LeRobotDataset v3.
+"""``gralp-convert minari DATASET_DIR``: a local Minari dataset (Adroit, Kitchen, PointMaze, any) -> LeRobotDataset v3.
 
 Input: a Minari dataset already on disk, read with the ``minari`` package and never downloaded:
 ``DATASET_DIR`` is ``<root>/<namespace>/<env>/<name>-vN`` (the folder holding ``data/metadata.json`` and
@@ -7,7 +7,8 @@ folder is opened directly with ``minari.MinariDataset``.
 
 Env: ``--env`` when given, else inferred from the dataset's ``env_spec`` id
 (``AdroitHand{Pen,Door,Hammer,Relocate}-v1|v2`` -> pen / door / hammer / relocate, ``FrankaKitchen-v1`` ->
-kitchen), else from the dataset id (``D4RL/pen/human-v2``, ``pen-human-v1``). Anything else is a clear error.
+kitchen, ``PointMaze_{UMaze,Medium,Large}*-v3`` and the collector's ``gralp/PointMaze_*-v0`` -> pointmaze), else
+from the dataset id (``D4RL/pen/human-v2``, ``pen-human-v1``, ``D4RL/pointmaze/medium-v2``), else ``generic``.
 
 Mapping (:mod:`lerobot_gralp.data.layout`), episodes in the dataset's order, one LeRobot frame per step
 ``t`` = (observation ``t``, action ``t``, reward ``t``): Minari stores T+1 observations per episode; the
@@ -44,9 +45,20 @@ last (after the final step) has no action and is not a frame.
   exactly. Pen's and Kitchen's rewards already match D4RL's.
   Kitchen rewards are kept (Minari's kitchen datasets use the same Markovian subtask count as D4RL's).
 
+PointMaze and any other env (``generic``): spaces must be Box or Dict of Box. Observations follow the Dict rule of
+:mod:`lerobot_gralp.data.layout` (:func:`~lerobot_gralp.data.layout.dict_observation_keys`: ``observation`` ->
+``observation.state``; ``achieved_goal``, ``desired_goal``, then the other entries alphabetically ->
+``observation.environment_state``; a Box observation is ``observation.state``), and the keys with their shapes are
+recorded in ``meta/gralp.json`` (``observation_keys``). Rewards are kept as recorded; ``next.done`` is True on the
+last frame of an episode that *terminated* (Adroit's rule); ``next.success`` is ``infos["success"]`` (or
+``infos["is_success"]``) when recorded. PointMaze must have gymnasium-robotics' keys and shapes (``observation``
+4, ``achieved_goal`` 2, ``desired_goal`` 2; action 2): the layout of the ``pointmaze`` eval env; fps 100. A generic
+dataset's fps is ``--fps``, else the ``render_fps`` of its env (a MuJoCo env's control rate), when the env can be
+made here; else the command asks for ``--fps``.
+
 Errors (:class:`~lerobot_gralp.data.writer.DataError`, naming file, key and episode): not a Minari
 folder, unreadable metadata or hdf5, unknown env, ragged episode arrays, NaN / inf, empty episodes, wrong
-observation or action dimension, a sparse-reward dataset.
+observation or action dimension, a sparse-reward dataset, spaces other than Box / Dict of Box.
 """
 
 from __future__ import annotations
@@ -72,9 +84,11 @@ from ..envs.d4rl_specs import (
     order_kitchen_tasks,
     reference_metadata,
 )
+from ..envs.maze import task_text
 from .d4rl import kitchen_terminal
 from .layout import (
     ACTION,
+    POINTMAZE_ACTION_DIM,
     ADROIT_ACTION_DIMS,
     ADROIT_OBS_DIMS,
     KITCHEN_ACTION_DIM,
@@ -84,6 +98,8 @@ from .layout import (
     Layout,
     adroit_layout,
     adroit_state,
+    dict_observation_keys,
+    flatten_dict_observation,
     kitchen_from_gymnasium,
     kitchen_layout,
 )
@@ -93,6 +109,11 @@ log = logging.getLogger(__name__)
 
 _ADROIT_ID = re.compile(r"^AdroitHand(Pen|Door|Hammer|Relocate)(Sparse)?-v(\d+)$")
 _KITCHEN_ID = re.compile(r"^FrankaKitchen-v(\d+)$")
+_POINTMAZE_ID = re.compile(r"^(?:gralp/)?PointMaze_(UMaze|Medium|Large)\w*-v(\d+)$")
+POINTMAZE, GENERIC = "pointmaze", "generic"
+#: every --env value: the D4RL envs (their D4RL layouts and reward conventions), pointmaze, and generic
+ENVS: tuple[str, ...] = (*D4RL_ENVS, POINTMAZE, GENERIC)
+POINTMAZE_FPS = 100
 SUCCESS_INFO = "success"
 #: source reward conventions --source-reward accepts
 REWARD_CONVENTIONS = ("auto", "d4rl", "gymnasium")
@@ -125,7 +146,8 @@ def load_dataset(data_dir: Path):
 
 
 def infer_env(env_spec_id: str | None, dataset_id: str | None, *, file=None) -> tuple[str, int | None]:
-    """(env, gymnasium env version or None) from a Minari env_spec id, else from the dataset id."""
+    """(env, gymnasium env version or None) from a Minari env_spec id, else from the dataset id, else
+    (``generic``, None)."""
     if env_spec_id:
         m = _ADROIT_ID.match(env_spec_id)
         if m:
@@ -138,15 +160,14 @@ def infer_env(env_spec_id: str | None, dataset_id: str | None, *, file=None) -> 
         m = _KITCHEN_ID.match(env_spec_id)
         if m:
             return KITCHEN, int(m.group(1))
+        m = _POINTMAZE_ID.match(env_spec_id)
+        if m:
+            return POINTMAZE, int(m.group(2))
     if dataset_id:
         for token in re.split(r"[/\-]", dataset_id):
-            if token in D4RL_ENVS:
+            if token in (*D4RL_ENVS, POINTMAZE):
                 return token, None
-    raise DataError(
-        f"cannot tell which env this dataset is for (env_spec id {env_spec_id!r}, dataset id {dataset_id!r}); "
-        f"supported: {', '.join(D4RL_ENVS)} (pass --env to set it)",
-        file=file, key="env_spec",
-    )
+    return GENERIC, None
 
 
 def check_dense_reward(spec, *, file=None) -> None:
@@ -383,6 +404,7 @@ def convert(
     env: str | None = None,
     source_reward: str = "auto",
     kitchen_tasks: tuple[str, ...] | None = None,
+    fps: int | None = None,
     overwrite: bool = False,
 ) -> DatasetSummary:
     """Convert a local Minari dataset to a LeRobotDataset at ``root`` (atomically)."""
@@ -395,15 +417,12 @@ def convert(
     check_dense_reward(dataset.env_spec, file=meta_file)
     if env is None:
         env, version = infer_env(spec_id, dataset.id, file=meta_file)
-    elif env not in D4RL_ENVS:
-        raise DataError(f"unknown env '{env}'; supported: {', '.join(D4RL_ENVS)}", file=data_dir)
+    elif env not in ENVS:
+        raise DataError(f"unknown env '{env}'; supported: {', '.join(ENVS)}", file=data_dir)
     else:
         version = env_spec_version(spec_id)
-        try:
-            inferred = infer_env(spec_id, None, file=meta_file)[0]  # from the env spec only: the id can be anything
-        except DataError:
-            inferred = None
-        if inferred is not None and inferred != env:
+        inferred = infer_env(spec_id, None, file=meta_file)[0]  # from the env spec only: the id can be anything
+        if env != GENERIC and inferred not in (GENERIC, env):
             raise DataError(f"--env {env} disagrees with the dataset's env spec {spec_id!r} ({inferred})",
                             file=meta_file, key="env_spec")
     n_episodes = dataset.total_episodes
@@ -414,6 +433,9 @@ def convert(
     except (OSError, KeyError) as e:  # h5py: OSError on a truncated or corrupt file, KeyError on a missing array
         raise DataError(f"cannot read episodes (truncated or corrupt file?): {type(e).__name__}: {e}",
                         file=data_file) from e
+    if env in (POINTMAZE, GENERIC):
+        return _convert_dict_or_box(dataset, env, first, data_dir, repo_id=repo_id, root=root, fps=fps,
+                                    overwrite=overwrite)
     has_success = env in ADROIT_TASKS and SUCCESS_INFO in (first.infos or {})
     requirements = dataset.storage.metadata.get("requirements")
     convention, convention_from = source_reward_convention(
@@ -424,18 +446,6 @@ def convert(
     spec_kwargs = (dataset.env_spec.kwargs or {}) if dataset.env_spec is not None else {}
     markovian = not bool(spec_kwargs.get("remove_task_when_completed", True))  # FrankaKitchen-v1's default: True
     reader = _EpisodeReader(env, data_file, convention, has_success, task, tasks, markovian)
-
-    def episodes() -> Iterator[Episode]:
-        it = dataset.iterate_episodes()
-        while True:
-            try:
-                ep = next(it)
-            except StopIteration:
-                return
-            except (OSError, KeyError) as e:
-                raise DataError(f"cannot read an episode (truncated or corrupt file?): {type(e).__name__}: {e}",
-                                file=data_file) from e
-            yield reader.episode(ep)
 
     spec = d4rl_task(env)
     meta = {
@@ -464,7 +474,7 @@ def convert(
         log.info("%s: rewards of %s are gymnasium-robotics v1's (%s); converted to D4RL's convention",
                  data_dir, spec_id or env, convention_from)
     return write_lerobot_dataset(
-        episodes(),
+        _episodes(dataset, reader, data_file),
         repo_id=repo_id,
         root=root,
         fps=spec.fps,
@@ -478,10 +488,200 @@ def convert(
     )
 
 
+def _episodes(dataset, reader, data_file: Path) -> Iterator[Episode]:
+    """``reader.episode`` of every episode, in the dataset's order; unreadable data becomes a DataError."""
+    it = dataset.iterate_episodes()
+    while True:
+        try:
+            ep = next(it)
+        except StopIteration:
+            return
+        except (OSError, KeyError) as e:
+            raise DataError(f"cannot read an episode (truncated or corrupt file?): {type(e).__name__}: {e}",
+                            file=data_file) from e
+        yield reader.episode(ep)
+
+
+def _box_shape(space, *, file, key: str) -> tuple[int, ...]:
+    import gymnasium as gym
+
+    if not isinstance(space, gym.spaces.Box):
+        raise DataError(f"only Box spaces (or a Dict of Box observations) can be converted, got "
+                        f"{type(space).__name__} {space}", file=file, key=key)
+    return tuple(int(d) for d in space.shape)
+
+
+def observation_keys(space, *, file=None) -> dict[str, list]:
+    """``{"observation.state": [[key, shape], ...], "observation.environment_state": [...]}`` of a Box (key None)
+    or Dict-of-Box observation space, in concatenation order
+    (:func:`~lerobot_gralp.data.layout.dict_observation_keys`)."""
+    import gymnasium as gym
+
+    if not isinstance(space, gym.spaces.Dict):
+        return {OBS_STATE: [[None, list(_box_shape(space, file=file, key="observation_space"))]],
+                OBS_ENV_STATE: []}
+    shapes = {k: list(_box_shape(sub, file=file, key=f"observation_space/{k}")) for k, sub in space.spaces.items()}
+    state_keys, env_keys = dict_observation_keys(shapes)
+    return {OBS_STATE: [[k, shapes[k]] for k in state_keys], OBS_ENV_STATE: [[k, shapes[k]] for k in env_keys]}
+
+
+def _flat_dim(entries: list) -> int:
+    return int(sum(np.prod(shape, dtype=int) for _, shape in entries))
+
+
+class _DictOrBoxReader:
+    """Validates one episode of a Box / Dict-of-Box Minari dataset and maps it by the Dict rule."""
+
+    def __init__(self, keys: dict[str, list], action_shape: tuple[int, ...], data_file: Path, task: str,
+                 success_key: str | None):
+        self.keys, self.action_shape, self.file, self.task, self.success_key = (
+            keys, action_shape, data_file, task, success_key)
+
+    def _err(self, message: str, key: str, ep) -> DataError:
+        return DataError(message, file=self.file, key=key, episode=ep)
+
+    def _observations(self, ep, n: int) -> dict[str, np.ndarray]:
+        obs = ep.observations
+        entries = self.keys[OBS_STATE] + self.keys[OBS_ENV_STATE]
+        if entries[0][0] is None:
+            obs = {None: obs}
+        elif not isinstance(obs, dict):
+            raise self._err("observations must be a dict (the observation space is a Dict)", "observations", ep.id)
+        out = {}
+        for key, shape in entries:
+            name = "observations" if key is None else f"observations/{key}"
+            if key not in obs:
+                raise self._err("missing observation entry", name, ep.id)
+            arr = np.asarray(obs[key])
+            if arr.shape != (n + 1, *shape):
+                raise self._err(f"expected shape {(n + 1, *shape)} (T+1 observations for {n} steps), got {arr.shape}",
+                                name, ep.id)
+            bad = np.flatnonzero(~np.isfinite(arr.reshape(n + 1, -1).astype(np.float64)).all(axis=1))
+            if bad.size:
+                raise self._err(f"non-finite value (NaN/inf) at step {int(bad[0])}", name, ep.id)
+            out[key] = arr[:-1]  # the observation after the last step is not a frame
+        return out
+
+    def episode(self, ep) -> Episode:
+        rewards = np.asarray(ep.rewards, dtype=np.float64).reshape(-1)
+        n = len(rewards)
+        if n == 0:
+            raise self._err("empty episode (0 steps)", "rewards", ep.id)
+        obs = self._observations(ep, n)
+        actions = np.asarray(ep.actions)
+        terminations = np.asarray(ep.terminations).reshape(-1)
+        if actions.shape != (n, *self.action_shape):
+            raise self._err(f"expected shape {(n, *self.action_shape)}, got {actions.shape}", "actions", ep.id)
+        if len(terminations) != n:
+            raise self._err(f"ragged episode: {len(terminations)} rows, expected {n}", "terminations", ep.id)
+        for key, arr in (("actions", actions), ("rewards", rewards)):
+            bad = np.flatnonzero(~np.isfinite(np.asarray(arr, dtype=np.float64).reshape(n, -1)).all(axis=1))
+            if bad.size:
+                raise self._err(f"non-finite value (NaN/inf) at step {int(bad[0])}", key, ep.id)
+        if None in obs:
+            state, env_state = obs[None].reshape(n, -1).astype(np.float32), None
+        else:
+            state, env_state = flatten_dict_observation(obs, batch_dims=1)
+        frames = {OBS_STATE: state, ACTION: actions.reshape(n, -1).astype(np.float32)}
+        if env_state is not None:
+            frames[OBS_ENV_STATE] = env_state
+        success = None
+        if self.success_key is not None:
+            infos = ep.infos or {}
+            if self.success_key not in infos:
+                raise self._err(f"infos/{self.success_key} is missing here but present in the first episode",
+                                f"infos/{self.success_key}", ep.id)
+            success = np.asarray(infos[self.success_key]).reshape(-1)
+            success = success[1:] if len(success) == n + 1 else success  # Minari records the reset's info too
+            if len(success) != n:
+                raise self._err(f"ragged episode: {len(success)} flags for {n} steps", f"infos/{self.success_key}",
+                                ep.id)
+            success = success != 0
+        frames.update(reward_done_success(rewards, bool(terminations[-1]), success))
+        return Episode(frames=frames, task=self.task, source_id=ep.id)
+
+
+def _generic_fps(dataset, fps: int | None, *, file) -> tuple[int, str]:
+    """(fps, where it was read) of a generic dataset: ``--fps``, else its env's ``render_fps``."""
+    if fps is not None:
+        if fps < 1:
+            raise DataError(f"--fps must be >= 1, got {fps}", file=file)
+        return int(fps), "--fps"
+    spec_id = dataset.env_spec.id if dataset.env_spec is not None else None
+    try:
+        env = dataset.recover_environment()
+        rate = env.unwrapped.metadata.get("render_fps")
+        env.close()
+    except Exception as e:  # any env the dataset names may be missing here or fail to build: that is not our bug
+        rate, why = None, f"its env {spec_id!r} cannot be made here ({type(e).__name__}: {e})"
+    else:
+        why = f"its env {spec_id!r} has no render_fps"
+    if not rate:
+        raise DataError(f"cannot tell the dataset's control rate: {why}; pass --fps", file=file, key="env_spec")
+    return int(round(float(rate))), f"render_fps of {spec_id}"
+
+
+def _pointmaze_name(dataset) -> str | None:
+    """The maze (umaze / medium / large) of a PointMaze dataset, from its env spec (kwargs or id)."""
+    from ..envs.maze import MAZES
+
+    spec = dataset.env_spec
+    if spec is None:
+        return None
+    maze = (spec.kwargs or {}).get("maze")
+    if maze in MAZES:
+        return maze
+    m = _POINTMAZE_ID.match(spec.id or "")
+    return m.group(1).lower() if m else None
+
+
+def _convert_dict_or_box(dataset, env: str, first, data_dir: Path, *, repo_id: str, root, fps: int | None,
+                         overwrite: bool) -> DatasetSummary:
+    """PointMaze and generic datasets (the module docstring)."""
+    data_file, meta_file = data_dir / "main_data.hdf5", data_dir / "metadata.json"
+    keys = observation_keys(dataset.observation_space, file=meta_file)
+    action_shape = _box_shape(dataset.action_space, file=meta_file, key="action_space")
+    state_dim, env_dim = _flat_dim(keys[OBS_STATE]), _flat_dim(keys[OBS_ENV_STATE])
+    infos = first.infos or {}
+    success_key = next((k for k in (SUCCESS_INFO, "is_success") if k in infos), None)
+    spec_id = dataset.env_spec.id if dataset.env_spec is not None else None
+    meta = {"source_format": "minari", "source_dir": str(data_dir.parent.resolve()), "dataset_id": dataset.id,
+            "env_spec_id": spec_id, "minari_version": dataset.minari_version, "env": env,
+            "observation_keys": keys, "action_shape": list(action_shape), "reward_convention": "as recorded",
+            "done_rule": "True on the last frame of an episode that terminated (Minari terminations)",
+            "success_from": f"infos/{success_key}" if success_key else None}
+    if env == POINTMAZE:
+        want = {OBS_STATE: [["observation", [4]]],
+                OBS_ENV_STATE: [["achieved_goal", [2]], ["desired_goal", [2]]]}
+        if keys != want or action_shape != (POINTMAZE_ACTION_DIM,):
+            raise DataError(f"a PointMaze dataset must have gymnasium-robotics' spaces (observation (4,), "
+                            f"achieved_goal (2,), desired_goal (2,); action ({POINTMAZE_ACTION_DIM},)), got observation "
+                            f"keys {keys} and action {action_shape}; convert it with --env generic instead",
+                            file=meta_file, key="observation_space")
+        fps, fps_from = POINTMAZE_FPS, "PointMaze (MuJoCo timestep 0.01 s, frame_skip 1)"
+        maze = _pointmaze_name(dataset)
+        meta["maze"] = maze
+        task = task_text(maze) if maze else "reach the goal of the maze"
+    else:
+        fps, fps_from = _generic_fps(dataset, fps, file=meta_file)
+        task = dataset.id or spec_id or "minari dataset"
+    meta["fps_from"] = fps_from
+    layout = Layout(state_dim=state_dim, action_dim=int(np.prod(action_shape, dtype=int)),
+                    environment_state_dim=env_dim or None, has_success=success_key is not None)
+    reader = _DictOrBoxReader(keys, action_shape, data_file, task, success_key)
+    return write_lerobot_dataset(
+        _episodes(dataset, reader, data_file), repo_id=repo_id, root=root, fps=fps, layout=layout,
+        overwrite=overwrite, robot_type="point" if env == POINTMAZE else None, gralp_meta=meta, source=data_file,
+        total=dataset.total_episodes, desc=f"minari {env}")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset_dir", help="local Minari dataset folder (<name>-vN holding data/) or its data/")
-    parser.add_argument("--env", default=None,
-                        help=f"override the env inferred from the dataset ({'|'.join(D4RL_ENVS)})")
+    parser.add_argument("--env", default=None, choices=ENVS,
+                        help="override the env inferred from the dataset (generic: the Box / Dict-of-Box rule, "
+                             "rewards as recorded)")
+    parser.add_argument("--fps", type=int, default=None,
+                        help="frame rate of a generic dataset (default: its env's render_fps, when it can be made)")
     parser.add_argument("--source-reward", default="auto", choices=REWARD_CONVENTIONS,
                         help="reward convention of the dataset's Adroit door/hammer/relocate rewards: gymnasium "
                              "(gymnasium-robotics >= 1.2.1's flipped -v1 reward) or d4rl; auto reads it where "
@@ -493,4 +693,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> DatasetSummary:
     return convert(args.dataset_dir, repo_id=args.repo_id, root=args.root, env=args.env,
-                   source_reward=args.source_reward, kitchen_tasks=args.kitchen_tasks, overwrite=args.overwrite)
+                   source_reward=args.source_reward, kitchen_tasks=args.kitchen_tasks, fps=args.fps,
+                   overwrite=args.overwrite)
