@@ -64,15 +64,18 @@ class BC(nn.Module):
 
 
 def rollout(model: BC, task: str, first_seed: int, episodes: int) -> dict:
-    """Success per episode in ``RobosuiteGymEnv`` (lerobot-eval's env), episode i reset with ``first_seed + i``."""
+    """Success and length per episode in lerobot-eval's env for ``task``, episode i reset with ``first_seed + i``."""
 
     def act(batch: dict) -> np.ndarray:
         state = torch.cat([batch[k].float().reshape(1, -1) for k in STATE_KEYS], dim=1)
-        return model(state)[0].clamp(-1.0, 1.0).numpy()
+        with torch.no_grad():
+            return model(state)[0].clamp(-1.0, 1.0).numpy()
 
-    successes, _, seconds = roll_out(task, first_seed, episodes, act)
+    successes, lengths, seconds = roll_out(task, first_seed, episodes, act)
+    reached = [n for n, ok in zip(lengths, successes, strict=True) if ok]
     return {"successes": [int(s) for s in successes], "success": float(np.mean(successes)), "eval_s": seconds,
-            "seeds": [first_seed, first_seed + episodes - 1]}
+            "seeds": [first_seed, first_seed + episodes - 1], "episode_lengths": lengths,
+            "steps_to_goal": float(np.mean(reached)) if reached else None}
 
 
 def run(args, data: str, seed: int) -> None:
@@ -129,6 +132,8 @@ def run(args, data: str, seed: int) -> None:
            "eval_seeds": test["seeds"], "eval_s": test["eval_s"], "train_episodes": len(train_eps),
            "train_frames": len(obs), "normalize": args.normalize, "std_floor": args.std_floor, "hidden": 1024,
            "lr": args.lr, "batch_size": args.batch_size}
+    if test["steps_to_goal"] is not None or spec.task.startswith("PointMaze"):
+        row.update(steps_to_goal=test["steps_to_goal"], episode_lengths=test["episode_lengths"])
     record = {"command": "scripts/bc_baseline.py " + " ".join(sys.argv[1:]), "data": data,
               "repo_id": spec.repo_id(data), "task": spec.task, "git": git_commit(), "machine": machine(),
               "rows": [row]}

@@ -223,16 +223,25 @@ def failed_episodes(root: Path) -> list[int]:
 
 #: lerobot-eval itself (its ``main``: plugins, env, policy, processors, ``eval_policy_all``, eval_info.json), with
 #: the rendering of the first 10 episodes to mp4 turned off: that rendering triples the time of a RoboSuite
-#: evaluation on this CPU (measured: 45 s vs 15 s for 5 Lift episodes) and changes no success.
+#: evaluation on this CPU (measured: 45 s vs 15 s for 5 Lift episodes) and changes no success. It also writes
+#: each episode's length (steps to its end: to success, where the env terminates on success) beside
+#: eval_info.json as episode_lengths.json, read from the ``done`` flags of LeRobot's own ``rollout``.
 LEROBOT_EVAL_NO_VIDEO = """
-import sys
+import json, pathlib, sys
 import lerobot.scripts.lerobot_eval as le
-render = le.eval_policy_all
+render, roll, lengths = le.eval_policy_all, le.rollout, []
 def eval_policy_all(*args, **kwargs):
     return render(*args, **{**kwargs, "max_episodes_rendered": 0, "videos_dir": None})
-le.eval_policy_all = eval_policy_all
+def rollout(*args, **kwargs):
+    out = roll(*args, **kwargs)
+    done = out["done"].bool()
+    lengths.extend(int(d.int().argmax()) + 1 if d.any() else len(d) for d in done)
+    return out
+le.eval_policy_all, le.rollout = eval_policy_all, rollout
 sys.argv[0] = "lerobot-eval"
 le.main()
+out = next(a.split("=", 1)[1] for a in sys.argv if a.startswith("--output_dir="))
+pathlib.Path(out, "episode_lengths.json").write_text(json.dumps(lengths))
 """
 
 
@@ -253,8 +262,14 @@ def evaluate(args, ckpt: Path, task: str, first_seed: int, episodes: int, out: P
     info = json.loads(info_path.read_text())
     successes = [int(s) for s in info["per_task"][0]["metrics"]["successes"]]  # the one task's episodes
     seconds = float((out / "seconds").read_text()) if (out / "seconds").exists() else float("nan")
-    return {"successes": successes, "success": sum(successes) / len(successes), "eval_s": seconds,
-            "seeds": [first_seed, first_seed + episodes - 1]}
+    result = {"successes": successes, "success": sum(successes) / len(successes), "eval_s": seconds,
+              "seeds": [first_seed, first_seed + episodes - 1]}
+    lengths_path = out / "episode_lengths.json"
+    if lengths_path.exists():  # lerobot-eval's episodes in order, the batches' padding episodes dropped
+        lengths = json.loads(lengths_path.read_text())[: len(successes)]
+        reached = [n for n, ok in zip(lengths, successes, strict=True) if ok]
+        result.update(episode_lengths=lengths, steps_to_goal=sum(reached) / len(reached) if reached else None)
+    return result
 
 
 def machine() -> str:
@@ -322,6 +337,8 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
            "validation_success": validation[chosen]["success"],
            "success": test["success"], "successes": test["successes"], "eval_split": "test",
            "eval_seeds": test["seeds"], "eval_s": test["eval_s"]}
+    if "steps_to_goal" in test:
+        row.update(steps_to_goal=test["steps_to_goal"], episode_lengths=test["episode_lengths"])
     record = {"command": "scripts/benchmark_tasks.py " + " ".join(sys.argv[1:]), "data": data,
               "repo_id": spec.repo_id(data), "task": spec.task, "git": git_commit(), "machine": machine(),
               "train_command": " ".join(train_cmd[1:]), "rows": [row]}

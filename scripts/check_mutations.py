@@ -200,7 +200,7 @@ MUTATIONS = [
     Mutation("goal_radius_045", "lerobot_gralp/envs/pointmaze_env.py", "GOAL_RADIUS = 0.5", "GOAL_RADIUS = 0.45",
              (GOAL_RADIUS,)),
     Mutation("collector_segments_too_long", "lerobot_gralp/data/pointmaze.py",
-             "if 1 <= d <= self.max_segment)", "if 1 <= d <= self.max_segment + 3)", (COLLECTOR_SEGMENTS,)),
+             "if 1 <= d <= max_segment)", "if 1 <= d <= max_segment + 3)", (COLLECTOR_SEGMENTS,)),
     Mutation("minari_reset_info_kept", "lerobot_gralp/data/minari.py",
              "success = success[1:] if len(success) == n + 1 else success",
              "success = success[:-1] if len(success) == n + 1 else success", (MINARI_ROUND_TRIP,)),

@@ -35,7 +35,8 @@ import numpy as np
 DEFAULT_KEYS = ("success", "q_data_mean", "q_data_max", "mc_return_max", "q_bias_mean", "q_mc_spearman",
                 "q_offsupport_minus_data", "decode_mse_posterior", "decode_mse_shuffled")
 PERCENT = {"success", "validation_success"}
-WHOLE = {"mean_len", "train_s_stage1", "train_s_stage2", "eval_s", "train_s", "chosen_step"}  # steps and seconds
+#: steps and seconds
+WHOLE = {"mean_len", "train_s_stage1", "train_s_stage2", "eval_s", "train_s", "chosen_step", "steps_to_goal"}
 
 
 def load_rows(folders: list[str]) -> list[dict]:

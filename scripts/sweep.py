@@ -13,7 +13,8 @@ training seed (``--seeds``: model initialisation, data order and the per-step no
 * the dataset is split by episode with LeRobot's rule (``--eval-split``, as ``lerobot-train
   --dataset.eval_split``): training windows come from the training episodes only, and the health report of
   ``gralp-diagnose`` (``lerobot_gralp.diagnostics.health_report``) is computed on the held-out episodes;
-* with ``--eval-episodes > 0`` each model is rolled out in ``RobosuiteGymEnv``: ``--split validation`` (the
+* with ``--eval-episodes > 0`` each model is rolled out in lerobot-eval's env for ``--task`` (``RobosuiteGymEnv``, or
+  ``PointMazeGoalEnv`` for ``PointMazeMedium``): ``--split validation`` (the
   default: for choosing anything) uses env seeds 100000, 100001, ...; ``--split test`` (for reporting, with
   every setting frozen) uses 200000, 200001, .... Env and torch are seeded per episode, so a row does not
   depend on the rows before it, and ``--load`` repeats it.
@@ -238,15 +239,26 @@ def run_variant(name: str, overrides: dict, seed: int, args, meta, cache: Stage1
 
 
 @torch.no_grad()
-def roll_out(task: str, first: int, episodes: int, act, on_reset=None) -> tuple[list[bool], list[int], float]:
-    """(success, length) of ``episodes`` episodes in ``RobosuiteGymEnv`` (lerobot-eval's env), episode i reset with
-    env seed ``first + i``, and the seconds taken. ``act`` maps the observation batch lerobot-eval would feed a
-    policy to a numpy action; ``on_reset(i)`` runs after each env reset."""
-    from lerobot.envs.utils import preprocess_observation
+def make_eval_env(task: str):
+    """The env lerobot-eval builds for ``task``: ``RobosuiteGymEnv`` (Lift, PickPlaceCan) or, for
+    ``PointMaze<Maze>``, ``PointMazeGoalEnv`` (``--env.type=pointmaze --env.maze=<maze>``), without rendering."""
+    if task.startswith("PointMaze"):
+        from lerobot_gralp.envs.pointmaze_env import PointMazeGoalEnv
 
+        return PointMazeGoalEnv(task.removeprefix("PointMaze").lower(), render_mode=None)
     from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
 
-    env = RobosuiteGymEnv(task=task)
+    return RobosuiteGymEnv(task=task)
+
+
+def roll_out(task: str, first: int, episodes: int, act, on_reset=None) -> tuple[list[bool], list[int], float]:
+    """(success, length) of ``episodes`` episodes in the env lerobot-eval builds for ``task``
+    (:func:`make_eval_env`), episode i reset with env seed ``first + i``, and the seconds taken. ``act`` maps the
+    observation batch lerobot-eval would feed a policy to a numpy action; ``on_reset(i)`` runs after each env
+    reset."""
+    from lerobot.envs.utils import preprocess_observation
+
+    env = make_eval_env(task)
     successes, lengths = [], []
     start = time.perf_counter()
     for ep in range(episodes):
@@ -328,7 +340,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repo-id", required=True)
     parser.add_argument("--root", required=True)
-    parser.add_argument("--task", default="Lift", help="RoboSuite task for the success rate")
+    parser.add_argument("--task", default="Lift", help="task of the success rate: Lift, PickPlaceCan, PointMazeMedium")
     parser.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
                         help="a named set of GralpConfig overrides (repeatable)")
     parser.add_argument("--acting", action="append", default=[], metavar="NAME=JSON",

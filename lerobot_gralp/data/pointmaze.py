@@ -111,6 +111,15 @@ def format_check(check: dict) -> str:
             f"{max(check['evaluation_starts'].values())} moves from the goal")
 
 
+def next_goal_cell(maze: Maze, rng: np.random.Generator, position: np.ndarray, max_segment: int) -> tuple[int, int]:
+    """A goal cell drawn uniformly among those 1 to ``max_segment`` moves from the point's cell."""
+    cell = maze.xy_to_cell(position)
+    if not maze.is_free(cell):  # on a wall's edge: measure from the nearest free cell
+        cell = min(maze.free_cells, key=lambda c: np.linalg.norm(maze.cell_to_xy(c) - position))
+    near = sorted(c for c, d in maze.distances(cell).items() if 1 <= d <= max_segment)
+    return near[int(rng.integers(len(near)))]
+
+
 class _Collector:
     """Drives the waypoint controller through random goal cells (see the module docstring)."""
 
@@ -118,20 +127,13 @@ class _Collector:
         self.env, self.maze, self.noise, self.max_segment = env, maze, noise, max_segment
         self.controller = WaypointController(maze)
 
-    def _next_goal(self, rng: np.random.Generator, position: np.ndarray) -> tuple[int, int]:
-        cell = self.maze.xy_to_cell(position)
-        if not self.maze.is_free(cell):  # on a wall's edge: measure from the nearest free cell
-            cell = min(self.maze.free_cells, key=lambda c: np.linalg.norm(self.maze.cell_to_xy(c) - position))
-        near = sorted(c for c, d in self.maze.distances(cell).items() if 1 <= d <= self.max_segment)
-        return near[int(rng.integers(len(near)))]
-
     def episode(self, seed: int, steps: int) -> tuple[dict[str, np.ndarray], list[list[int]], tuple]:
         """One episode's frames, its segments ([first frame, goal row, goal col] each) and the observation after
         its last step ((state, environment_state))."""
         rng = np.random.default_rng(seed)
         obs, _ = self.env.reset(seed=seed, options={"start_cell": self.maze.free_cells[
             int(rng.integers(len(self.maze.free_cells)))]})
-        goal = self._next_goal(rng, obs["agent_pos"][:2])
+        goal = next_goal_cell(self.maze, rng, obs["agent_pos"][:2], self.max_segment)
         segments = [[0, *goal]]
         states, env_states, actions, rewards = [], [], [], []
         for t in range(steps):
@@ -147,7 +149,7 @@ class _Collector:
                 raise RuntimeError("the collector's env must not terminate")
             position = obs["agent_pos"][:2]
             if t + 1 < steps and np.linalg.norm(position - self.maze.cell_to_xy(goal)) <= 0.5:
-                goal = self._next_goal(rng, position)
+                goal = next_goal_cell(self.maze, rng, position, self.max_segment)
                 segments.append([t + 1, *goal])
         rewards = np.asarray(rewards, dtype=np.float32)
         frames = {OBS_STATE: np.stack(states), OBS_ENV_STATE: np.stack(env_states), ACTION: np.stack(actions),

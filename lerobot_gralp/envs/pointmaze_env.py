@@ -30,6 +30,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..data.layout import ENV_AGENT_POS, ENV_ENVIRONMENT_STATE, POINTMAZE_ACTION_DIM, pointmaze_observation
+from .d4rl_envs import _check_render_mode, _GymnasiumRoboticsWrapper, _make_gymnasium_robotics_env
 from .maze import Cell, evaluation_starts, get_maze, task_text
 
 #: the point has reached the goal within this distance (D4RL maze2d's 0.5)
@@ -41,16 +42,14 @@ GYM_IDS = {"umaze": "gralp/PointMaze_UMaze-v0", "medium": "gralp/PointMaze_Mediu
            "large": "gralp/PointMaze_Large-v0"}
 
 
-class PointMazeGoalEnv(gym.Env):
-    """PointMaze with a fixed goal (see the module docstring)."""
+class PointMazeGoalEnv(_GymnasiumRoboticsWrapper):
+    """PointMaze with a fixed goal (see the module docstring); rendering and closing are the D4RL envs'."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
     def __init__(self, maze: str = "medium", episode_length: int | None = None, terminate_on_success: bool = True,
                  start_cells: list[Cell] | None = None, render_mode: str | None = "rgb_array", width: int = 256,
                  height: int = 256):
-        from .d4rl_envs import _check_render_mode, _make_gymnasium_robotics_env
-
         _check_render_mode(render_mode)
         self.maze = get_maze(maze)
         self.episode_length = int(episode_length or self.maze.episode_length)
@@ -109,14 +108,6 @@ class PointMazeGoalEnv(gym.Env):
         terminated = reached and self.terminate_on_success
         truncated = (not terminated) and self._steps >= self.episode_length
         return obs, reward, terminated, truncated, {"is_success": reached}
-
-    def render(self):
-        if self.render_mode is None:
-            return None
-        return np.asarray(self._inner.render(), dtype=np.uint8)
-
-    def close(self):
-        self._inner.close()
 
 
 class GoalDictObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
