@@ -8,7 +8,8 @@
 Left: the data's coverage (log count of recorded positions per 0.1 x 0.1 bin) with the walls, the fixed goal
 (star) and the evaluation start cells (outlined). Right: each ``--policy NAME=CHECKPOINT`` rolled out once by
 LeRobot's own ``lerobot_eval.rollout`` in the ``pointmaze`` env (the dataset's maze), seeded ``--seed`` (the
-first test seed by default), so every policy starts from the same point. Prints the dataset's stitching check
+first test seed by default), so every policy starts from the same point; ``--data-policy`` adds the policy that
+made the data (``scripts/maze_data_policy.py``) from that start. Prints the dataset's stitching check
 (``lerobot_gralp.data.pointmaze.stitching_check``, recomputed from the recorded positions) and, per policy,
 whether it reached the goal and in how many steps.
 """
@@ -25,6 +26,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "scripts"))
 
 from lerobot_gralp import protocol  # noqa: E402
 from lerobot_gralp.data.pointmaze import format_check, stitching_check  # noqa: E402
@@ -73,6 +75,28 @@ def rollout_positions(checkpoint: str, maze: str, seed: int) -> dict:
     return {"positions": xy, "success": bool(out["success"][0, :steps].any()), "steps": steps}
 
 
+def data_policy_positions(maze: Maze, meta: dict, seed: int) -> dict:
+    """One episode of the policy that made the data (``scripts/maze_data_policy.py``'s ``DataPolicy``, its seed 0)
+    in the env seeded ``seed``: positions, success, steps."""
+    import torch
+    from maze_data_policy import DataPolicy
+
+    from lerobot_gralp.envs.pointmaze_env import PointMazeGoalEnv
+
+    env = PointMazeGoalEnv(maze.name, render_mode=None)
+    policy = DataPolicy(maze, meta["noise"], meta["max_segment"], 0)
+    policy.reset(0)
+    obs, _ = env.reset(seed=seed)
+    xy, done, steps, info = [obs["agent_pos"][:2]], False, 0, {}
+    while not done:
+        batch = {"observation.state": torch.as_tensor(obs["agent_pos"])[None]}
+        obs, _, terminated, truncated, info = env.step(policy(batch))
+        xy.append(obs["agent_pos"][:2])
+        steps, done = steps + 1, terminated or truncated
+    env.close()
+    return {"positions": np.stack(xy), "success": bool(info["is_success"]), "steps": steps}
+
+
 def draw_maze(ax, maze: Maze, starts: list) -> None:
     from matplotlib.patches import Rectangle
 
@@ -98,6 +122,8 @@ def main() -> None:
     parser.add_argument("--data", required=True, help="a gralp-collect pointmaze dataset folder")
     parser.add_argument("--policy", action="append", default=[], metavar="NAME=CHECKPOINT",
                         help="a pretrained_model folder to roll out (repeatable)")
+    parser.add_argument("--data-policy", action="store_true",
+                        help="also roll out the policy that made the data (scripts/maze_data_policy.py)")
     parser.add_argument("--seed", type=int, default=protocol.TEST_SEED, help="env seed of the rollouts' start")
     parser.add_argument("--figure", default=str(REPO / "docs" / "stitching.png"))
     parser.add_argument("--record", default=None, help="also write the printed numbers to this JSON file")
@@ -108,10 +134,11 @@ def main() -> None:
     maze = get_maze(meta["maze"])
     check = stitching_check(maze, episodes, [[s[0] for s in e] for e in meta["segments"]])
     print(format_check(check))
-    runs = {}
+    runs = {"data policy": data_policy_positions(maze, meta, args.seed)} if args.data_policy else {}
     for item in args.policy:
         name, _, path = item.partition("=")
         runs[name] = rollout_positions(path, maze.name, args.seed)
+    for name in runs:
         print(f"{name}: {'reached the goal' if runs[name]['success'] else 'did not reach the goal'} in "
               f"{runs[name]['steps']} steps from seed {args.seed} (start cell "
               f"{maze.xy_to_cell(runs[name]['positions'][0])})")

@@ -386,3 +386,25 @@ def test_cli_collect_pointmaze_prints_the_check(tmp_path):
 def test_get_maze_names_the_choices():
     with pytest.raises(ValueError, match="umaze, medium, large"):
         get_maze("huge")
+
+
+def test_stitching_figure_from_the_recorded_data(collected, tmp_path, monkeypatch, capsys):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    import fig_stitching
+
+    episodes, meta = fig_stitching.dataset_positions(collected["root"])
+    frames, _ = _load(collected["root"])
+    for ep, xy in enumerate(episodes):
+        np.testing.assert_array_equal(xy, frames["observation.state"][frames["episode_index"] == ep][:, :2])
+    figure, record = tmp_path / "s.png", tmp_path / "s.json"
+    monkeypatch.setattr(sys, "argv", ["fig_stitching.py", "--data", str(collected["root"]), "--figure", str(figure),
+                                      "--record", str(record), "--data-policy"])
+    fig_stitching.main()
+    assert figure.stat().st_size > 10_000
+    assert json.loads(record.read_text())["stitching_check"] == meta["stitching_check"]
+    out = capsys.readouterr().out
+    assert "stitching check holds (medium)" in out and "data policy: " in out
+    assert set(json.loads(record.read_text())["rollouts"]) == {"data policy"}
