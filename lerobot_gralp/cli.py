@@ -27,7 +27,7 @@ CONVERTERS = {
 }
 COLLECTORS = {
     "robosuite": ("lerobot_gralp.data.collect", "scripted RoboSuite experts (Lift, PickPlaceCan)"),
-    "pointmaze": ("lerobot_gralp.data.pointmaze", "random-goal PointMaze data for the stitching test (D4RL maze2d's way)"),
+    "pointmaze": ("lerobot_gralp.data.pointmaze", "random-goal PointMaze data for the stitching test (maze2d's way)"),
 }
 
 

@@ -68,8 +68,7 @@ def rollout(model: BC, task: str, first_seed: int, episodes: int) -> dict:
 
     def act(batch: dict) -> np.ndarray:
         state = torch.cat([batch[k].float().reshape(1, -1) for k in STATE_KEYS], dim=1)
-        with torch.no_grad():
-            return model(state)[0].clamp(-1.0, 1.0).numpy()
+        return model(state)[0].clamp(-1.0, 1.0).numpy()
 
     successes, lengths, seconds = roll_out(task, first_seed, episodes, act)
     reached = [n for n, ok in zip(lengths, successes, strict=True) if ok]

@@ -61,6 +61,7 @@ MINARI_ROUND_TRIP = f"{MAZE}::test_minari_round_trip_is_the_collected_data_frame
 WAYPOINT_CONTROLLER = f"{MAZE}::test_waypoint_controller_by_hand"
 UMAZE_BY_HAND = f"{MAZE}::test_umaze_distances_path_and_starts_by_hand"
 STITCHING_CHECK = f"{MAZE}::test_stitching_check_by_hand"
+POINTMAZE_SPARSE = f"{MAZE}::test_gymnasium_robotics_pointmaze_spec_with_its_sparse_reward"
 
 
 @dataclass(frozen=True)
@@ -212,6 +213,12 @@ MUTATIONS = [
     Mutation("stitching_check_by_segment_ends", "lerobot_gralp/data/pointmaze.py",
              "reach, length = max(reach, *farthest), max(length, *to_end)",
              "reach, length = max(reach, *to_end), max(length, *to_end)", (STITCHING_CHECK,)),
+    Mutation("segment_without_its_arrival_frame", "lerobot_gralp/data/pointmaze.py",
+             "cells = [maze.xy_to_cell(p) for p in positions[a : b + 1]]",
+             "cells = [maze.xy_to_cell(p) for p in positions[a:b]]", (STITCHING_CHECK,)),
+    Mutation("sparse_refusal_for_every_env", "lerobot_gralp/data/minari.py",
+             "    if m is None:  # other envs' sparse rewards",
+             "    if m is None and False:  # other envs' sparse rewards", (POINTMAZE_SPARSE,)),
 ]
 
 COPIED = ("lerobot_gralp", "lerobot_policy_gralp", "tests", "pyproject.toml")

@@ -167,8 +167,8 @@ def main() -> None:
     if runs:
         axes[1].legend(loc="upper center", bbox_to_anchor=(0.5, -0.02), fontsize=8, ncol=2)
     axes[1].set_title(f"one rollout per policy from env seed {args.seed}", fontsize=9)
-    fig.suptitle(f"PointMaze {maze.name}: goal (star), evaluation starts (orange), more than "
-                 f"{check['longest_reach']} moves from it", fontsize=10)
+    fig.suptitle(f"PointMaze {maze.name}: goal (star), evaluation starts (orange), at least "
+                 f"{check['nearest_start']} moves from it", fontsize=10)
     fig.tight_layout()
     Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.figure, dpi=110)

@@ -238,7 +238,6 @@ def run_variant(name: str, overrides: dict, seed: int, args, meta, cache: Stage1
     return rows
 
 
-@torch.no_grad()
 def make_eval_env(task: str):
     """The env lerobot-eval builds for ``task``: ``RobosuiteGymEnv`` (Lift, PickPlaceCan) or, for
     ``PointMaze<Maze>``, ``PointMazeGoalEnv`` (``--env.type=pointmaze --env.maze=<maze>``), without rendering."""
@@ -251,6 +250,7 @@ def make_eval_env(task: str):
     return RobosuiteGymEnv(task=task)
 
 
+@torch.no_grad()
 def roll_out(task: str, first: int, episodes: int, act, on_reset=None) -> tuple[list[bool], list[int], float]:
     """(success, length) of ``episodes`` episodes in the env lerobot-eval builds for ``task``
     (:func:`make_eval_env`), episode i reset with env seed ``first + i``, and the seconds taken. ``act`` maps the

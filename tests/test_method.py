@@ -2,8 +2,8 @@
 
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
-change again in a scratch copy of the repository and checks that its tests fail (44 of 44 caught; the last
-seven are the stitching test's data and env, in ``tests/test_pointmaze.py``).
+change again in a scratch copy of the repository and checks that its tests fail (46 of 46 caught; the last
+nine are the stitching test's data and env, in ``tests/test_pointmaze.py``).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
@@ -88,6 +88,10 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_umaze_distances_path_and_starts_by_hand``
 - ``stitching_check_by_segment_ends``, the check measures where segments end, not how far they reach:
   ``test_stitching_check_by_hand``
+- ``segment_without_its_arrival_frame``, a segment measured without the frame where it reaches its goal:
+  ``test_stitching_check_by_hand``
+- ``sparse_refusal_for_every_env``, the sparse-reward refusal applied to PointMaze's sparse reward too:
+  ``test_gymnasium_robotics_pointmaze_spec_with_its_sparse_reward``
 """
 
 from __future__ import annotations

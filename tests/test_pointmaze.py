@@ -27,13 +27,14 @@ FRAME_KEYS = ("observation.state", "observation.environment_state", "action", "n
 # Geometry and controller, by hand
 # ----------------------------------------------------------------------------------------------
 def test_umaze_distances_path_and_starts_by_hand():
-    # U maze free cells: (1,1) (1,2) (1,3) / (2,3) / (3,1) (3,2) (3,3); the goal (3,1) is the U's far end
+    # U maze free cells: (1,1) (1,2) (1,3) / (2,3) / (3,1) (3,2) (3,3); the goal (1,1) is one end of the U
     assert UMAZE.distances((1, 1)) == {(1, 1): 0, (1, 2): 1, (1, 3): 2, (2, 3): 3, (3, 3): 4, (3, 2): 5, (3, 1): 6}
     assert UMAZE.path((1, 1), (3, 1)) == [(1, 1), (1, 2), (1, 3), (2, 3), (3, 3), (3, 2), (3, 1)]
     assert UMAZE.path((2, 3), (2, 3)) == [(2, 3)]
-    # more than max_segment = 2 moves from the goal: 6, 5, 4, 3 moves
-    assert evaluation_starts(UMAZE) == [(1, 1), (1, 2), (1, 3), (2, 3)]
-    assert evaluation_starts(UMAZE, longest_segment=4) == [(1, 1), (1, 2)]
+    # more than max_segment = 2 moves from the goal (1,1): 3, 6, 5, 4 moves
+    assert UMAZE.goal_cell == (1, 1)
+    assert evaluation_starts(UMAZE) == [(2, 3), (3, 1), (3, 2), (3, 3)]
+    assert evaluation_starts(UMAZE, longest_segment=4) == [(3, 1), (3, 2)]
     with pytest.raises(ValueError, match="wall"):
         UMAZE.distances((0, 0))
 
@@ -88,15 +89,16 @@ def test_dict_observation_rule():
 
 
 def test_stitching_check_by_hand():
-    # medium: a segment from (1,1) through (1,2), (2,2) to (3,2): 3 moves; then one from (3,3) via (3,4) to (2,4),
-    # 2 moves away, and back to (3,4), 1 move from where it started
+    # medium: a segment from (1,1) through (1,2), (2,2), (3,2) that reaches its goal (3,3) on frame 4, where the
+    # next segment starts (the arrival frame belongs to both): 4 moves; the next goes via (3,4) to (2,4), 2 moves
+    # from (3,3), and ends back at (3,4), 1 move from where it started
     xy = MEDIUM.cell_to_xy
-    positions = np.stack([xy((1, 1)), xy((1, 2)), xy((2, 2)), xy((3, 2)),  # segment 1: frames 0-3
-                          xy((3, 3)), xy((3, 4)), xy((2, 4)), xy((3, 4))])  # segment 2: 0, 1, 2, 1 moves
+    positions = np.stack([xy((1, 1)), xy((1, 2)), xy((2, 2)), xy((3, 2)),  # segment 1: frames 0-4
+                          xy((3, 3)), xy((3, 4)), xy((2, 4)), xy((3, 4))])  # segment 2: frames 4-7, 0, 1, 2, 1 moves
     to_end, farthest = collect.segment_lengths(MEDIUM, positions, [0, 4])
-    assert to_end == [3, 1] and farthest == [3, 2]
+    assert to_end == [4, 1] and farthest == [4, 2]
     check = collect.stitching_check(MEDIUM, [positions], [[0, 4]])
-    assert (check["longest_segment"], check["longest_reach"], check["nearest_start"], check["ok"]) == (3, 3, 5, True)
+    assert (check["longest_segment"], check["longest_reach"], check["nearest_start"], check["ok"]) == (4, 4, 5, True)
     # one segment that wanders 5 moves from its first cell breaks it: the nearest start is 5 moves from the goal
     far = np.stack([xy(c) for c in MEDIUM.path((1, 1), (3, 4))])  # (1,1) (1,2) (2,2) (3,2) (3,3) (3,4): 5 moves
     assert not collect.stitching_check(MEDIUM, [far], [[0]])["ok"]
@@ -348,6 +350,49 @@ def test_minari_env_override_and_refusals(collected, tmp_path):
     minari_conv.convert(d, repo_id="local/x", root=tmp_path / "x", fps=50)
     meta = read_gralp_meta(tmp_path / "x")
     assert (meta["env"], meta["fps_from"], meta["dataset_id"]) == ("generic", "--fps", "somelab/unknown/play-v0")
+
+
+def test_gymnasium_robotics_pointmaze_spec_with_its_sparse_reward(collected, tmp_path):
+    """Minari's own PointMaze datasets name ``PointMaze_Medium-v3`` with ``reward_type="sparse"``: not refused (only
+    sparse Adroit is), the maze read from the id, the frames those of the source."""
+    def gymnasium_spec(meta):
+        spec = json.loads(meta["env_spec"])
+        spec.update(id="PointMaze_Medium-v3", entry_point="gymnasium_robotics.envs.maze.point_maze:PointMazeEnv",
+                    kwargs={"reward_type": "sparse", "continuing_task": True})
+        meta["env_spec"], meta["dataset_id"] = json.dumps(spec), "D4RL/pointmaze/medium-v2"
+    d = _minari_copy(collected, tmp_path, gymnasium_spec)
+    minari_conv.convert(d, repo_id="local/pmc", root=tmp_path / "out")
+    got, ref = _load(tmp_path / "out", "local/pmc")[0], _load(collected["root"])[0]
+    for key in FRAME_KEYS:
+        np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
+    meta = read_gralp_meta(tmp_path / "out")
+    assert (meta["maze"], meta["env"]) == ("medium", "pointmaze")
+    with pytest.raises(DataError, match="--fps sets the frame rate of generic datasets only"):
+        minari_conv.convert(d, repo_id="local/pmc", root=tmp_path / "out2", fps=30)
+
+
+def test_generic_reader_refuses_bad_episodes_naming_file_key_and_episode(collected, tmp_path):
+    import h5py
+
+    d = _minari_copy(collected, tmp_path)
+    with h5py.File(d / "data" / "main_data.hdf5", "r+") as f:
+        obs = f["episode_1/observations/observation"]
+        poisoned = obs[()]
+        poisoned[7, 2] = np.nan
+        obs[...] = poisoned
+    with pytest.raises(DataError, match="non-finite value") as info:
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "x")
+    message = str(info.value)
+    assert "main_data.hdf5" in message and "observations/observation" in message and "episode 1" in message
+    assert not (tmp_path / "x").exists()
+    d = _minari_copy(collected, tmp_path / "b")
+    with h5py.File(d / "data" / "main_data.hdf5", "r+") as f:
+        rewards = f["episode_0/rewards"][()]
+        del f["episode_0/rewards"]
+        f["episode_0/rewards"] = rewards[:-3]  # 297 rewards for 300 actions
+    with pytest.raises(DataError, match=r"expected shape \(298, 2\)|ragged|expected shape") as info:
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "x")
+    assert "episode 0" in str(info.value)
 
 
 def test_pointmaze_spec_with_other_spaces_is_refused(fx, tmp_path):

@@ -173,10 +173,10 @@ def infer_env(env_spec_id: str | None, dataset_id: str | None, *, file=None) -> 
 def check_dense_reward(spec, *, file=None) -> None:
     """Refuse sparse-reward Adroit data (an ``AdroitHand*Sparse`` id or ``reward_type="sparse"``), whatever
     ``--env`` says: its rewards cannot be mapped to D4RL's dense reward."""
-    if spec is None:
+    m = _ADROIT_ID.match((spec.id or "") if spec is not None else "")
+    if m is None:  # other envs' sparse rewards (PointMaze's) are what they are: kept as recorded
         return
-    m = _ADROIT_ID.match(spec.id or "")
-    sparse = bool(m and m.group(2)) or str((spec.kwargs or {}).get("reward_type", "dense")).lower() == "sparse"
+    sparse = bool(m.group(2)) or str((spec.kwargs or {}).get("reward_type", "dense")).lower() == "sparse"
     if sparse:
         raise DataError(f"'{spec.id}' with reward_type {(spec.kwargs or {}).get('reward_type', 'sparse')!r} is "
                         "sparse-reward Adroit data: its rewards cannot be mapped to D4RL's dense reward, so the "
@@ -433,6 +433,8 @@ def convert(
     except (OSError, KeyError) as e:  # h5py: OSError on a truncated or corrupt file, KeyError on a missing array
         raise DataError(f"cannot read episodes (truncated or corrupt file?): {type(e).__name__}: {e}",
                         file=data_file) from e
+    if fps is not None and env != GENERIC:
+        raise DataError(f"--fps sets the frame rate of generic datasets only; {env}'s is fixed", file=meta_file)
     if env in (POINTMAZE, GENERIC):
         return _convert_dict_or_box(dataset, env, first, data_dir, repo_id=repo_id, root=root, fps=fps,
                                     overwrite=overwrite)
@@ -655,8 +657,8 @@ def _convert_dict_or_box(dataset, env: str, first, data_dir: Path, *, repo_id: s
                 OBS_ENV_STATE: [["achieved_goal", [2]], ["desired_goal", [2]]]}
         if keys != want or action_shape != (POINTMAZE_ACTION_DIM,):
             raise DataError(f"a PointMaze dataset must have gymnasium-robotics' spaces (observation (4,), "
-                            f"achieved_goal (2,), desired_goal (2,); action ({POINTMAZE_ACTION_DIM},)), got observation "
-                            f"keys {keys} and action {action_shape}; convert it with --env generic instead",
+                            f"achieved_goal (2,), desired_goal (2,); action ({POINTMAZE_ACTION_DIM},)), got "
+                            f"observation keys {keys} and action {action_shape}; convert it with --env generic instead",
                             file=meta_file, key="observation_space")
         fps, fps_from = POINTMAZE_FPS, "PointMaze (MuJoCo timestep 0.01 s, frame_skip 1)"
         maze = _pointmaze_name(dataset)

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -46,8 +47,15 @@ import numpy as np
 
 from ..envs.maze import MAZES, Maze, WaypointController, evaluation_starts, get_maze, task_text
 from .layout import ACTION, OBS_ENV_STATE, OBS_STATE, pointmaze_layout
-from .writer import DataError, DatasetSummary, Episode, TargetExistsError, check_target, reward_done_success, \
-    write_lerobot_dataset
+from .writer import (
+    DataError,
+    DatasetSummary,
+    Episode,
+    TargetExistsError,
+    check_target,
+    reward_done_success,
+    write_lerobot_dataset,
+)
 
 SOURCE = "gralp-collect pointmaze"
 
@@ -64,18 +72,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="each new goal cell is at most K cell moves from the point's cell (default: the maze's, "
                              f"{', '.join(f'{m.name} {m.max_segment}' for m in MAZES.values())})")
     parser.add_argument("--minari-dataset-id", default=None, metavar="ID",
-                        help="also record the rollouts with minari.DataCollector as this Minari dataset")
+                        help="also write the rollouts as this Minari dataset (Minari's own writer)")
     parser.add_argument("--minari-root", default=None, metavar="DIR",
                         help="folder of the Minari dataset (its MINARI_DATASETS_PATH; default <root>-minari)")
 
 
 def segment_lengths(maze: Maze, positions: np.ndarray, starts: list[int]) -> tuple[list[int], list[int]]:
     """Per segment (``starts``: first frames, ascending, of one episode's segments): (cell moves from the
-    segment's first cell to its last cell, the most cell moves from its first cell to any cell it visits)."""
-    ends = [*starts[1:], len(positions)]
+    segment's first cell to its last cell, the most cell moves from its first cell to any cell it visits). A
+    segment runs from its first frame to the next segment's first frame, where its goal was reached, included
+    (the last one to the episode's last frame)."""
+    ends = [*starts[1:], len(positions) - 1]
     to_end, farthest = [], []
     for a, b in zip(starts, ends, strict=True):
-        cells = [maze.xy_to_cell(p) for p in positions[a:b]]
+        cells = [maze.xy_to_cell(p) for p in positions[a : b + 1]]
         dist = maze.distances(cells[0]) if maze.is_free(cells[0]) else {}
         far = [dist.get(c, -1) for c in cells if maze.is_free(c)]
         to_end.append(dist.get(cells[-1], -1))
@@ -175,8 +185,13 @@ def minari_buffer(index: int, seed: int, frames: dict[str, np.ndarray], last: tu
 
 def _minari_target(args) -> tuple[Path, Path]:
     """(MINARI_DATASETS_PATH, the dataset folder) of ``--minari-dataset-id``; refuses an existing dataset."""
-    from minari.storage.datasets_root_dir import get_dataset_path  # noqa: F401  (the id must be valid below)
+    from minari.dataset.minari_dataset import parse_dataset_id
 
+    try:
+        parse_dataset_id(args.minari_dataset_id)
+    except Exception as e:  # minari raises its own error types for malformed ids
+        raise DataError(f"--minari-dataset-id {args.minari_dataset_id!r} is not a Minari dataset id "
+                        f"([namespace/]name-vN): {e}") from None
     root = Path(args.minari_root or f"{os.path.abspath(args.root)}-minari")
     folder = root / args.minari_dataset_id
     if folder.exists():
@@ -239,6 +254,10 @@ def run(args: argparse.Namespace) -> DatasetSummary:
     print(f"pointmaze {maze.name}: {steps} steps, {sum(len(s) for s in meta['segments'])} segments, "
           f"{steps / meta['seconds']:.0f} steps/s" + (f"; Minari dataset at {minari_folder}" if minari_folder else ""))
     print(format_check(meta["stitching_check"]))
+    if not meta["stitching_check"]["ok"]:
+        print(f"gralp-collect: warning: some segment reaches as far as the nearest evaluation start of the pointmaze "
+              f"env is from its goal (--max-segment {max_segment}; the env's starts assume {maze.max_segment}): this "
+              "data does not test stitching", file=sys.stderr)
     summary.extra.update(stitching_check=meta["stitching_check"], minari_dataset=minari_folder)
     return summary
 

@@ -6,5 +6,5 @@ classes are imported inside ``create_envs``.
 
 from .adroit import AdroitEnvConfig  # noqa: F401
 from .kitchen import KitchenEnvConfig  # noqa: F401
-from .robosuite import RobosuiteEnvConfig  # noqa: F401
 from .pointmaze import PointMazeEnvConfig  # noqa: F401
+from .robosuite import RobosuiteEnvConfig  # noqa: F401

@@ -174,7 +174,7 @@ def d4rl_adroit_reward(task: str, env: Any) -> tuple[float, bool, bool]:
 
 
 class _GymnasiumRoboticsWrapper(gym.Env):
-    """Shared rendering and closing of the wrappers around a gymnasium-robotics env ``self._inner`` (D4RL, PointMaze)."""
+    """Rendering and closing of the wrappers around a gymnasium-robotics env ``self._inner`` (D4RL, PointMaze)."""
 
     render_mode: str | None
     _inner: gym.Env

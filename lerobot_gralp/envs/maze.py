@@ -7,8 +7,8 @@ and a path length are.
 The maps are gymnasium-robotics' ``U_MAZE``, ``MEDIUM_MAZE`` and ``LARGE_MAZE`` (``1`` = wall), with its
 coordinates: cell ``(row, col)`` has its centre at ``x = (col + 0.5) - width / 2``,
 ``y = length / 2 - (row + 0.5)`` (``maze_size_scaling`` = 1, as in every ``PointMaze_*-v3``). The fixed
-evaluation goal of each maze is D4RL maze2d's (``maze2d-umaze``: the far end of the U; ``medium``: cell
-(6, 6); ``large``: cell (7, 9)).
+evaluation goal of each maze is D4RL maze2d's (the ``G`` of D4RL's maze strings: ``umaze`` cell (1, 1), one end
+of the U; ``medium`` cell (6, 6); ``large`` cell (7, 9)).
 
 Path lengths are counted in cell moves (4-connected, breadth-first search): the distance of a cell to itself
 is 0, to a free neighbour 1.
@@ -113,7 +113,7 @@ class Maze:
 
 
 MAZES: dict[str, Maze] = {
-    "umaze": Maze("umaze", _U_MAZE, "PointMaze_UMaze-v3", goal_cell=(3, 1), episode_length=300, max_segment=2),
+    "umaze": Maze("umaze", _U_MAZE, "PointMaze_UMaze-v3", goal_cell=(1, 1), episode_length=300, max_segment=2),
     "medium": Maze("medium", _MEDIUM_MAZE, "PointMaze_Medium-v3", goal_cell=(6, 6), episode_length=600,
                    max_segment=4),
     "large": Maze("large", _LARGE_MAZE, "PointMaze_Large-v3", goal_cell=(7, 9), episode_length=800, max_segment=6),

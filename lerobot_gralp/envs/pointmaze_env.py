@@ -117,7 +117,7 @@ class GoalDictObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArg
     def __init__(self, env: gym.Env):
         gym.utils.RecordConstructorArgs.__init__(self)
         gym.ObservationWrapper.__init__(self, env)
-        box = lambda n: spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)  # noqa: E731
+        box = lambda n: spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)
         self.observation_space = spaces.Dict({"observation": box(4), "achieved_goal": box(2), "desired_goal": box(2)})
 
     def observation(self, observation):
