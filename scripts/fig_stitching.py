@@ -66,6 +66,7 @@ def rollout_positions(checkpoint: str, maze: str, seed: int) -> dict:
     pre, post = make_pre_post_processors(policy_cfg=cfg, pretrained_path=checkpoint,
                                          preprocessor_overrides={"device_processor": {"device": "cpu"}})
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=cfg)
+    torch.manual_seed(seed)  # the policy's own draws (CEM), so the figure is the same on every run
     with torch.no_grad():
         out = rollout(env, policy, env_pre, env_post, pre, post, seeds=[seed], return_observations=True)
     env.close()
