@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import sys
 import time
 from pathlib import Path
@@ -34,8 +33,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
-from benchmark_tasks import DATASETS, STATE_KEYS, build_data, choose, machine  # noqa: E402
-from sweep import git_commit, roll_out  # noqa: E402
+from benchmark_tasks import DATASETS, STATE_KEYS, build_data, choose, write_record  # noqa: E402
+from sweep import roll_out  # noqa: E402
 
 
 def load_frames(root: Path, episodes: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -133,12 +132,7 @@ def run(args, data: str, seed: int) -> None:
            "lr": args.lr, "batch_size": args.batch_size}
     if test["steps_to_goal"] is not None or spec.task.startswith("PointMaze"):
         row.update(steps_to_goal=test["steps_to_goal"], episode_lengths=test["episode_lengths"])
-    record = {"command": "scripts/bc_baseline.py " + " ".join(sys.argv[1:]), "data": data,
-              "repo_id": spec.repo_id(data), "task": spec.task, "git": git_commit(), "machine": machine(),
-              "rows": [row]}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.with_suffix(".tmp").write_text(json.dumps(record, indent=1))
-    path.with_suffix(".tmp").rename(path)
+    write_record(path, "bc_baseline.py", data, row)
     print(f"wrote {path}", flush=True)
 
 

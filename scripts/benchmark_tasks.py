@@ -283,6 +283,18 @@ def machine() -> str:
     return f"{platform.machine()} {cores} cores, {gpu}, OMP_NUM_THREADS={ENV['OMP_NUM_THREADS']}"
 
 
+def write_record(path: Path, script: str, data: str, row: dict, **extra) -> None:
+    """Write one run's record (the row format ``scripts/results_table.py`` reads) to ``path`` atomically: the
+    command line of ``script``, the dataset, git commit, machine, ``extra`` fields and the row."""
+    spec = DATASETS[data]
+    record = {"command": f"scripts/{script} " + " ".join(sys.argv[1:]), "data": data, "repo_id": spec.repo_id(data),
+              "task": spec.task, "git": git_commit(), "machine": machine(), **extra, "rows": [row]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    tmp.rename(path)
+
+
 def candidates(saved: list[int], method: Method, steps: int) -> list[int]:
     """The saved checkpoint steps a run chooses among: those after ``method.candidates_from`` of its steps."""
     return sorted(step for step in saved if step > method.candidates_from * steps)
@@ -339,13 +351,7 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
            "eval_seeds": test["seeds"], "eval_s": test["eval_s"]}
     if "steps_to_goal" in test:
         row.update(steps_to_goal=test["steps_to_goal"], episode_lengths=test["episode_lengths"])
-    record = {"command": "scripts/benchmark_tasks.py " + " ".join(sys.argv[1:]), "data": data,
-              "repo_id": spec.repo_id(data), "task": spec.task, "git": git_commit(), "machine": machine(),
-              "train_command": " ".join(train_cmd[1:]), "rows": [row]}
-    record_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = record_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=1))
-    tmp.rename(record_path)
+    write_record(record_path, "benchmark_tasks.py", data, row, train_command=" ".join(train_cmd[1:]))
     print(f"wrote {record_path}", flush=True)
     if not args.keep_checkpoints:  # keep the chosen one only
         for ckpt in (work / "train" / "checkpoints").iterdir():

@@ -19,7 +19,6 @@ Each (row, seed) is written to ``results/bench_<data>/<row>__seed<k>.json`` in t
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -29,13 +28,14 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
-from benchmark_tasks import DATASETS, build_data, machine  # noqa: E402
-from sweep import git_commit, roll_out  # noqa: E402
+from benchmark_tasks import DATASETS, build_data, write_record  # noqa: E402
+from sweep import roll_out  # noqa: E402
 
 from lerobot_gralp import protocol  # noqa: E402
 from lerobot_gralp.data.pointmaze import next_goal_cell  # noqa: E402
 from lerobot_gralp.data.writer import read_gralp_meta  # noqa: E402
 from lerobot_gralp.envs.maze import WaypointController, get_maze  # noqa: E402
+from lerobot_gralp.envs.pointmaze_env import GOAL_RADIUS  # noqa: E402
 
 
 class DataPolicy:
@@ -51,7 +51,7 @@ class DataPolicy:
     def __call__(self, batch: dict) -> np.ndarray:
         state = batch["observation.state"][0].numpy().astype(np.float64)
         position = state[:2]
-        if self.goal is None or np.linalg.norm(position - self.maze.cell_to_xy(self.goal)) <= 0.5:
+        if self.goal is None or np.linalg.norm(position - self.maze.cell_to_xy(self.goal)) <= GOAL_RADIUS:
             self.goal = next_goal_cell(self.maze, self.rng, position, self.max_segment)
         action = self.controller(position, state[2:], self.goal, self.maze.cell_to_xy(self.goal))
         return np.clip(action + self.noise * self.rng.standard_normal(2), -1.0, 1.0).astype(np.float32)
@@ -83,12 +83,7 @@ def run(args, data: str, name: str, seed: int) -> None:
            "steps_to_goal": float(np.mean(reached)) if reached else None, "eval_split": "test",
            "eval_seeds": [protocol.TEST_SEED, protocol.TEST_SEED + args.test_episodes - 1], "eval_s": seconds}
     print(f"[{data} {name} seed {seed}] test success {row['success']:.2f}, steps to goal {row['steps_to_goal']}")
-    record = {"command": "scripts/maze_data_policy.py " + " ".join(sys.argv[1:]), "data": data,
-              "repo_id": spec.repo_id(data), "task": spec.task, "git": git_commit(), "machine": machine(),
-              "rows": [row]}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.with_suffix(".tmp").write_text(json.dumps(record, indent=1))
-    path.with_suffix(".tmp").rename(path)
+    write_record(path, "maze_data_policy.py", data, row)
 
 
 def main() -> None:

@@ -85,6 +85,7 @@ from ..envs.d4rl_specs import (
     reference_metadata,
 )
 from ..envs.maze import task_text
+from ..envs.pointmaze_env import FPS as POINTMAZE_FPS
 from .d4rl import kitchen_terminal
 from .layout import (
     ACTION,
@@ -113,7 +114,6 @@ _POINTMAZE_ID = re.compile(r"^(?:gralp/)?PointMaze_(UMaze|Medium|Large)\w*-v(\d+
 POINTMAZE, GENERIC = "pointmaze", "generic"
 #: every --env value: the D4RL envs (their D4RL layouts and reward conventions), pointmaze, and generic
 ENVS: tuple[str, ...] = (*D4RL_ENVS, POINTMAZE, GENERIC)
-POINTMAZE_FPS = 100
 SUCCESS_INFO = "success"
 #: source reward conventions --source-reward accepts
 REWARD_CONVENTIONS = ("auto", "d4rl", "gymnasium")

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from ..envs.maze import MAZES, Maze, WaypointController, evaluation_starts, get_maze, task_text
+from ..envs.pointmaze_env import GOAL_RADIUS
 from .layout import ACTION, OBS_ENV_STATE, OBS_STATE, pointmaze_layout
 from .writer import (
     DataError,
@@ -158,7 +159,7 @@ class _Collector:
             if terminated:
                 raise RuntimeError("the collector's env must not terminate")
             position = obs["agent_pos"][:2]
-            if t + 1 < steps and np.linalg.norm(position - self.maze.cell_to_xy(goal)) <= 0.5:
+            if t + 1 < steps and np.linalg.norm(position - self.maze.cell_to_xy(goal)) <= GOAL_RADIUS:
                 goal = next_goal_cell(self.maze, rng, position, self.max_segment)
                 segments.append([t + 1, *goal])
         rewards = np.asarray(rewards, dtype=np.float32)
@@ -175,7 +176,7 @@ def minari_buffer(index: int, seed: int, frames: dict[str, np.ndarray], last: tu
     state = np.concatenate([frames[OBS_STATE], last[0][None]])
     env_state = np.concatenate([frames[OBS_ENV_STATE], last[1][None]])
     rewards = frames["next.reward"].reshape(-1)
-    success = np.concatenate([[bool(np.linalg.norm(env_state[0, :2] - env_state[0, 2:]) <= 0.5)], rewards > 0])
+    success = np.concatenate([[bool(np.linalg.norm(env_state[0, :2] - env_state[0, 2:]) <= GOAL_RADIUS)], rewards > 0])
     n = len(rewards)
     return EpisodeBuffer(id=index, seed=seed, observations={"observation": state, "achieved_goal": env_state[:, :2],
                                                             "desired_goal": env_state[:, 2:]},
