@@ -16,6 +16,10 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from .critics import CQL_ESTIMATORS
 from .optim import GralpAdamConfig, GralpSchedulerConfig
 
+#: Camera backbones and poolings (:mod:`lerobot_gralp.vision`).
+BACKBONES = ("small_conv", "resnet18")
+POOLINGS = ("spatial_softmax", "mean")
+
 #: Fields that change only how a trained policy acts, not its weights (``GralpPolicy.set_acting``).
 ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std",
                            "decode_starts", "traced_acting"})
@@ -41,13 +45,15 @@ class GralpConfig(PreTrainedConfig):
     """Configuration of :class:`~lerobot_gralp.modeling_gralp.GralpPolicy`.
 
     Inputs and outputs (LeRobot conventions):
-        ``observation.state`` is required; ``observation.environment_state`` is used when present (both
-        are concatenated into the planning state ``s``). ``action`` is the only output. GRALP is a
-        state-based method: image features are refused with a clear error unless
-        ``ignore_image_features=True`` drops them explicitly.
+        ``observation.state`` is required; ``observation.environment_state`` and cameras
+        (``observation.images.*``) are used when present: the states and one feature vector per camera
+        (:mod:`lerobot_gralp.vision`) are concatenated into the planning state ``s`` that every module reads.
+        ``action`` is the only output.
 
         normalization_mapping: LeRobot normalization per feature type. States are standardised; actions
-            are mapped to [-1, 1] (MIN_MAX), the range the diffusion decoder clips its samples to.
+            are mapped to [-1, 1] (MIN_MAX), the range the diffusion decoder clips its samples to; images are
+            standardised per channel (MEAN_STD) as LeRobot's diffusion and ACT do (lerobot-train's
+            ``--dataset.use_imagenet_stats``, on by default, puts ImageNet's statistics there).
         state_std_floor: lower bound on the standard deviation that MEAN_STD standardization of
             ``observation.state`` / ``observation.environment_state`` divides by, in the features' own units
             (applied to the dataset statistics when the processors are built, so the checkpoint's saved
@@ -56,7 +62,28 @@ class GralpConfig(PreTrainedConfig):
             rollout off the demonstrations becomes an input far outside the training range. 0.01 was chosen on
             clean Lift's validation seeds among 0, 0.003, 0.01, 0.02, 0.05 (docs/RESULTS.md, "Input
             normalization"); 0 turns it off (LeRobot's plain standardization).
-        ignore_image_features: drop ``observation.images.*`` inputs (logged) instead of refusing them.
+        ignore_image_features: drop ``observation.images.*`` inputs: the policy is then exactly the state-only
+            one (its weights, losses and actions do not depend on the cameras).
+
+    Cameras (``observation.images.*``, :mod:`lerobot_gralp.vision`; trained in stage 1 with the CDAE, frozen
+        with it in stage 2; docs/method.md, "Cameras"):
+        vision_backbone: ``"small_conv"`` (ours, default: four 3x3 convolutions of 32 channels, strides 2, 2, 2,
+            1, about 6.4M multiply-adds per 76x76 crop, sized for CPUs) or ``"resnet18"`` (torchvision's, as LeRobot's
+            diffusion and ACT use).
+        pretrained_backbone_weights: a local file with a torchvision ``resnet18`` state dict to start from
+            (nothing is downloaded); None trains from scratch. Only with ``vision_backbone="resnet18"``.
+        use_group_norm: replace the ResNet's BatchNorm with GroupNorm (LeRobot diffusion's default); must be
+            False with pretrained weights, whose BatchNorm statistics GroupNorm would discard.
+        crop_shape: (height, width) of the crop each frame is cut to: random (one offset per frame) while
+            training when ``crop_is_random``, centred when acting. None uses the whole frame. Ours: (76, 76) of
+            84x84 frames, the ratio of LeRobot diffusion's 84 of 96.
+        crop_is_random: random crops as augmentation while training (else the centre crop always).
+        image_pooling: ``"spatial_softmax"`` (keypoints, as LeRobot's diffusion) or ``"mean"`` (global
+            average pooling, as a ResNet's head).
+        spatial_softmax_num_keypoints: keypoints of the spatial softmax (LeRobot diffusion: 32).
+        vision_feature_dim: size of each camera's feature vector in s.
+        separate_camera_encoders: one encoder per camera instead of one shared by all cameras (which then
+            must have the same shape).
 
     CDAE, stage 1 (Sec. 3.2-3.3, Eq. 2-7):
         horizon: skill length H: each latent z decodes into H actions and the critics bootstrap from
@@ -190,7 +217,7 @@ class GralpConfig(PreTrainedConfig):
     n_obs_steps: int = 1
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
-            "VISUAL": NormalizationMode.IDENTITY,
+            "VISUAL": NormalizationMode.MEAN_STD,
             "STATE": NormalizationMode.MEAN_STD,
             "ENV": NormalizationMode.MEAN_STD,
             "ACTION": NormalizationMode.MIN_MAX,
@@ -198,6 +225,17 @@ class GralpConfig(PreTrainedConfig):
     )
     state_std_floor: float = 0.01
     ignore_image_features: bool = False
+
+    # ---- cameras ---------------------------------------------------------------------------
+    vision_backbone: str = "small_conv"
+    pretrained_backbone_weights: str | None = None
+    use_group_norm: bool = True
+    crop_shape: tuple[int, int] | None = (76, 76)
+    crop_is_random: bool = True
+    image_pooling: str = "spatial_softmax"
+    spatial_softmax_num_keypoints: int = 32
+    vision_feature_dim: int = 64
+    separate_camera_encoders: bool = False
 
     # ---- CDAE (stage 1) --------------------------------------------------------------------
     horizon: int = 8
@@ -276,6 +314,7 @@ class GralpConfig(PreTrainedConfig):
             "prior_layers", "decoder_hidden_dim", "decoder_blocks", "film_embed_dim", "num_train_timesteps",
             "num_inference_steps", "decode_starts", "critic_hidden_dim", "critic_layers", "cql_num_samples",
             "planner_layers", "planner_heads", "planner_dim", "planner_context", "cem_iterations", "cem_population",
+            "spatial_softmax_num_keypoints", "vision_feature_dim",
         ]
         for name in positive_ints:
             value = getattr(self, name)
@@ -324,6 +363,17 @@ class GralpConfig(PreTrainedConfig):
                "an integer >= 0", self.stage2_steps)
         _check(isinstance(self.drop_n_last_frames, int) and 0 <= self.drop_n_last_frames < self.horizon,
                "drop_n_last_frames", f"an integer in [0, horizon={self.horizon})", self.drop_n_last_frames)
+        _check(self.vision_backbone in BACKBONES, "vision_backbone", f"one of {BACKBONES}", self.vision_backbone)
+        _check(self.image_pooling in POOLINGS, "image_pooling", f"one of {POOLINGS}", self.image_pooling)
+        crop = self.crop_shape
+        _check(crop is None or (len(crop) == 2 and all(isinstance(v, int) and v >= 1 for v in crop)),
+               "crop_shape", "None or (height, width), two integers >= 1", crop)
+        weights = self.pretrained_backbone_weights
+        _check(weights is None or self.vision_backbone == "resnet18", "pretrained_backbone_weights",
+               "None unless vision_backbone='resnet18'", weights)
+        _check(self.pretrained_backbone_weights is None or not self.use_group_norm, "use_group_norm",
+               "False with pretrained_backbone_weights (GroupNorm would discard the weights' BatchNorm statistics)",
+               self.use_group_norm)
         action_mode = self.normalization_mapping.get("ACTION")
         _check(action_mode is NormalizationMode.MIN_MAX, "normalization_mapping['ACTION']",
                "MIN_MAX (the DDIM decoder clips samples to [-1, 1])", action_mode)
@@ -345,19 +395,27 @@ class GralpConfig(PreTrainedConfig):
             )
         for key, ft in self.input_features.items():
             if ft.type is FeatureType.VISUAL:
-                if not self.ignore_image_features:
+                if self.ignore_image_features:
+                    continue
+                if len(ft.shape) != 3:
+                    raise ValueError(f"image feature '{key}' must have shape (C, H, W); got {tuple(ft.shape)}")
+                crop = self.crop_shape
+                if crop is not None and (crop[0] > ft.shape[1] or crop[1] > ft.shape[2]):
                     raise ValueError(
-                        f"GRALP is a state-based policy and cannot use the image feature '{key}' "
-                        f"{tuple(ft.shape)}; train on a dataset without images or pass "
-                        "--policy.ignore_image_features=true to drop image inputs"
+                        f"GralpConfig.crop_shape {tuple(self.crop_shape)} does not fit in image feature '{key}' "
+                        f"{tuple(ft.shape)} (C, H, W); pass a smaller --policy.crop_shape or --policy.crop_shape=null"
                     )
             elif key not in (OBS_STATE, OBS_ENV_STATE):
                 raise ValueError(
-                    f"GRALP uses '{OBS_STATE}' and optionally '{OBS_ENV_STATE}'; it cannot use input "
-                    f"feature '{key}' ({ft.type.value}, shape {tuple(ft.shape)})"
+                    f"GRALP uses '{OBS_STATE}', optionally '{OBS_ENV_STATE}' and cameras 'observation.images.*'; "
+                    f"it cannot use input feature '{key}' ({ft.type.value}, shape {tuple(ft.shape)})"
                 )
             elif len(ft.shape) != 1:
                 raise ValueError(f"'{key}' must be a flat vector; got shape {tuple(ft.shape)}")
+        shapes = {tuple(self.input_features[k].shape) for k in self.image_keys}
+        if len(shapes) > 1 and not self.separate_camera_encoders:
+            raise ValueError(f"cameras {self.image_keys} have different shapes {sorted(shapes)}; one shared encoder "
+                             "needs one shape: pass --policy.separate_camera_encoders=true")
         if ACTION not in self.output_features or len(self.output_features) != 1:
             raise ValueError(f"GRALP outputs exactly '{ACTION}'; got output features {sorted(self.output_features)}")
         if len(self.output_features[ACTION].shape) != 1:
@@ -367,6 +425,13 @@ class GralpConfig(PreTrainedConfig):
     def state_keys(self) -> list[str]:
         """The observation keys concatenated (in this order) into the planning state s."""
         return [k for k in (OBS_STATE, OBS_ENV_STATE) if k in self.input_features]
+
+    @property
+    def image_keys(self) -> list[str]:
+        """The camera keys whose features join the planning state s (after the state keys, in this order)."""
+        if self.ignore_image_features:
+            return []
+        return [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
 
     @property
     def history_frames(self) -> int:

@@ -43,7 +43,7 @@ from pathlib import Path
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD, SUCCESS, TRUNCATED
-from torch import Tensor
+from torch import Tensor, nn
 from torch.distributions import Independent
 
 from .cdae import CDAE, diffusion_loss, fixed_starts, kl_loss, zforce_loss
@@ -60,6 +60,7 @@ from .critics import (
 from .nn_utils import detached
 from .planner import CausalPlanner, ProposalHead, awr_planner_loss, awr_weights, proposal_matching_loss
 from .traced import CriticCEM, Decode, PlannerLast, PosteriorMean, TracedCalls
+from .vision import CameraEncoder
 
 logger = logging.getLogger(__name__)
 
@@ -104,7 +105,11 @@ class GralpPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        self.state_dim = sum(config.input_features[k].shape[0] for k in config.state_keys)
+        # Cameras (observation.images.*): one feature vector each, after the state keys in s (lerobot_gralp.vision).
+        # Built only when there are cameras: a state-only policy draws the same weights and has the same state dict.
+        self.cameras = CameraEncoder(config) if config.image_keys else None
+        self.state_dim = (sum(config.input_features[k].shape[0] for k in config.state_keys)
+                          + (self.cameras.feature_dim if self.cameras is not None else 0))
         self.action_dim = config.output_features[ACTION].shape[0]
         dz = config.latent_dim
 
@@ -147,10 +152,14 @@ class GralpPolicy(PreTrainedPolicy):
     def get_optim_params(self) -> list[dict]:
         c = self.config
         return [
-            {"params": list(self.cdae.parameters()), "lr": c.cdae_lr},
+            {"params": list(self.cdae.parameters()) + self._camera_parameters(), "lr": c.cdae_lr},
             {"params": list(self.critic.parameters()), "lr": c.critic_lr},
             {"params": list(self.planner.parameters()) + list(self.proposal.parameters()), "lr": c.planner_lr},
         ]
+
+    def _camera_parameters(self) -> list[nn.Parameter]:
+        """The camera encoder's parameters: trained with the CDAE in stage 1, frozen with it in stage 2."""
+        return list(self.cameras.parameters()) if self.cameras is not None else []
 
     def reset(self) -> None:
         """Clear the action queue and the planner context (call at every env reset)."""
@@ -574,7 +583,13 @@ class GralpPolicy(PreTrainedPolicy):
                 expected = f"(B, {frames}, {want})" if frames is not None else f"(B, {want})"
                 raise ValueError(f"'{key}' has shape {tuple(x.shape)}; GRALP expects {expected}")
             parts.append(x)
-        return torch.cat(parts, dim=-1).float()
+        state = torch.cat(parts, dim=-1).float()
+        if self.cameras is None:
+            return state
+        # The camera encoder learns with the CDAE (stage 1) and is frozen with it afterwards (stage 2, acting).
+        with torch.set_grad_enabled(torch.is_grad_enabled() and self.training and self.stage == 1):
+            images = self.cameras(batch, lead=tuple(state.shape[:-1]))
+        return torch.cat([state, images], dim=-1)
 
     def _acting_state(self, batch: dict[str, Tensor]) -> Tensor:
         return self._concat_state(batch, expected_ndim=2)

@@ -24,6 +24,14 @@ defaults with ``decode_starts`` 1 and 32 and with ``traced_acting=false`` (eager
 
 ``training``: median seconds per batch of LeRobotDataset loading and of one optimizer update for GRALP (each
 stage) and diffusion.
+
+``cameras``: the same for GRALP on a dataset with cameras (``gralp-collect robosuite --images``), with its
+camera encoder and with ``ignore_image_features=true`` (the state-only policy on the same windows: lerobot-train
+loads every frame of the window for every ``observation.*`` key either way), each stage, and samples per second
+end to end (loading + update):
+
+    python scripts/benchmark_speed.py cameras --repo-id local/lift-img --root runs/bench_data/lift-img \
+        [--steps 10] [--batch-size 64] [--gralp '{"planner_context": 2}']
 """
 
 from __future__ import annotations
@@ -251,12 +259,30 @@ def training(args) -> None:
               f"(diffusion's update takes {d_upd / upd:.3g}x as long)")
 
 
+def cameras(args) -> None:
+    torch.manual_seed(0)
+    overrides = json.loads(args.gralp)
+    rows = {}
+    for name, extra in (("cameras", {}), ("state only", {"ignore_image_features": True})):
+        cfg, ds, policy, pre, _ = build("gralp", args.repo_id, args.root,
+                                        {"stage1_steps": args.steps + 2, **overrides, **extra})
+        n_params = sum(p.numel() for p in policy.cameras.parameters()) if policy.cameras is not None else 0
+        for stage in (1, 2):
+            rows[f"{name}, stage {stage}"] = (*time_training(policy, ds, pre, args.steps, args.batch_size), n_params)
+        frames = len(cfg.observation_delta_indices)
+    print(f"\nbatch size {args.batch_size}, {args.steps} timed steps each, {frames} frames per sample, "
+          f"CPU threads {torch.get_num_threads()}, overrides {overrides}")
+    print(f"{'policy':<22}{'encoder params':>16}{'load s/batch':>14}{'update s/batch':>16}{'samples/s':>11}")
+    for name, (load, upd, n_params) in rows.items():
+        print(f"{name:<22}{n_params:>16,}{load:>14.3f}{upd:>16.3f}{args.batch_size / (load + upd):>11.1f}")
+
+
 def main() -> None:
     import lerobot_policy_gralp  # noqa: F401  (registers --policy.type=gralp)
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="part", required=True)
-    for name in ("acting", "training"):
+    for name in ("acting", "training", "cameras"):
         p = sub.add_parser(name)
         p.add_argument("--repo-id", required=True)
         p.add_argument("--root", required=True)
@@ -276,8 +302,12 @@ def main() -> None:
     t.add_argument("--diffusion", default="{}",
                    help='JSON DiffusionConfig overrides, e.g. \'{"num_inference_steps": 10, '
                         '"noise_scheduler_type": "DDIM"}\' (default: LeRobot\'s defaults)')
+    c = sub.choices["cameras"]
+    c.add_argument("--steps", type=int, default=10, help="timed training steps per variant and stage")
+    c.add_argument("--batch-size", type=int, default=64)
+    c.add_argument("--gralp", default="{}", help="JSON GralpConfig overrides for both variants")
     args = parser.parse_args()
-    {"acting": acting, "training": training, "table": table}[args.part](args)
+    {"acting": acting, "training": training, "table": table, "cameras": cameras}[args.part](args)
 
 
 if __name__ == "__main__":

@@ -62,6 +62,13 @@ WAYPOINT_CONTROLLER = f"{MAZE}::test_waypoint_controller_by_hand"
 UMAZE_BY_HAND = f"{MAZE}::test_umaze_distances_path_and_starts_by_hand"
 STITCHING_CHECK = f"{MAZE}::test_stitching_check_by_hand"
 POINTMAZE_SPARSE = f"{MAZE}::test_gymnasium_robotics_pointmaze_spec_with_its_sparse_reward"
+VISION = "tests/test_vision.py"
+CAMERAS_FROZEN_IN_STAGE2 = f"{VISION}::test_camera_encoder_trains_in_stage1_and_is_frozen_in_stage2"
+CROPS_RANDOM_IN_TRAINING_ONLY = f"{VISION}::test_image_encoder_crops_randomly_in_training_only"
+CENTRE_CROP = f"{VISION}::test_centre_crop_by_hand"
+RANDOM_CROP = f"{VISION}::test_random_crop_takes_one_window_per_image"
+CAMERA_FEATURES_IN_THE_STATE = f"{VISION}::test_camera_features_join_the_state_every_module_reads"
+STATE_ONLY_AS_BEFORE = f"{VISION}::test_state_only_policy_trains_and_acts_as_before_cameras"
 
 
 @dataclass(frozen=True)
@@ -219,6 +226,25 @@ MUTATIONS = [
     Mutation("sparse_refusal_for_every_env", "lerobot_gralp/data/minari.py",
              "    if m is None:  # other envs' sparse rewards",
              "    if m is None and False:  # other envs' sparse rewards", (POINTMAZE_SPARSE,)),
+    # cameras (tests/test_vision.py)
+    Mutation("camera_encoder_trains_in_stage2", "lerobot_gralp/modeling_gralp.py",
+             "torch.is_grad_enabled() and self.training and self.stage == 1",
+             "torch.is_grad_enabled() and self.training", (CAMERAS_FROZEN_IN_STAGE2,)),
+    Mutation("random_crops_when_acting", "lerobot_gralp/vision.py",
+             "random=self.training and self.crop_is_random", "random=self.crop_is_random",
+             (CROPS_RANDOM_IN_TRAINING_ONLY,)),
+    Mutation("centre_crop_rounded_up", "lerobot_gralp/vision.py",
+             "top, left = (h - ch) // 2, (w - cw) // 2", "top, left = (h - ch + 1) // 2, (w - cw) // 2",
+             (CENTRE_CROP,)),
+    Mutation("random_crop_rows_and_columns_swapped", "lerobot_gralp/vision.py",
+             "return images[batch, :, rows, cols].permute(0, 3, 1, 2)",
+             "return images[batch, :, rows, cols].permute(0, 3, 2, 1)", (RANDOM_CROP,)),
+    Mutation("camera_features_dropped", "lerobot_gralp/modeling_gralp.py",
+             "return torch.cat([state, images], dim=-1)", "return torch.cat([state, 0 * images], dim=-1)",
+             (CAMERA_FEATURES_IN_THE_STATE,)),
+    Mutation("state_only_policy_changed", "lerobot_gralp/modeling_gralp.py",
+             "self.cameras = CameraEncoder(config) if config.image_keys else None",
+             "self.cameras = None; torch.rand(1)", (STATE_ONLY_AS_BEFORE,)),
 ]
 
 COPIED = ("lerobot_gralp", "lerobot_policy_gralp", "tests", "pyproject.toml")

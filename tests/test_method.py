@@ -92,6 +92,18 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_stitching_check_by_hand``
 - ``sparse_refusal_for_every_env``, the sparse-reward refusal applied to PointMaze's sparse reward too:
   ``test_gymnasium_robotics_pointmaze_spec_with_its_sparse_reward``
+- ``camera_encoder_trains_in_stage2``, the camera encoder learning in stage 2 with the critics:
+  ``test_camera_encoder_trains_in_stage1_and_is_frozen_in_stage2`` (test_vision.py)
+- ``random_crops_when_acting``, random crops at acting time: ``test_image_encoder_crops_randomly_in_training_only``
+  (test_vision.py)
+- ``centre_crop_rounded_up``, the centre crop's spare row put above instead of below: ``test_centre_crop_by_hand``
+  (test_vision.py)
+- ``random_crop_rows_and_columns_swapped``, random crops transposed:
+  ``test_random_crop_takes_one_window_per_image`` (test_vision.py)
+- ``camera_features_dropped``, the camera features zeroed in the state:
+  ``test_camera_features_join_the_state_every_module_reads`` (test_vision.py)
+- ``state_only_policy_changed``, a state-only policy whose initial weights are drawn differently:
+  ``test_state_only_policy_trains_and_acts_as_before_cameras`` (test_vision.py)
 """
 
 from __future__ import annotations

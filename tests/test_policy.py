@@ -99,7 +99,8 @@ def test_config_delta_indices_cover_context_segment_and_successor():
     [
         ({"observation.environment_state": PolicyFeature(FeatureType.ENV, (E,))}, "needs 'observation.state'"),
         ({"observation.state": PolicyFeature(FeatureType.STATE, (S,)),
-          "observation.images.agentview": PolicyFeature(FeatureType.VISUAL, (3, 84, 84))}, "state-based policy"),
+          "observation.images.agentview": PolicyFeature(FeatureType.VISUAL, (84, 84))},
+         r"image feature 'observation.images.agentview' must have shape \(C, H, W\); got \(84, 84\)"),
         ({"observation.state": PolicyFeature(FeatureType.STATE, (S, 2))}, "flat vector"),
     ],
 )
