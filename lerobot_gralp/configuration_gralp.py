@@ -74,10 +74,10 @@ class GralpConfig(PreTrainedConfig):
             (nothing is downloaded); None trains from scratch. Only with ``vision_backbone="resnet18"``.
         use_group_norm: replace the ResNet's BatchNorm with GroupNorm (LeRobot diffusion's default); must be
             False with pretrained weights, whose BatchNorm statistics GroupNorm would discard.
-        crop_shape: (height, width) of the crop each frame is cut to: random (one offset per frame) while
-            training when ``crop_is_random``, centred when acting. None uses the whole frame. Ours: (76, 76) of
-            84x84 frames, the ratio of LeRobot diffusion's 84 of 96.
-        crop_is_random: random crops as augmentation while training (else the centre crop always).
+        crop_shape: (height, width) of the crop each frame is cut to: random (one offset per frame) while stage 1
+            trains when ``crop_is_random``, centred in stage 2 and when acting. None uses the whole frame. Ours:
+            (76, 76) of 84x84 frames (LeRobot diffusion crops 84 of 96).
+        crop_is_random: random crops as augmentation in stage 1 (else the centre crop always).
         image_pooling: ``"spatial_softmax"`` (keypoints, as LeRobot's diffusion) or ``"mean"`` (global
             average pooling, as a ResNet's head).
         spatial_softmax_num_keypoints: keypoints of the spatial softmax (LeRobot diffusion: 32).
@@ -366,7 +366,8 @@ class GralpConfig(PreTrainedConfig):
         _check(self.vision_backbone in BACKBONES, "vision_backbone", f"one of {BACKBONES}", self.vision_backbone)
         _check(self.image_pooling in POOLINGS, "image_pooling", f"one of {POOLINGS}", self.image_pooling)
         crop = self.crop_shape
-        _check(crop is None or (len(crop) == 2 and all(isinstance(v, int) and v >= 1 for v in crop)),
+        _check(crop is None or (isinstance(crop, (tuple, list)) and len(crop) == 2
+                                and all(isinstance(v, int) and v >= 1 for v in crop)),
                "crop_shape", "None or (height, width), two integers >= 1", crop)
         weights = self.pretrained_backbone_weights
         _check(weights is None or self.vision_backbone == "resnet18", "pretrained_backbone_weights",

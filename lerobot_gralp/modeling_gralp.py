@@ -149,6 +149,20 @@ class GralpPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------------------------------
     # LeRobot API
     # ------------------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: GralpConfig | None = None, **kwargs):
+        """LeRobot's ``from_pretrained``; the camera backbone is built without reading
+        ``pretrained_backbone_weights`` again, since the checkpoint's own weights replace them (a checkpoint then
+        loads on a machine without that file)."""
+        if config is None:
+            hub = {k: kwargs.pop(k) for k in ("force_download", "resume_download", "proxies", "token", "cache_dir",
+                                              "local_files_only", "revision") if k in kwargs}
+            config = GralpConfig.from_pretrained(pretrained_name_or_path, **hub)
+            kwargs.update(hub)
+        if getattr(config, "pretrained_backbone_weights", None) is not None:
+            config = replace(config, pretrained_backbone_weights=None)
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+
     def get_optim_params(self) -> list[dict]:
         c = self.config
         return [
@@ -261,7 +275,7 @@ class GralpPolicy(PreTrainedPolicy):
                            self._queue[0].shape[0], state.shape[0])
             self.reset()
         if not self._queue:
-            chunk = self.predict_action_chunk(batch)
+            chunk = self._plan_chunk(state)
             self._queue.extend(chunk.transpose(0, 1))
         action = self._queue.popleft()
         self._executed.append((state, action))
@@ -276,8 +290,11 @@ class GralpPolicy(PreTrainedPolicy):
         states seen and actions emitted by ``select_action`` over the last chunk; when the chunk was not run
         through ``select_action``, the latent chosen at the previous call stands in.
         """
+        return self._plan_chunk(self._acting_state(batch))
+
+    def _plan_chunk(self, state: Tensor) -> Tensor:
+        """``predict_action_chunk`` from the planning state s (B, S)."""
         self._warn_untrained_stage2()
-        state = self._acting_state(batch)
         mean, std = self.plan_skill(state)
         z = self.refine_skill(state, mean, std)
         self._last_z = z
@@ -586,9 +603,15 @@ class GralpPolicy(PreTrainedPolicy):
         state = torch.cat(parts, dim=-1).float()
         if self.cameras is None:
             return state
-        # The camera encoder learns with the CDAE (stage 1) and is frozen with it afterwards (stage 2, acting).
-        with torch.set_grad_enabled(torch.is_grad_enabled() and self.training and self.stage == 1):
+        # The camera encoder learns with the CDAE (stage 1) and is frozen with it afterwards: in stage 2 and when
+        # acting it runs in eval mode (centre crops, BatchNorm statistics fixed) without gradients, so s is a fixed
+        # function of the observation.
+        learning = torch.is_grad_enabled() and self.training and self.stage == 1
+        mode = self.cameras.training
+        self.cameras.train(learning)
+        with torch.set_grad_enabled(learning):
             images = self.cameras(batch, lead=tuple(state.shape[:-1]))
+        self.cameras.train(mode)
         return torch.cat([state, images], dim=-1)
 
     def _acting_state(self, batch: dict[str, Tensor]) -> Tensor:

@@ -11,7 +11,7 @@ f(x) = tanh(LayerNorm(Linear(pool(backbone(crop(x)))))): LeRobot's choices where
 ResNet-18 with GroupNorm, or a small conv net for CPUs; spatial softmax keypoints as in LeRobot's diffusion
 policy, or mean pooling), and DrQ's bounded output (LayerNorm + tanh) so that the image features live on the
 scale of the standardized state they are concatenated with. Random crops (one offset per image) augment
-training; acting takes the centre crop.
+stage 1; stage 2 and acting take the centre crop.
 """
 
 from __future__ import annotations
@@ -122,6 +122,11 @@ class ImageEncoder(nn.Module):
         return self.out(self.pool(self.backbone(x)))
 
 
+def _module_name(key: str) -> str:
+    """A module name for a camera key (``observation.images.front`` -> ``front``; module names have no dots)."""
+    return key.removeprefix("observation.images.").replace(".", "_")
+
+
 class CameraEncoder(nn.Module):
     """Every camera of a batch -> one feature vector per frame, the cameras' features side by side.
 
@@ -135,7 +140,7 @@ class CameraEncoder(nn.Module):
         super().__init__()
         self.keys = list(config.image_keys)
         self.shared = not config.separate_camera_encoders
-        shapes = {k: tuple(config.input_features[k].shape) for k in self.keys}
+        self.shapes = shapes = {k: tuple(config.input_features[k].shape) for k in self.keys}
 
         def make(shape):
             return ImageEncoder(shape, backbone=config.vision_backbone, feature_dim=config.vision_feature_dim,
@@ -147,7 +152,7 @@ class CameraEncoder(nn.Module):
         if self.shared:
             self.encoder = make(shapes[self.keys[0]])
         else:
-            self.encoders = nn.ModuleDict({str(i): make(shapes[k]) for i, k in enumerate(self.keys)})
+            self.encoders = nn.ModuleDict({_module_name(k): make(shapes[k]) for k in self.keys})
         self.feature_dim = config.vision_feature_dim * len(self.keys)
 
     def forward(self, batch: dict[str, Tensor], lead: tuple[int, ...]) -> Tensor:
@@ -156,13 +161,17 @@ class CameraEncoder(nn.Module):
             if key not in batch:
                 raise KeyError(f"GRALP needs '{key}' in the batch; got keys {sorted(batch)}")
             x = batch[key]
-            if tuple(x.shape[:len(lead)]) != lead or x.ndim != len(lead) + 3:
-                raise ValueError(f"'{key}' has shape {tuple(x.shape)}; GRALP expects ({', '.join(map(str, lead))}, "
-                                 "C, H, W)")
-            images.append(x.reshape(-1, *x.shape[len(lead):]).float())
+            want = (*lead, *self.shapes[key])
+            if tuple(x.shape) != want:
+                raise ValueError(f"'{key}' has shape {tuple(x.shape)}; GRALP expects {want} (leading dims, then the "
+                                 "C, H, W the policy was trained on)")
+            if not x.is_floating_point():
+                raise ValueError(f"'{key}' has dtype {x.dtype}; GRALP expects float frames in [0, 1] (LeRobot's "
+                                 "dataset and env processing give them)")
+            images.append(x.reshape(-1, *x.shape[len(lead):]))
         if self.shared:
             n = images[0].shape[0]
             features = self.encoder(torch.cat(images)).split(n)
         else:
-            features = [self.encoders[str(i)](x) for i, x in enumerate(images)]
+            features = [self.encoders[_module_name(k)](x) for k, x in zip(self.keys, images, strict=True)]
         return torch.cat(features, dim=-1).reshape(*lead, self.feature_dim)

@@ -74,13 +74,24 @@ class InMemoryWindows:
 
 
 def policy_delta_indices(config, dataset: LeRobotDataset) -> dict[str, list[int]]:
-    """The ``{key: offsets}`` LeRobot's ``resolve_delta_timestamps`` would build for ``config``."""
+    """The ``{key: offsets}`` LeRobot's ``resolve_delta_timestamps`` would build for ``config``, without the cameras:
+    these windows are read from the dataset's columns, and camera frames (videos) are not columns. A policy that
+    uses cameras (``config.image_keys``) is refused: train and evaluate it with lerobot-train and lerobot-eval."""
     out = {}
-    for key in dataset.meta.features:
+    for key, feature in dataset.meta.features.items():
         if key == "next.reward" and config.reward_delta_indices is not None:
             out[key] = list(config.reward_delta_indices)
         elif key == "action" and config.action_delta_indices is not None:
             out[key] = list(config.action_delta_indices)
         elif key.startswith("observation.") and config.observation_delta_indices is not None:
+            if feature["dtype"] in ("video", "image"):
+                if key in getattr(config, "image_keys", ()):
+                    raise ValueError(
+                        f"dataset {dataset.repo_id}: camera '{key}': the in-process tools (gralp-diagnose, "
+                        "scripts/sweep.py, the figure scripts) read windows from the dataset's columns and do not "
+                        "decode camera frames; train and evaluate a camera policy with lerobot-train and "
+                        "lerobot-eval, or pass ignore_image_features=true"
+                    )
+                continue
             out[key] = list(config.observation_delta_indices)
     return out

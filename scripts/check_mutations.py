@@ -69,6 +69,8 @@ CENTRE_CROP = f"{VISION}::test_centre_crop_by_hand"
 RANDOM_CROP = f"{VISION}::test_random_crop_takes_one_window_per_image"
 CAMERA_FEATURES_IN_THE_STATE = f"{VISION}::test_camera_features_join_the_state_every_module_reads"
 STATE_ONLY_AS_BEFORE = f"{VISION}::test_state_only_policy_trains_and_acts_as_before_cameras"
+CAMERA_ACTING_CENTRE_CROP = f"{VISION}::test_camera_policy_acts_deterministically_on_the_centre_crop"
+BATCH_NORM_FROZEN = f"{VISION}::test_batch_norm_statistics_are_frozen_in_stage2"
 
 
 @dataclass(frozen=True)
@@ -232,7 +234,9 @@ MUTATIONS = [
              "torch.is_grad_enabled() and self.training", (CAMERAS_FROZEN_IN_STAGE2,)),
     Mutation("random_crops_when_acting", "lerobot_gralp/vision.py",
              "random=self.training and self.crop_is_random", "random=self.crop_is_random",
-             (CROPS_RANDOM_IN_TRAINING_ONLY,)),
+             (CROPS_RANDOM_IN_TRAINING_ONLY, CAMERA_ACTING_CENTRE_CROP)),
+    Mutation("camera_encoder_in_training_mode_in_stage2", "lerobot_gralp/modeling_gralp.py",
+             "self.cameras.train(learning)", "self.cameras.train(mode)", (BATCH_NORM_FROZEN,)),
     Mutation("centre_crop_rounded_up", "lerobot_gralp/vision.py",
              "top, left = (h - ch) // 2, (w - cw) // 2", "top, left = (h - ch + 1) // 2, (w - cw) // 2",
              (CENTRE_CROP,)),

@@ -94,8 +94,10 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_gymnasium_robotics_pointmaze_spec_with_its_sparse_reward``
 - ``camera_encoder_trains_in_stage2``, the camera encoder learning in stage 2 with the critics:
   ``test_camera_encoder_trains_in_stage1_and_is_frozen_in_stage2`` (test_vision.py)
-- ``random_crops_when_acting``, random crops at acting time: ``test_image_encoder_crops_randomly_in_training_only``
-  (test_vision.py)
+- ``random_crops_when_acting``, random crops at acting time: ``test_image_encoder_crops_randomly_in_training_only``,
+  ``test_camera_policy_acts_deterministically_on_the_centre_crop`` (test_vision.py)
+- ``camera_encoder_in_training_mode_in_stage2``, the frozen encoder left in training mode in stage 2 (its BatchNorm
+  statistics move): ``test_batch_norm_statistics_are_frozen_in_stage2`` (test_vision.py)
 - ``centre_crop_rounded_up``, the centre crop's spare row put above instead of below: ``test_centre_crop_by_hand``
   (test_vision.py)
 - ``random_crop_rows_and_columns_swapped``, random crops transposed:

@@ -176,20 +176,80 @@ def test_camera_encoder_trains_in_stage1_and_is_frozen_in_stage2():
     assert all(math.isfinite(i.get("stage1_loss", i.get("stage2_loss"))) for i in infos)
 
 
-def test_camera_policy_acts_deterministically():
+def test_camera_policy_acts_deterministically_on_the_centre_crop():
     torch.manual_seed(0)
     policy = GralpPolicy(camera_config())
     optimize(policy, [with_images(make_batch(policy.config, seed=i), i) for i in range(4)])
     policy.eval()
     frames = [{**obs(b=2, seed=k), CAM: torch.rand(2, *IMG, generator=torch.Generator().manual_seed(k))}
               for k in range(6)]
+    # the camera features of an acting state: the centre 20 x 20 crop of the 24 x 24 frame, every call
+    enc = policy.cameras.encoder
+    by_hand = enc.out(enc.pool(enc.backbone(frames[0][CAM][:, :, 2:22, 2:22])))
+    for _ in range(3):  # no reseeding between calls: a random crop would draw a new offset
+        assert torch.equal(policy._acting_state(frames[0])[:, S + E:], by_hand)
 
     def roll():
         policy.reset()
-        torch.manual_seed(5)
+        torch.manual_seed(5)  # CEM's draws
         return torch.stack([policy.select_action(f) for f in frames])
 
     assert torch.equal(roll(), roll())
+
+
+def test_batch_norm_statistics_are_frozen_in_stage2():
+    torch.manual_seed(0)
+    policy = GralpPolicy(camera_config(vision_backbone="resnet18", use_group_norm=False, image_pooling="mean",
+                                       stage1_steps=1))
+    stats = [b for n, b in policy.cameras.named_buffers() if "running" in n]
+    assert stats, "resnet18 without GroupNorm keeps its BatchNorm layers"
+    batches = [with_images(make_batch(policy.config, seed=i), i) for i in range(3)]
+    optimize(policy, batches[:1])  # stage 1 updates them
+    after1 = [b.clone() for b in stats]
+    optimize(policy, batches[1:])  # stage 2 does not
+    assert all(torch.equal(a, b) for a, b in zip(after1, stats, strict=True))
+    assert policy.cameras.training  # the policy's own mode is restored after each call
+
+
+def test_bad_camera_frames_are_refused_with_the_key():
+    policy = GralpPolicy(camera_config()).eval()
+    o = obs(b=2)
+    with pytest.raises(ValueError, match=r"'observation.images.front' has shape \(2, 24, 24, 3\); GRALP expects "
+                                         r"\(2, 3, 24, 24\)"):
+        policy.select_action({**o, CAM: torch.rand(2, 24, 24, 3)})
+    with pytest.raises(ValueError, match=r"'observation.images.front' has shape \(2, 3, 30, 30\)"):
+        policy.select_action({**o, CAM: torch.rand(2, 3, 30, 30)})
+    with pytest.raises(ValueError, match="'observation.images.front' has dtype torch.uint8; GRALP expects float"):
+        policy.select_action({**o, CAM: torch.zeros(2, *IMG, dtype=torch.uint8)})
+
+
+def test_checkpoint_loads_without_the_pretrained_weights_file(tmp_path):
+    import torchvision
+
+    weights = tmp_path / "resnet18.pt"
+    torch.save(torchvision.models.resnet18(weights=None).state_dict(), weights)
+    cfg = camera_config(vision_backbone="resnet18", use_group_norm=False, image_pooling="mean",
+                        pretrained_backbone_weights=str(weights))
+    policy = GralpPolicy(cfg)
+    policy.save_pretrained(tmp_path / "ckpt")
+    weights.unlink()
+    loaded = GralpPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.pretrained_backbone_weights is None
+    for (name, a), b in zip(policy.state_dict().items(), loaded.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+
+
+def test_in_process_windows_refuse_cameras_and_skip_ignored_ones():
+    from types import SimpleNamespace
+
+    from lerobot_gralp.windows import policy_delta_indices
+
+    features = {"observation.state": {"dtype": "float32"}, CAM: {"dtype": "video"}, "action": {"dtype": "float32"}}
+    dataset = SimpleNamespace(repo_id="local/cams", meta=SimpleNamespace(features=features))
+    with pytest.raises(ValueError, match="local/cams: camera 'observation.images.front'.*lerobot-train"):
+        policy_delta_indices(camera_config(), dataset)
+    indices = policy_delta_indices(camera_config(ignore_image_features=True), dataset)
+    assert sorted(indices) == ["action", "observation.state"]
 
 
 # ---- state-only: exactly as before ---------------------------------------------------------------
