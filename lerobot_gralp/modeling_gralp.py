@@ -275,7 +275,7 @@ class GralpPolicy(PreTrainedPolicy):
                            self._queue[0].shape[0], state.shape[0])
             self.reset()
         if not self._queue:
-            chunk = self._plan_chunk(state)
+            chunk = self.predict_action_chunk(batch, state=state)
             self._queue.extend(chunk.transpose(0, 1))
         action = self._queue.popleft()
         self._executed.append((state, action))
@@ -290,11 +290,10 @@ class GralpPolicy(PreTrainedPolicy):
         states seen and actions emitted by ``select_action`` over the last chunk; when the chunk was not run
         through ``select_action``, the latent chosen at the previous call stands in.
         """
-        return self._plan_chunk(self._acting_state(batch))
-
-    def _plan_chunk(self, state: Tensor) -> Tensor:
-        """``predict_action_chunk`` from the planning state s (B, S)."""
         self._warn_untrained_stage2()
+        state = kwargs.get("state")  # select_action passes the planning state it has already built from ``batch``
+        if state is None:
+            state = self._acting_state(batch)
         mean, std = self.plan_skill(state)
         z = self.refine_skill(state, mean, std)
         self._last_z = z
