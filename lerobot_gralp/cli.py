@@ -28,6 +28,7 @@ CONVERTERS = {
 COLLECTORS = {
     "robosuite": ("lerobot_gralp.data.collect", "scripted RoboSuite experts (Lift, PickPlaceCan)"),
     "pointmaze": ("lerobot_gralp.data.pointmaze", "random-goal PointMaze data for the stitching test (maze2d's way)"),
+    "metaworld": ("lerobot_gralp.data.metaworld", "MetaWorld's scripted experts through LeRobot's metaworld env"),
 }
 
 

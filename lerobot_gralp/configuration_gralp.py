@@ -46,7 +46,7 @@ class GralpConfig(PreTrainedConfig):
 
     Inputs and outputs (LeRobot conventions):
         ``observation.state`` is required; ``observation.environment_state`` and cameras
-        (``observation.images.*``) are used when present: the states and one feature vector per camera
+        (``observation.images.*``, or ``observation.image`` for one camera) are used when present: the states and one feature vector per camera
         (:mod:`lerobot_gralp.vision`) are concatenated into the planning state ``s`` that every module reads.
         ``action`` is the only output.
 
@@ -74,6 +74,11 @@ class GralpConfig(PreTrainedConfig):
             (nothing is downloaded); None trains from scratch. Only with ``vision_backbone="resnet18"``.
         use_group_norm: replace the ResNet's BatchNorm with GroupNorm (LeRobot diffusion's default); must be
             False with pretrained weights, whose BatchNorm statistics GroupNorm would discard.
+        resize_shape: (height, width) every frame is resized to (bilinear, antialiased: torchvision's ``resize``, as
+            LeRobot's diffusion ``resize_shape``) before it is cropped, in training and when acting; None (default)
+            takes frames at the size the policy was trained on and refuses others. Set it when the env renders
+            larger frames than the dataset stores (LeRobot's ``metaworld`` env renders 480x480; ``gralp-collect
+            metaworld`` stores them resized with the same function, so training and acting see the same pixels).
         crop_shape: (height, width) of the crop each frame is cut to: random (one offset per frame) while stage 1
             trains when ``crop_is_random``, centred in stage 2 and when acting. None uses the whole frame. Ours:
             (76, 76) of 84x84 frames (LeRobot diffusion crops 84 of 96).
@@ -230,6 +235,7 @@ class GralpConfig(PreTrainedConfig):
     vision_backbone: str = "small_conv"
     pretrained_backbone_weights: str | None = None
     use_group_norm: bool = True
+    resize_shape: tuple[int, int] | None = None
     crop_shape: tuple[int, int] | None = (76, 76)
     crop_is_random: bool = True
     image_pooling: str = "spatial_softmax"
@@ -365,10 +371,14 @@ class GralpConfig(PreTrainedConfig):
                "drop_n_last_frames", f"an integer in [0, horizon={self.horizon})", self.drop_n_last_frames)
         _check(self.vision_backbone in BACKBONES, "vision_backbone", f"one of {BACKBONES}", self.vision_backbone)
         _check(self.image_pooling in POOLINGS, "image_pooling", f"one of {POOLINGS}", self.image_pooling)
-        crop = self.crop_shape
-        _check(crop is None or (isinstance(crop, (tuple, list)) and len(crop) == 2
-                                and all(isinstance(v, int) and v >= 1 for v in crop)),
-               "crop_shape", "None or (height, width), two integers >= 1", crop)
+        for name in ("resize_shape", "crop_shape"):
+            shape = getattr(self, name)
+            _check(shape is None or (isinstance(shape, (tuple, list)) and len(shape) == 2
+                                     and all(isinstance(v, int) and v >= 1 for v in shape)),
+                   name, "None or (height, width), two integers >= 1", shape)
+        if self.resize_shape is not None and self.crop_shape is not None:
+            _check(all(c <= r for c, r in zip(self.crop_shape, self.resize_shape, strict=True)), "crop_shape",
+                   f"None or within resize_shape {tuple(self.resize_shape)}", self.crop_shape)
         weights = self.pretrained_backbone_weights
         _check(weights is None or self.vision_backbone == "resnet18", "pretrained_backbone_weights",
                "None unless vision_backbone='resnet18'", weights)
@@ -401,7 +411,7 @@ class GralpConfig(PreTrainedConfig):
                 if len(ft.shape) != 3:
                     raise ValueError(f"image feature '{key}' must have shape (C, H, W); got {tuple(ft.shape)}")
                 crop = self.crop_shape
-                if crop is not None and (crop[0] > ft.shape[1] or crop[1] > ft.shape[2]):
+                if crop is not None and self.resize_shape is None and (crop[0] > ft.shape[1] or crop[1] > ft.shape[2]):
                     raise ValueError(
                         f"GralpConfig.crop_shape {tuple(self.crop_shape)} does not fit in image feature '{key}' "
                         f"{tuple(ft.shape)} (C, H, W); pass a smaller --policy.crop_shape or --policy.crop_shape=null"
@@ -414,6 +424,8 @@ class GralpConfig(PreTrainedConfig):
             elif len(ft.shape) != 1:
                 raise ValueError(f"'{key}' must be a flat vector; got shape {tuple(ft.shape)}")
         shapes = {tuple(self.input_features[k].shape) for k in self.image_keys}
+        if self.resize_shape is not None:  # every camera reaches the encoder at resize_shape
+            shapes = {(shape[0], *self.resize_shape) for shape in shapes}
         if len(shapes) > 1 and not self.separate_camera_encoders:
             raise ValueError(f"cameras {self.image_keys} have different shapes {sorted(shapes)}; one shared encoder "
                              "needs one shape: pass --policy.separate_camera_encoders=true")

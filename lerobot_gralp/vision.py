@@ -7,8 +7,8 @@ planner), so all of them see the cameras through one representation. f is traine
 (the decoder must tell from the pixels where the object is to reconstruct the actions) and frozen with it in
 stage 2, so the critics and the planner learn on a fixed state space, as they do without cameras.
 
-f(x) = tanh(LayerNorm(Linear(pool(backbone(crop(x)))))): LeRobot's choices where LeRobot has one (torchvision
-ResNet-18 with GroupNorm, or a small conv net for CPUs; spatial softmax keypoints as in LeRobot's diffusion
+f(x) = tanh(LayerNorm(Linear(pool(backbone(crop(resize(x))))))): LeRobot's choices where LeRobot has one
+(torchvision ResNet-18 with GroupNorm, or a small conv net for CPUs; spatial softmax keypoints as in LeRobot's diffusion
 policy, or mean pooling), and DrQ's bounded output (LayerNorm + tanh) so that the image features live on the
 scale of the standardized state they are concatenated with. Random crops (one offset per image) augment
 stage 1; stage 2 and acting take the centre crop.
@@ -67,6 +67,17 @@ def _replace_batch_norm(module: nn.Module) -> None:
             _replace_batch_norm(child)
 
 
+def resize(images: Tensor, shape: tuple[int, int]) -> Tensor:
+    """``images`` (N, C, H, W) resized to ``shape`` (bilinear, antialiased: torchvision's ``resize``, as LeRobot's
+    diffusion policy resizes); frames already of that size are returned as they are. ``gralp-collect metaworld``
+    stores its frames through this function, so a dataset's frames and the env's resized ones agree."""
+    import torchvision.transforms.functional as tvf
+
+    if tuple(images.shape[-2:]) == tuple(shape):
+        return images
+    return tvf.resize(images, list(shape), interpolation=tvf.InterpolationMode.BILINEAR, antialias=True)
+
+
 def crop(images: Tensor, shape: tuple[int, int], random: bool) -> Tensor:
     """``images`` (N, C, H, W) cut to ``shape``: one uniform random offset per image, or the centre."""
     n, _, h, w = images.shape
@@ -89,9 +100,13 @@ class ImageEncoder(nn.Module):
 
     def __init__(self, image_shape: tuple[int, int, int], *, backbone: str, feature_dim: int,
                  crop_shape: tuple[int, int] | None, crop_is_random: bool, pooling: str, num_keypoints: int,
-                 pretrained_backbone_weights: str | None = None, use_group_norm: bool = True):
+                 pretrained_backbone_weights: str | None = None, use_group_norm: bool = True,
+                 resize_shape: tuple[int, int] | None = None):
         super().__init__()
         channels, height, width = image_shape
+        self.resize_shape = tuple(resize_shape) if resize_shape is not None else None
+        if self.resize_shape is not None:
+            height, width = self.resize_shape
         self.crop_shape = tuple(crop_shape) if crop_shape is not None else (height, width)
         self.crop_is_random = crop_is_random
         if backbone == "small_conv":
@@ -118,7 +133,8 @@ class ImageEncoder(nn.Module):
         self.out = nn.Sequential(nn.Linear(pooled, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
 
     def forward(self, images: Tensor) -> Tensor:
-        x = crop(images, self.crop_shape, random=self.training and self.crop_is_random)
+        x = resize(images, self.resize_shape) if self.resize_shape is not None else images
+        x = crop(x, self.crop_shape, random=self.training and self.crop_is_random)
         return self.out(self.pool(self.backbone(x)))
 
 
@@ -141,13 +157,14 @@ class CameraEncoder(nn.Module):
         self.keys = list(config.image_keys)
         self.shared = not config.separate_camera_encoders
         self.shapes = shapes = {k: tuple(config.input_features[k].shape) for k in self.keys}
+        self.resizes = config.resize_shape is not None  # then frames of any height and width are taken
 
         def make(shape):
             return ImageEncoder(shape, backbone=config.vision_backbone, feature_dim=config.vision_feature_dim,
                                 crop_shape=config.crop_shape, crop_is_random=config.crop_is_random,
                                 pooling=config.image_pooling, num_keypoints=config.spatial_softmax_num_keypoints,
                                 pretrained_backbone_weights=config.pretrained_backbone_weights,
-                                use_group_norm=config.use_group_norm)
+                                use_group_norm=config.use_group_norm, resize_shape=config.resize_shape)
 
         if self.shared:
             self.encoder = make(shapes[self.keys[0]])
@@ -162,9 +179,13 @@ class CameraEncoder(nn.Module):
                 raise KeyError(f"GRALP needs '{key}' in the batch; got keys {sorted(batch)}")
             x = batch[key]
             want = (*lead, *self.shapes[key])
-            if tuple(x.shape) != want:
-                raise ValueError(f"'{key}' has shape {tuple(x.shape)}; GRALP expects {want} (leading dims, then the "
-                                 "C, H, W the policy was trained on)")
+            got = tuple(x.shape)
+            if self.resizes:  # any height and width: the encoder resizes them
+                ok, trained = len(got) == len(want) and got[:-2] == want[:-2], "C it was trained on, any H, W"
+            else:
+                ok, trained = got == want, "C, H, W it was trained on; --policy.resize_shape resizes other frames"
+            if not ok:
+                raise ValueError(f"'{key}' has shape {got}; GRALP expects {want} (leading dims, then the {trained})")
             if not x.is_floating_point():
                 raise ValueError(f"'{key}' has dtype {x.dtype}; GRALP expects float frames in [0, 1] (LeRobot's "
                                  "dataset and env processing give them)")

@@ -67,6 +67,9 @@ CAMERAS_FROZEN_IN_STAGE2 = f"{VISION}::test_camera_encoder_trains_in_stage1_and_
 CROPS_RANDOM_IN_TRAINING_ONLY = f"{VISION}::test_image_encoder_crops_randomly_in_training_only"
 CENTRE_CROP = f"{VISION}::test_centre_crop_by_hand"
 RANDOM_CROP = f"{VISION}::test_random_crop_takes_one_window_per_image"
+METAWORLD_REPLAY = "tests/test_metaworld.py::test_collector_records_lerobot_envs_observations_and_the_noisy_expert"
+RESIZE_BY_HAND = f"{VISION}::test_resize_is_antialiased_bilinear_by_hand"
+RESIZE_ENV_FRAMES = f"{VISION}::test_resize_shape_takes_env_frames_of_another_size"
 CAMERA_FEATURES_IN_THE_STATE = f"{VISION}::test_camera_features_join_the_state_every_module_reads"
 STATE_ONLY_AS_BEFORE = f"{VISION}::test_state_only_policy_trains_and_acts_as_before_cameras"
 CAMERA_ACTING_CENTRE_CROP = f"{VISION}::test_camera_policy_acts_deterministically_on_the_centre_crop"
@@ -243,6 +246,17 @@ MUTATIONS = [
     Mutation("random_crop_rows_and_columns_swapped", "lerobot_gralp/vision.py",
              "return images[batch, :, rows, cols].permute(0, 3, 1, 2)",
              "return images[batch, :, rows, cols].permute(0, 3, 2, 1)", (RANDOM_CROP,)),
+    Mutation("resize_without_antialias", "lerobot_gralp/vision.py",
+             "interpolation=tvf.InterpolationMode.BILINEAR, antialias=True)",
+             "interpolation=tvf.InterpolationMode.BILINEAR, antialias=False)", (RESIZE_BY_HAND,)),
+    Mutation("env_frames_subsampled_not_resized", "lerobot_gralp/vision.py",
+             "x = resize(images, self.resize_shape) if self.resize_shape is not None else images",
+             "x = images[..., ::2, ::2] if self.resize_shape is not None else images", (RESIZE_ENV_FRAMES,)),
+    Mutation("metaworld_time_outs_terminal", "lerobot_gralp/data/metaworld.py",
+             "**reward_done_success(np.asarray(rewards), success,", "**reward_done_success(np.asarray(rewards), True,",
+             (METAWORLD_REPLAY,)),
+    Mutation("metaworld_noise_unseeded", "lerobot_gralp/data/metaworld.py",
+             "rng = np.random.default_rng(seed)", "rng = np.random.default_rng()", (METAWORLD_REPLAY,)),
     Mutation("camera_features_dropped", "lerobot_gralp/modeling_gralp.py",
              "return torch.cat([state, images], dim=-1)", "return torch.cat([state, 0 * images], dim=-1)",
              (CAMERA_FEATURES_IN_THE_STATE,)),

@@ -43,7 +43,7 @@ stamp="$venv/.gralp-install-stamp"
 want="$(sha256sum "$repo/pyproject.toml" | cut -d' ' -f1)"
 if [[ ! -f "$stamp" ]] || [[ "$(cat "$stamp")" != "$want" ]] || ! "$venv/bin/python" -c 'import lerobot_policy_gralp' >/dev/null 2>&1; then
     echo "setup_env: installing the project into $venv (first time: several minutes, torch is large)" >&2
-    "$venv/bin/python" -m pip install --quiet -e "$repo[test]" >&2
+    "$venv/bin/python" -m pip install --quiet -e "$repo[test,metaworld]" >&2
     echo "$want" > "$stamp"
 fi
 echo "$venv/bin/python"

@@ -16,7 +16,7 @@ from synthetic import optimize
 from test_policy import E, S, make_batch, obs, small_config
 
 from lerobot_gralp.modeling_gralp import GralpPolicy
-from lerobot_gralp.vision import CameraEncoder, ImageEncoder, crop
+from lerobot_gralp.vision import CameraEncoder, ImageEncoder, crop, resize
 
 CAM = "observation.images.front"
 IMG = (3, 24, 24)
@@ -47,6 +47,16 @@ def test_centre_crop_by_hand():
     # rows 1..2 (3 spare rows: 1 above, 2 below), columns 1..3 of each 5 x 5 image
     assert torch.equal(out[0, 0], torch.tensor([[6.0, 7.0, 8.0], [11.0, 12.0, 13.0]]))
     assert torch.equal(out[1], x[1, :, 1:3, 1:4])
+
+
+def test_resize_is_antialiased_bilinear_by_hand():
+    # 2x2 -> 1x1: the triangle filter, widened by the scale 2, weighs the four pixels equally
+    assert torch.equal(resize(torch.arange(4.0).view(1, 1, 2, 2), (1, 1)).view(()), torch.tensor(1.5))
+    # 4x4 -> 2x2: pixel centres 0.5 and 1.5 from an output centre (input units) weigh 1 - d / 2 = 0.75, 2.5 weighs 0.25
+    w = torch.tensor([[0.75, 0.75, 0.25, 0.0], [0.0, 0.25, 0.75, 0.75]]) / 1.75
+    x = torch.arange(2 * 16.0).view(1, 2, 4, 4)
+    assert torch.allclose(resize(x, (2, 2))[0], w @ x[0] @ w.T, atol=1e-5)
+    assert resize(x, (4, 4)) is x  # frames of the size asked for are taken as they are
 
 
 def test_random_crop_takes_one_window_per_image():
@@ -129,6 +139,8 @@ def test_resnet18_loads_local_weights(tmp_path):
         ({"pretrained_backbone_weights": "w.pt"}, "None unless vision_backbone='resnet18'"),
         ({"vision_backbone": "resnet18", "pretrained_backbone_weights": "w.pt"}, "use_group_norm must be False"),
         ({"image_pooling": "max"}, "image_pooling must be one of"),
+        ({"resize_shape": (16, 16)}, r"crop_shape must be None or within resize_shape \(16, 16\)"),
+        ({"resize_shape": (16,)}, "resize_shape must be None or"),
     ],
 )
 def test_camera_settings_are_validated(overrides, message):
@@ -221,6 +233,27 @@ def test_bad_camera_frames_are_refused_with_the_key():
         policy.select_action({**o, CAM: torch.rand(2, 3, 30, 30)})
     with pytest.raises(ValueError, match="'observation.images.front' has dtype torch.uint8; GRALP expects float"):
         policy.select_action({**o, CAM: torch.zeros(2, *IMG, dtype=torch.uint8)})
+
+
+def test_resize_shape_takes_env_frames_of_another_size():
+    """LeRobot's metaworld env renders 480x480 and the dataset stores smaller frames: with resize_shape the encoder
+    resizes every frame (training and acting) before the crop; without it the other size is refused."""
+    torch.manual_seed(0)
+    policy = GralpPolicy(camera_config(resize_shape=(24, 24))).eval()
+    big = torch.rand(2, 3, 48, 48, generator=torch.Generator().manual_seed(1))
+    o = obs(b=2)
+    assert torch.equal(policy._acting_state({**o, CAM: big}), policy._acting_state({**o, CAM: resize(big, (24, 24))}))
+    assert not torch.equal(policy._acting_state({**o, CAM: big}),
+                           policy._acting_state({**o, CAM: big[:, :, ::2, ::2].contiguous()}))
+    with pytest.raises(ValueError, match=r"has shape \(2, 1, 48, 48\); GRALP expects \(2, 3, 24, 24\) .*the C it "):
+        policy.select_action({**o, CAM: big[:, :1]})
+    without = GralpPolicy(camera_config()).eval()
+    with pytest.raises(ValueError, match="resize_shape resizes other frames"):
+        without.select_action({**o, CAM: big})
+    # a dataset of 48x48 frames trains on frames resized to 24x24: the 20x20 crop fits the resized frame
+    cfg = camera_config(resize_shape=(24, 24))
+    cfg.input_features[CAM] = PolicyFeature(FeatureType.VISUAL, (3, 48, 48))
+    assert GralpPolicy(cfg).cameras.encoder.crop_shape == (20, 20)
 
 
 def test_checkpoint_loads_without_the_pretrained_weights_file(tmp_path):

@@ -71,13 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="demos that look like several operators: per episode one of two strategies (from above, "
                              "or via a waypoint beside the object with the gripper turned), a random speed and hover "
                              "height, and short pauses")
-    parser.add_argument("--keep-failures", action="store_true",
-                        help="keep unsuccessful episodes (default: only successes are written)")
-    parser.add_argument("--max-attempts", type=int, default=None,
-                        help="give up after this many attempts without --keep-failures (default 10 x episodes)")
-    parser.add_argument("--allow-fewer", action="store_true",
-                        help="write the successful episodes found within --max-attempts even when they are fewer "
-                             "than --episodes (default: fail with exit status 2 and write nothing)")
+    add_attempt_arguments(parser)
     parser.add_argument("--images", action="store_true",
                         help="also record 84x84 agentview frames (stored as video; ~10x slower)")
     parser.add_argument("--camera", default=rc.DEFAULT_CAMERA, help="camera for --images (default agentview)")
@@ -91,6 +85,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dense-reward", action="store_true",
                         help="RoboSuite's staged reward shaping instead of the sparse 1-on-success reward")
     parser.add_argument("--task-text", default=None, help="task string stored with every frame")
+
+
+def add_attempt_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--keep-failures``, ``--max-attempts``, ``--allow-fewer``: what a collector does with failed attempts."""
+    parser.add_argument("--keep-failures", action="store_true",
+                        help="keep unsuccessful episodes (default: only successes are written)")
+    parser.add_argument("--max-attempts", type=int, default=None,
+                        help="give up after this many attempts without --keep-failures (default 10 x episodes)")
+    parser.add_argument("--allow-fewer", action="store_true",
+                        help="write the successful episodes found within --max-attempts even when they are fewer "
+                             "than --episodes (default: fail with exit status 2 and write nothing)")
 
 
 @dataclass
@@ -117,6 +122,19 @@ class CollectionStats:
             f"({100 * self.success_rate:.1f}%), {len(self.seeds)} episodes kept, "
             f"{self.steps} env steps at {speed:.0f} steps/s"
         )
+
+
+def check_shortfall(stats: CollectionStats, args: argparse.Namespace) -> None:
+    """After the last attempt: fail (:class:`DataError`, nothing written) when fewer than ``--episodes``
+    episodes were kept, unless ``--allow-fewer`` (then warn)."""
+    if len(stats.seeds) >= args.episodes:
+        return
+    shortfall = (f"only {len(stats.seeds)} of the {args.episodes} episodes asked for succeeded in "
+                 f"{stats.attempts} attempts")
+    if not getattr(args, "allow_fewer", False):
+        raise DataError(f"{shortfall}; nothing written: raise --max-attempts, pass --keep-failures, or pass "
+                        f"--allow-fewer to write the {len(stats.seeds)}")
+    print(f"gralp-collect: warning: {shortfall}; writing those {len(stats.seeds)} (--allow-fewer)", file=sys.stderr)
 
 
 class RawDemoRecorder:
@@ -299,14 +317,7 @@ def _run(args: argparse.Namespace) -> DatasetSummary:
             env, expert, episodes=args.episodes, seed=args.seed, keep_failures=args.keep_failures,
             max_attempts=max_attempts, task_text=text, stats=stats, recorder=recorder,
         )
-        if len(stats.seeds) < args.episodes:
-            shortfall = (f"only {len(stats.seeds)} of the {args.episodes} episodes asked for succeeded in "
-                         f"{stats.attempts} attempts")
-            if not getattr(args, "allow_fewer", False):
-                raise DataError(f"{shortfall}; nothing written: raise --max-attempts, pass --keep-failures, or pass "
-                                f"--allow-fewer to write the {len(stats.seeds)}")
-            print(f"gralp-collect: warning: {shortfall}; writing those {len(stats.seeds)} (--allow-fewer)",
-                  file=sys.stderr)
+        check_shortfall(stats, args)
         gralp_meta["stats"] = {**stats.__dict__, "success_rate": stats.success_rate}
         if recorder is not None:  # the last episode is flushed on close
             with contextlib.redirect_stdout(io.StringIO()):

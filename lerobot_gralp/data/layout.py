@@ -11,6 +11,7 @@ LeRobot keys (``lerobot.envs.utils.preprocess_observation`` maps env keys to pol
 ``observation.state``              robot proprioception (float32)
 ``observation.environment_state``  object / task state (float32), where the suite has one
 ``observation.images.<camera>``    optional HxWx3 uint8 camera frames (stored as video)
+``observation.image``              the one camera of an env whose ``pixels`` is a bare array (MetaWorld)
 ``action``                         the env's action (float32)
 ``next.reward``                    reward received after ``action`` (float32, shape (1,))
 ``next.done``                      True on the last frame of an episode that *terminated*
@@ -37,6 +38,10 @@ Suites:
   below, which gives ``observation.state`` = ``observation`` (x, y, vx, vy) and
   ``observation.environment_state`` = ``achieved_goal`` (x, y) + ``desired_goal`` (the goal's x, y); action = the
   force (2,).
+* **MetaWorld** (``gralp-collect metaworld``, through LeRobot's own ``lerobot.envs.metaworld.MetaworldEnv`` with
+  ``obs_type="pixels_agent_pos"``, the layout ``lerobot-eval --env.type=metaworld`` feeds a policy):
+  ``observation.state`` = ``agent_pos`` (hand x, y, z and the gripper opening, 4); ``observation.image`` = the
+  ``corner2`` camera, rendered at 480x480 and stored resized (``--image-size``, default 128x128); action (4,).
 * **Any other Minari dataset** (``gralp-convert minari``, Box or Dict-of-Box spaces): a Box observation is
   ``observation.state``. A Dict observation is flattened by :func:`dict_observation_keys`, gymnasium-robotics'
   GoalEnv convention: ``observation.state`` = the ``observation`` entry (the agent's own state), and
@@ -55,6 +60,7 @@ import numpy as np
 OBS_STATE = "observation.state"
 OBS_ENV_STATE = "observation.environment_state"
 OBS_IMAGES = "observation.images"
+OBS_IMAGE = "observation.image"
 ACTION = "action"
 REWARD = "next.reward"
 DONE = "next.done"
@@ -214,6 +220,12 @@ class Layout:
     cameras: tuple[str, ...] = ()
     image_size: tuple[int, int] = (84, 84)  # (height, width)
     has_success: bool = True
+    #: the one camera is ``observation.image`` (an env whose ``pixels`` is one array) instead of
+    #: ``observation.images.<camera>``
+    single_image: bool = False
+
+    def image_key(self, camera: str) -> str:
+        return OBS_IMAGE if self.single_image else f"{OBS_IMAGES}.{camera}"
 
     def features(self) -> dict[str, dict]:
         feats: dict[str, dict] = {
@@ -225,8 +237,10 @@ class Layout:
                 "shape": (self.environment_state_dim,),
                 "names": None,
             }
+        if self.single_image and len(self.cameras) != 1:
+            raise ValueError(f"a single_image layout has exactly one camera, got {self.cameras}")
         for cam in self.cameras:
-            feats[f"{OBS_IMAGES}.{cam}"] = {
+            feats[self.image_key(cam)] = {
                 "dtype": "video",
                 "shape": (*self.image_size, 3),
                 "names": ["height", "width", "channels"],
@@ -259,6 +273,16 @@ def adroit_layout(env: str) -> Layout:
 
 def pointmaze_layout() -> Layout:
     return Layout(state_dim=4, action_dim=POINTMAZE_ACTION_DIM, environment_state_dim=4)
+
+
+METAWORLD_STATE_DIM = 4  # LeRobot's MetaworldEnv agent_pos: the first 4 entries of MetaWorld's 39-dim observation
+METAWORLD_ACTION_DIM = 4
+METAWORLD_CAMERA = "corner2"  # LeRobot's MetaworldEnv default
+
+
+def metaworld_layout(image_size: tuple[int, int] = (128, 128)) -> Layout:
+    return Layout(state_dim=METAWORLD_STATE_DIM, action_dim=METAWORLD_ACTION_DIM, cameras=(METAWORLD_CAMERA,),
+                  image_size=tuple(image_size), single_image=True)
 
 
 def kitchen_layout() -> Layout:
