@@ -46,8 +46,9 @@ class GralpConfig(PreTrainedConfig):
 
     Inputs and outputs (LeRobot conventions):
         ``observation.state`` is required; ``observation.environment_state`` and cameras
-        (``observation.images.*``, or ``observation.image`` for one camera) are used when present: the states and one feature vector per camera
-        (:mod:`lerobot_gralp.vision`) are concatenated into the planning state ``s`` that every module reads.
+        (``observation.images.*``, or ``observation.image`` for one camera) are used when present: the states and
+        one feature vector per camera (:mod:`lerobot_gralp.vision`) are concatenated into the planning state ``s``
+        that every module reads.
         ``action`` is the only output.
 
         normalization_mapping: LeRobot normalization per feature type. States are standardised; actions
