@@ -79,7 +79,8 @@ class GralpConfig(PreTrainedConfig):
             LeRobot's diffusion ``resize_shape``) before it is cropped, in training and when acting; None (default)
             takes frames at the size the policy was trained on and refuses others. Set it when the env renders
             larger frames than the dataset stores (LeRobot's ``metaworld`` env renders 480x480; ``gralp-collect
-            metaworld`` stores them resized with the same function, so training and acting see the same pixels).
+            metaworld`` stores them resized with the same function, so training and acting see the same pixels up to
+            uint8 rounding and the video codec).
         crop_shape: (height, width) of the crop each frame is cut to: random (one offset per frame) while stage 1
             trains when ``crop_is_random``, centred in stage 2 and when acting. None uses the whole frame. Ours:
             (76, 76) of 84x84 frames (LeRobot diffusion crops 84 of 96).

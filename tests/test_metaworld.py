@@ -44,18 +44,30 @@ def test_collector_records_lerobot_envs_observations_and_the_noisy_expert(env):
         OBS_IMAGE: (3, 32, 32, 3), OBS_STATE: (3, 4), ACTION: (3, 4), "next.reward": (3, 1), "next.done": (3, 1),
         "next.success": (3, 1)}
     assert not frames["next.done"].any()  # a time-out, not a terminal
-    # replay by hand in the same env: reset(seed), the expert on the full observation, noise drawn from seed 3
+    # replay by hand: the expert on the full observation (whose first 4 entries are agent_pos), noise from seed 3
     obs, _ = env.reset(seed=3)
     rng = np.random.default_rng(3)
     for t in range(3):
+        full = env._env.last
+        np.testing.assert_array_equal(full[:4], obs["agent_pos"])  # the proxy follows every reset and step
         np.testing.assert_array_equal(frames[OBS_IMAGE][t], to_stored_frame(obs["pixels"], 32))
         np.testing.assert_array_equal(frames[OBS_STATE][t], obs["agent_pos"].astype(np.float32))
-        expert = env.expert_policy.get_action(env._env.last)
+        expert = env.expert_policy.get_action(full)
         action = np.clip(expert + 0.5 * rng.standard_normal(4), -1, 1).astype(np.float32)
         np.testing.assert_array_equal(frames[ACTION][t], action)
+        assert not np.allclose(frames[ACTION][t], expert)  # the noise is there
         obs, reward, *_ = env.step(action)
         assert frames["next.reward"][t, 0] == np.float32(reward)
-    assert np.abs(frames[ACTION]).max() <= 1.0 and not np.allclose(frames[ACTION][0], expert)
+    assert np.abs(frames[ACTION]).max() <= 1.0
+    # the first frame is what a fresh LeRobot env (as lerobot-eval builds it, unwrapped) shows after reset(seed=3).
+    # Last: closing a second MuJoCo EGL renderer in one process leaves the other env's frames black.
+    from lerobot.envs.metaworld import MetaworldEnv
+
+    fresh = MetaworldEnv("reach-v3", obs_type="pixels_agent_pos")
+    first, _ = fresh.reset(seed=3)
+    np.testing.assert_array_equal(frames[OBS_IMAGE][0], to_stored_frame(first["pixels"], 32))
+    np.testing.assert_array_equal(frames[OBS_STATE][0], first["agent_pos"].astype(np.float32))
+    fresh.close()
 
 
 def test_clean_expert_succeeds_and_the_episode_ends_there(env):
@@ -72,6 +84,7 @@ def test_clean_expert_succeeds_and_the_episode_ends_there(env):
         (["--task", "push-v9"], "--task 'push-v9' is not a MetaWorld task of LeRobot's env; e.g. "),
         (["--task", "push-v3", "--horizon", "501"], "--horizon must be <= 500"),
         (["--task", "push-v3", "--image-size", "4"], "--image-size must be >= 8, got 4"),
+        (["--task", "push-v3", "--image-size", "512"], "--image-size must be <= 480 (the rendered frames' size)"),
     ],
 )
 def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys, args, message):

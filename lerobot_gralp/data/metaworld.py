@@ -86,6 +86,12 @@ class _FullObservation:
 def make_env(task: str):
     """LeRobot's ``MetaworldEnv`` for ``task`` as ``lerobot-eval --env.type=metaworld`` makes it, with the full
     observation kept for the expert. Raises :class:`DataError` for an unknown task or without MetaWorld."""
+    from ..envs.rendering import ensure_mujoco_gl
+
+    try:
+        ensure_mujoco_gl()  # before mujoco is imported: a headless backend when there is no display
+    except RuntimeError as err:
+        raise DataError(f"gralp-collect metaworld renders its camera: {err}") from None
     try:
         from lerobot.envs.metaworld import TASK_DESCRIPTIONS, MetaworldEnv
     except ImportError as err:
@@ -119,6 +125,8 @@ def run_episode(env, *, seed: int, noise: float, horizon: int, image_size: int) 
     """One expert episode: its frames in the layout and whether it succeeded."""
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
+    if obs["pixels"].shape[:2] != (RENDER_SIZE, RENDER_SIZE):
+        raise RuntimeError(f"LeRobot's MetaworldEnv rendered {obs['pixels'].shape}, not {RENDER_SIZE}x{RENDER_SIZE}")
     images, states, actions, rewards, successes = [], [], [], [], []
     success = False
     for _ in range(horizon):
@@ -145,8 +153,10 @@ def run(args: argparse.Namespace) -> DatasetSummary:
                              ("--horizon", args.horizon, 1), ("--max-attempts", args.max_attempts, 1)):
         if value is not None and value < low:
             raise DataError(f"{name} must be >= {low}, got {value}")
-    if args.horizon > MAX_PATH_LENGTH:
-        raise DataError(f"--horizon must be <= {MAX_PATH_LENGTH} (MetaWorld's episode limit), got {args.horizon}")
+    for name, value, high, why in (("--horizon", args.horizon, MAX_PATH_LENGTH, "MetaWorld's episode limit"),
+                                   ("--image-size", args.image_size, RENDER_SIZE, "the rendered frames' size")):
+        if value > high:
+            raise DataError(f"{name} must be <= {high} ({why}), got {value}")
     if args.noise < 0:
         raise DataError(f"--noise must be >= 0, got {args.noise}")
     check_target(args.root, args.overwrite)
