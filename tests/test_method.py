@@ -106,8 +106,9 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_resize_is_antialiased_bilinear_by_hand`` (test_vision.py)
 - ``env_frames_subsampled_not_resized``, larger env frames subsampled instead of resized:
   ``test_resize_shape_takes_env_frames_of_another_size`` (test_vision.py)
-- ``metaworld_time_outs_terminal``, ``metaworld_noise_unseeded``, MetaWorld episodes that time out marked terminal,
-  and action noise not drawn from the episode's seed:
+- ``metaworld_time_outs_terminal``, MetaWorld episodes that time out marked terminal:
+  ``test_collector_records_lerobot_envs_observations_and_the_noisy_expert`` (test_metaworld.py)
+- ``metaworld_noise_unseeded``, MetaWorld's action noise not drawn from the episode's seed:
   ``test_collector_records_lerobot_envs_observations_and_the_noisy_expert`` (test_metaworld.py)
 - ``camera_features_dropped``, the camera features zeroed in the state:
   ``test_camera_features_join_the_state_every_module_reads`` (test_vision.py)
