@@ -124,6 +124,12 @@ class CollectionStats:
         )
 
 
+def attempt_budget(args: argparse.Namespace) -> int:
+    """How many attempts a collector makes: exactly ``--episodes`` with ``--keep-failures``, else
+    ``--max-attempts`` (default 10 x ``--episodes``)."""
+    return args.episodes if args.keep_failures else (args.max_attempts or 10 * args.episodes)
+
+
 def check_shortfall(stats: CollectionStats, args: argparse.Namespace) -> None:
     """After the last attempt: fail (:class:`DataError`, nothing written) when fewer than ``--episodes``
     episodes were kept, unless ``--allow-fewer`` (then warn)."""
@@ -286,7 +292,7 @@ def _run(args: argparse.Namespace) -> DatasetSummary:
     if args.noise < 0:
         raise DataError(f"--noise must be >= 0, got {args.noise}")
     horizon = args.horizon if args.horizon is not None else rc.default_horizon(task)
-    max_attempts = args.episodes if args.keep_failures else (args.max_attempts or 10 * args.episodes)
+    max_attempts = attempt_budget(args)
     text = args.task_text or rc.task_text(task)
     cameras = (args.camera,) if args.images else ()
     raw_path = Path(args.raw_hdf5).resolve() if args.raw_hdf5 else None

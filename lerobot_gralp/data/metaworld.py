@@ -38,7 +38,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from .collect import CollectionStats, add_attempt_arguments, check_shortfall
+from .collect import CollectionStats, add_attempt_arguments, attempt_budget, check_shortfall
 from .layout import ACTION, METAWORLD_CAMERA, OBS_IMAGE, OBS_STATE, metaworld_layout
 from .writer import DataError, DatasetSummary, Episode, check_target, reward_done_success, write_lerobot_dataset
 
@@ -162,7 +162,7 @@ def run(args: argparse.Namespace) -> DatasetSummary:
     check_target(args.root, args.overwrite)
     env = make_env(args.task)
     task = env.task
-    max_attempts = args.episodes if args.keep_failures else (args.max_attempts or 10 * args.episodes)
+    max_attempts = attempt_budget(args)
     stats = CollectionStats(task=task)
     meta = {"source": SOURCE, "env": "metaworld", "task": task, "camera": METAWORLD_CAMERA,
             "render_size": [RENDER_SIZE, RENDER_SIZE], "image_size": [args.image_size, args.image_size],
