@@ -85,6 +85,8 @@ def test_clean_expert_succeeds_and_the_episode_ends_there(env):
         (["--task", "push-v3", "--horizon", "501"], "--horizon must be <= 500"),
         (["--task", "push-v3", "--image-size", "4"], "--image-size must be >= 8, got 4"),
         (["--task", "push-v3", "--image-size", "512"], "--image-size must be <= 480 (the rendered frames' size)"),
+        (["--task", "push-v3", "--max-attempts", "0"], "--max-attempts must be >= 1, got 0"),
+        (["--task", "push-v3", "--keep-failures", "--max-attempts", "3"], "--max-attempts 3 has no effect with"),
     ],
 )
 def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys, args, message):

@@ -547,6 +547,12 @@ def test_collector_keeps_failures_and_records_seeds(tmp_path, capsys):
     captured = capsys.readouterr()
     assert code == 2 and "only 0 of the 2 episodes asked for succeeded in 2 attempts" in captured.err
     assert nothing_at(tmp_path / "none")
+    # --max-attempts cannot apply with --keep-failures: refused, not silently ignored
+    code = collect_main(["robosuite", "--task", "Lift", "--episodes", "2", "--keep-failures", "--max-attempts", "5",
+                         "--repo-id", "local/test", "--root", str(tmp_path / "both")])
+    captured = capsys.readouterr()
+    assert code == 2 and "--max-attempts 5 has no effect with --keep-failures" in captured.err, captured.err
+    assert nothing_at(tmp_path / "both")
 
 
 def test_collector_fails_on_fewer_successes_unless_allowed(tmp_path, capsys):

@@ -126,7 +126,13 @@ class CollectionStats:
 
 def attempt_budget(args: argparse.Namespace) -> int:
     """How many attempts a collector makes: exactly ``--episodes`` with ``--keep-failures``, else
-    ``--max-attempts`` (default 10 x ``--episodes``)."""
+    ``--max-attempts`` (default 10 x ``--episodes``). The two flags together are refused rather than one
+    silently ignored."""
+    if args.max_attempts is not None and args.keep_failures:
+        raise DataError(f"--max-attempts {args.max_attempts} has no effect with --keep-failures (every attempt "
+                        f"is kept, so exactly --episodes {args.episodes} are made): drop one of the two")
+    if args.max_attempts is not None and args.max_attempts < 1:
+        raise DataError(f"--max-attempts must be >= 1, got {args.max_attempts}")
     return args.episodes if args.keep_failures else (args.max_attempts or 10 * args.episodes)
 
 

@@ -150,7 +150,7 @@ def run_episode(env, *, seed: int, noise: float, horizon: int, image_size: int) 
 
 def run(args: argparse.Namespace) -> DatasetSummary:
     for name, value, low in (("--episodes", args.episodes, 1), ("--image-size", args.image_size, 8),
-                             ("--horizon", args.horizon, 1), ("--max-attempts", args.max_attempts, 1)):
+                             ("--horizon", args.horizon, 1)):
         if value is not None and value < low:
             raise DataError(f"{name} must be >= {low}, got {value}")
     for name, value, high, why in (("--horizon", args.horizon, MAX_PATH_LENGTH, "MetaWorld's episode limit"),
@@ -159,10 +159,10 @@ def run(args: argparse.Namespace) -> DatasetSummary:
             raise DataError(f"{name} must be <= {high} ({why}), got {value}")
     if args.noise < 0:
         raise DataError(f"--noise must be >= 0, got {args.noise}")
+    max_attempts = attempt_budget(args)
     check_target(args.root, args.overwrite)
     env = make_env(args.task)
     task = env.task
-    max_attempts = attempt_budget(args)
     stats = CollectionStats(task=task)
     meta = {"source": SOURCE, "env": "metaworld", "task": task, "camera": METAWORLD_CAMERA,
             "render_size": [RENDER_SIZE, RENDER_SIZE], "image_size": [args.image_size, args.image_size],
