@@ -22,7 +22,7 @@ POOLINGS = ("spatial_softmax", "mean")
 
 #: Fields that change only how a trained policy acts, not its weights (``GralpPolicy.set_acting``).
 ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std",
-                           "decode_starts", "traced_acting"})
+                           "decode_starts", "traced_acting", "n_action_steps"})
 
 #: Fields that stage 1 never reads (critics, planner, CEM, their schedule): models that differ only in these
 #: can share one trained CDAE (``scripts/sweep.py`` does).
@@ -197,6 +197,12 @@ class GralpConfig(PreTrainedConfig):
         cem_elite_fraction: fraction of the population refitted as the next Gaussian. Authors' code: 0.2;
             ours: 0.1.
         cem_min_std: floor of the CEM standard deviation.
+        n_action_steps: actions executed from each decoded chunk before the next chunk boundary (LeRobot's
+            name, as in ACT and diffusion). None (default) executes all H, as the paper does. A smaller value
+            replans every ``n_action_steps`` steps with the H-step skill still scored and decoded whole (receding
+            horizon); it must divide H, so that the planner's context tokens, H steps apart as in training,
+            are earlier chunk boundaries, each with the posterior of the H steps executed before it. Set it at
+            evaluation time (``lerobot-eval --policy.n_action_steps=2``) and choose it on validation seeds.
         traced_acting: run the chunk boundary's modules (the posterior of the executed chunk, planner, CEM,
             DDIM decode) as TorchScript traces, one per batch size, made on first use
             (:mod:`lerobot_gralp.traced`): the same operations and actions, a chunk boundary in about two thirds
@@ -300,6 +306,7 @@ class GralpConfig(PreTrainedConfig):
     cem_population: int = 64
     cem_elite_fraction: float = 0.1
     cem_min_std: float = 0.05
+    n_action_steps: int | None = None
     traced_acting: bool = True
 
     # ---- ablation switches (Table 2) ---------------------------------------------------------
@@ -369,6 +376,9 @@ class GralpConfig(PreTrainedConfig):
                "an integer >= 0", self.stage1_steps)
         _check(isinstance(self.stage2_steps, int) and self.stage2_steps >= 0, "stage2_steps",
                "an integer >= 0", self.stage2_steps)
+        n = self.n_action_steps
+        _check(n is None or (isinstance(n, int) and 1 <= n <= self.horizon and self.horizon % n == 0),
+               "n_action_steps", f"None or an integer in [1, horizon={self.horizon}] that divides the horizon", n)
         _check(isinstance(self.drop_n_last_frames, int) and 0 <= self.drop_n_last_frames < self.horizon,
                "drop_n_last_frames", f"an integer in [0, horizon={self.horizon})", self.drop_n_last_frames)
         _check(self.vision_backbone in BACKBONES, "vision_backbone", f"one of {BACKBONES}", self.vision_backbone)
@@ -447,6 +457,11 @@ class GralpConfig(PreTrainedConfig):
         if self.ignore_image_features:
             return []
         return [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
+
+    @property
+    def action_steps(self) -> int:
+        """Actions executed per chunk boundary: ``n_action_steps``, or H when it is None."""
+        return self.horizon if self.n_action_steps is None else self.n_action_steps
 
     @property
     def history_frames(self) -> int:

@@ -26,8 +26,8 @@ its target bootstraps from the last recorded state after a time-out but not afte
 is read from the dataset's per-episode statistics).
 
 Acting: ``select_action`` plans at each chunk boundary (planner Gaussian -> CEM scored by min(Q1, Q2) ->
-deterministic DDIM decode of the best z), queues the H actions and pops one per call, like LeRobot's ACT
-and diffusion policies.
+deterministic DDIM decode of the best z), queues the H actions (the first ``n_action_steps`` of them when set)
+and pops one per call, like LeRobot's ACT and diffusion policies.
 """
 
 from __future__ import annotations
@@ -177,16 +177,18 @@ class GralpPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         """Clear the action queue and the planner context (call at every env reset)."""
-        self._queue: deque[Tensor] = deque(maxlen=self.config.horizon)
+        self._queue: deque[Tensor] = deque(maxlen=self.config.action_steps)
+        # One record per chunk boundary (B, M, ...): the planner's tokens are every (H / n_action_steps)-th.
         self._ctx: dict[str, Tensor] | None = None
         self._last_z: Tensor | None = None
-        # (state, action) of every select_action call since the last plan, in normalised units.
-        self._executed: list[tuple[Tensor, Tensor]] = []
+        # (state, action) of the last H select_action calls, in normalised units, and the calls since the last plan.
+        self._executed: deque[tuple[Tensor, Tensor]] = deque(maxlen=self.config.horizon)
+        self._steps_since_plan = 0
 
     def set_acting(self, **overrides) -> None:
         """Change how this trained policy acts, leaving its weights as they are: the ``ACTING_FIELDS`` of
-        GralpConfig (``use_cem``, ``cem_*``, ``decode_starts``, ``traced_acting``), validated as the config
-        validates them.
+        GralpConfig (``use_cem``, ``cem_*``, ``decode_starts``, ``n_action_steps``, ``traced_acting``), validated as
+        the config validates them.
         ``decode_starts`` rebuilds the fixed DDIM starts. Clears the action queue and planner context."""
         if unknown := sorted(set(overrides) - ACTING_FIELDS):
             raise ValueError(f"set_acting: {unknown} are not acting-time fields (allowed: {sorted(ACTING_FIELDS)})")
@@ -268,7 +270,8 @@ class GralpPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """One action per call (B, A); a new H-step chunk is planned when the queue is empty."""
+        """One action per call (B, A); a new H-step chunk is planned when the queue is empty, and its first
+        ``n_action_steps`` actions (all H by default) are queued."""
         state = self._acting_state(batch)
         if self._queue and self._queue[0].shape[0] != state.shape[0]:
             logger.warning("batch size changed from %d to %d without reset(): resetting the policy",
@@ -276,19 +279,21 @@ class GralpPolicy(PreTrainedPolicy):
             self.reset()
         if not self._queue:
             chunk = self.predict_action_chunk(batch, state=state)
-            self._queue.extend(chunk.transpose(0, 1))
+            self._queue.extend(chunk[:, : self.config.action_steps].transpose(0, 1))
         action = self._queue.popleft()
         self._executed.append((state, action))
+        self._steps_since_plan += 1
         return action
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Plan at a chunk boundary and decode the chosen skill: (B, H, A) normalised actions.
 
-        Each call is one chunk boundary: the current state and the skill executed since the previous boundary
+        Each call is one chunk boundary: the current state and the skill executed over the H steps before it
         are appended to the planner context. That skill is encoded, as in training, by the posterior from the
-        states seen and actions emitted by ``select_action`` over the last chunk; when the chunk was not run
-        through ``select_action``, the latent chosen at the previous call stands in.
+        states seen and actions emitted by ``select_action`` over those H steps (none before H steps of the
+        episode have passed, as in training, where a segment starting before the episode is padding); when
+        ``select_action`` did not run since the previous call, the latent chosen there stands in.
         """
         self._warn_untrained_stage2()
         state = kwargs.get("state")  # select_action passes the planning state it has already built from ``batch``
@@ -303,7 +308,7 @@ class GralpPolicy(PreTrainedPolicy):
         """Push this chunk boundary onto the planner context; the planner's Gaussian (mean, std), each (B, Dz)."""
         c = self.config
         ctx = self._push_context(state, self._executed_skill())
-        self._executed = []
+        self._steps_since_plan = 0
         rtg = [ctx["rtg"]] if c.use_rtg else []
         return self._act("planner", ctx["states"], ctx["prev"], ctx["has_prev"], ctx["pad"], *rtg)
 
@@ -617,17 +622,22 @@ class GralpPolicy(PreTrainedPolicy):
         return self._concat_state(batch, expected_ndim=2)
 
     def _executed_skill(self) -> Tensor | None:
-        """Posterior mean of the last chunk as executed (tokens [s_{t+h}, a_{t+h}], h < H), if it was."""
+        """Posterior mean of the last H steps as executed (tokens [s_{t-H+h}, a_{t-H+h}], h < H), if there were H;
+        the previous call's latent when nothing was executed since it (direct ``predict_action_chunk`` calls)."""
+        if self._steps_since_plan == 0:
+            return self._last_z  # None at the first boundary
         if len(self._executed) == self.config.horizon:  # select_action resets on batch-size changes
             states = torch.stack([s for s, _ in self._executed], dim=1)
             actions = torch.stack([a for _, a in self._executed], dim=1)
             return self._act("posterior", states, actions)
-        return self._last_z
+        return None  # the H steps before this boundary start before the episode: no previous skill
 
     def _push_context(self, state: Tensor, prev_skill: Tensor | None) -> dict[str, Tensor]:
-        """Append the current chunk-boundary token; returns the (B, L, ...) planner inputs."""
+        """Append the current chunk boundary's record; returns the (B, L, ...) planner inputs: the records H
+        steps apart, ending with this one (every record when all H actions of a chunk are executed)."""
         c = self.config
-        b, length = state.shape[0], c.planner_context
+        stride = c.horizon // c.action_steps
+        b, length = state.shape[0], (c.planner_context - 1) * stride + 1
         if self._ctx is not None and self._ctx["states"].device != state.device:
             self._ctx = {k: v.to(state.device) for k, v in self._ctx.items()}
         if self._ctx is None or self._ctx["states"].shape[0] != b:
@@ -653,7 +663,7 @@ class GralpPolicy(PreTrainedPolicy):
         if c.use_rtg:
             ctx["rtg"][:, -1] = self.critic.v(state)
         self._ctx = ctx
-        return ctx
+        return ctx if stride == 1 else {k: v[:, ::stride] for k, v in ctx.items()}
 
     def _warn_untrained_stage2(self) -> None:
         """Once per policy: acting before stage 2 trained means a random critic and planner choose the skills."""

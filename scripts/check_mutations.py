@@ -44,6 +44,7 @@ PLANNER_IS_CAUSAL_AND_IGNORES_PADDED_TOKENS = f"{METHOD}::test_planner_is_causal
 POLYAK_MOVES_THE_TARGET_BY_TAU = f"{METHOD}::test_polyak_moves_the_target_by_tau"
 POLYAK_UPDATE_MOVES_TARGET_ONLY_IN_STAGE2 = f"{POLICY}::test_polyak_update_moves_target_only_in_stage2"
 PREVIOUS_SKILL = f"{POLICY}::test_previous_skill_is_the_posterior_of_the_executed_chunk"
+RECEDING_HORIZON = f"{POLICY}::test_receding_horizon_executes_the_first_actions_and_keeps_tokens_h_steps_apart"
 Q_MIN_IS_THE_ELEMENTWISE_MINIMUM = f"{METHOD}::test_q_min_is_the_elementwise_minimum"
 RTG_TOKEN = f"{METHOD}::test_rtg_token_is_the_target_in_training_and_v_when_acting"
 STAGE1_LOSS_IS_DIFFUSION_PLUS_KL_PLUS_ZFORCE = f"{METHOD}::test_stage1_loss_is_diffusion_plus_kl_plus_zforce"
@@ -190,8 +191,18 @@ MUTATIONS = [
              "if c.zforce_weight > 0 and torch.is_grad_enabled():",
              (ZFORCE_ABLATION,)),
     Mutation("previous_skill_is_the_cem_latent", "lerobot_gralp/modeling_gralp.py",
-             "if len(self._executed) == self.config.horizon:", "if False:",
+             "if self._steps_since_plan == 0:", "if True:",
              (PREVIOUS_SKILL,)),
+    Mutation("receding_horizon_queues_the_last_actions", "lerobot_gralp/modeling_gralp.py",
+             "self._queue.extend(chunk[:, : self.config.action_steps].transpose(0, 1))",
+             "self._queue.extend(chunk.transpose(0, 1))", (RECEDING_HORIZON,)),
+    Mutation("receding_horizon_tokens_k_steps_apart", "lerobot_gralp/modeling_gralp.py",
+             "return ctx if stride == 1 else {k: v[:, ::stride] for k, v in ctx.items()}",
+             "return {k: v[:, -c.planner_context:] for k, v in ctx.items()}", (RECEDING_HORIZON,)),
+    Mutation("receding_horizon_partial_skill_is_the_cem_latent", "lerobot_gralp/modeling_gralp.py",
+             "return None  # the H steps before this boundary",
+             "return self._last_z  # the H steps before this boundary",
+             (RECEDING_HORIZON,)),
     Mutation("use_cql_ignored", "lerobot_gralp/modeling_gralp.py",
              "if c.use_cql and c.cql_alpha > 0:", "if c.cql_alpha > 0:",
              (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),

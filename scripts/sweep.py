@@ -53,7 +53,8 @@ GROUPS = ("cdae", "critic", "planner")
 #: GralpConfig fields every row records with their resolved values, so a table stays readable when defaults change.
 RECORDED_FIELDS = ("horizon", "planner_context", "cql_estimator", "cql_alpha", "cql_temperature", "use_cql",
                    "value_target", "expectile", "target_update_tau", "grad_clip_norm", "awr_temperature",
-                   "use_cem", "decode_starts", "use_zforce", "use_state_dropout", "state_std_floor")
+                   "use_cem", "decode_starts", "n_action_steps", "use_zforce", "use_state_dropout",
+                   "state_std_floor")
 
 
 def group_grad_norms(policy) -> dict[str, float]:
@@ -344,8 +345,8 @@ def main() -> None:
     parser.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
                         help="a named set of GralpConfig overrides (repeatable)")
     parser.add_argument("--acting", action="append", default=[], metavar="NAME=JSON",
-                        help="acting-time overrides (use_cem, cem_*, decode_starts) evaluated on every trained "
-                             "variant besides its own config, as row VARIANT+NAME (repeatable)")
+                        help="acting-time overrides (use_cem, cem_*, decode_starts, n_action_steps) evaluated on "
+                             "every trained variant besides its own config, as row VARIANT+NAME (repeatable)")
     parser.add_argument("--base", default="{}", help="JSON overrides shared by all variants")
     parser.add_argument("--stage1", type=int, default=800)
     parser.add_argument("--stage2", type=int, default=600)

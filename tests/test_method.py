@@ -68,6 +68,12 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_zforce_has_gradient_wrt_decoder_and_ablation_switches_it_off`` (test_policy.py)
 - ``previous_skill_is_the_cem_latent``, the planner's previous-skill token taken from the CEM latent:
   ``test_previous_skill_is_the_posterior_of_the_executed_chunk`` (test_policy.py)
+- ``receding_horizon_queues_the_last_actions``, ``n_action_steps=k`` executes the last k actions of each chunk:
+  ``test_receding_horizon_executes_the_first_actions_and_keeps_tokens_h_steps_apart`` (test_policy.py)
+- ``receding_horizon_tokens_k_steps_apart``, with ``n_action_steps=k`` the planner's tokens are the last L
+  boundaries, k steps apart, not H: the same test
+- ``receding_horizon_partial_skill_is_the_cem_latent``, a boundary fewer than H steps into the episode gets the
+  previous CEM latent as its skill: the same test
 - ``use_cql_ignored``, ``use_cql=false`` still adds the conservative term:
   ``test_stage2_loss_is_the_papers_equations``
 - ``horizon_one_gets_two_frames_of_history``, ``horizon=1`` windows not one step per segment:

@@ -399,6 +399,65 @@ def test_previous_skill_is_the_posterior_of_the_executed_chunk():
     assert policy._ctx["has_prev"][:, -1].all() and not policy._ctx["has_prev"][:, 0].any()
 
 
+@pytest.mark.parametrize("n_action_steps", [1, 2])
+def test_receding_horizon_executes_the_first_actions_and_keeps_tokens_h_steps_apart(monkeypatch, n_action_steps):
+    """With n_action_steps = k < H: a plan every k calls, whose first k actions are the ones executed, and planner
+    tokens that are the boundaries t, t-H, t-2H (as the training windows' tokens), each with the posterior of the
+    H steps executed before it, none for the oldest token or before H steps of the episode (padding before 0)."""
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(n_action_steps=n_action_steps)).eval()
+    h, length, k = policy.config.horizon, policy.config.planner_context, n_action_steps
+    chunks, planner_inputs = [], []
+    original_chunk, original_act = policy.predict_action_chunk, policy._act
+
+    def recording_chunk(batch, **kw):
+        chunks.append(original_chunk(batch, **kw))
+        return chunks[-1]
+
+    def recording_act(name, *inputs):
+        if name == "planner":
+            planner_inputs.append([x.clone() for x in inputs])
+        return original_act(name, *inputs)
+
+    monkeypatch.setattr(policy, "predict_action_chunk", recording_chunk)
+    monkeypatch.setattr(policy, "_act", recording_act)
+    steps = 2 * h + 3
+    observations = [obs(b=2, seed=t) for t in range(steps)]
+    actions = [policy.select_action(o) for o in observations]
+    assert len(chunks) == len(range(0, steps, k))
+    for t, action in enumerate(actions):
+        torch.testing.assert_close(action, chunks[t // k][:, t % k], rtol=0, atol=0)
+    states = [torch.cat([o["observation.state"], o["observation.environment_state"]], -1) for o in observations]
+    for plan, (ctx_states, prev, has_prev, pad) in enumerate(planner_inputs):
+        t = plan * k
+        assert ctx_states.shape[1] == length
+        for j in range(length):
+            tau = t - (length - 1 - j) * h
+            assert bool(pad[0, j]) == (tau < 0), (t, j)
+            if tau < 0:
+                continue
+            torch.testing.assert_close(ctx_states[:, j], states[tau], rtol=0, atol=0)
+            assert bool(has_prev[0, j]) == (j > 0 and tau >= h), (t, j)
+            if j > 0 and tau >= h:
+                expected = policy.cdae.posterior(torch.stack(states[tau - h:tau], 1),
+                                                 torch.stack(actions[tau - h:tau], 1)).mean
+                torch.testing.assert_close(prev[:, j], expected)
+
+
+@pytest.mark.parametrize("value", [0, 3, 5])
+def test_n_action_steps_must_divide_the_horizon(value):
+    with pytest.raises(ValueError, match=r"n_action_steps must be None or an integer in \[1, horizon=4\] that "):
+        small_config(n_action_steps=value)
+
+
+def test_set_acting_changes_n_action_steps():
+    policy = GralpPolicy(small_config()).eval()
+    policy.set_acting(n_action_steps=2)
+    assert policy._queue.maxlen == 2 and policy.config.action_steps == 2
+    policy.select_action(obs(b=2))
+    assert len(policy._queue) == 1
+
+
 def test_batch_size_change_resets_the_queue():
     policy = GralpPolicy(small_config()).eval()
     policy.select_action(obs(b=2))
