@@ -273,9 +273,9 @@ class GralpPolicy(PreTrainedPolicy):
         """One action per call (B, A); a new H-step chunk is planned when the queue is empty, and its first
         ``n_action_steps`` actions (all H by default) are queued."""
         state = self._acting_state(batch)
-        if self._queue and self._queue[0].shape[0] != state.shape[0]:
+        if self._executed and self._executed[-1][0].shape[0] != state.shape[0]:
             logger.warning("batch size changed from %d to %d without reset(): resetting the policy",
-                           self._queue[0].shape[0], state.shape[0])
+                           self._executed[-1][0].shape[0], state.shape[0])
             self.reset()
         if not self._queue:
             chunk = self.predict_action_chunk(batch, state=state)
@@ -292,8 +292,10 @@ class GralpPolicy(PreTrainedPolicy):
         Each call is one chunk boundary: the current state and the skill executed over the H steps before it
         are appended to the planner context. That skill is encoded, as in training, by the posterior from the
         states seen and actions emitted by ``select_action`` over those H steps (none before H steps of the
-        episode have passed, as in training, where a segment starting before the episode is padding); when
-        ``select_action`` did not run since the previous call, the latent chosen there stands in.
+        episode have passed, as in training, where a segment starting before the episode is padding); when the
+        call was not reached through ``n_action_steps`` ``select_action`` calls since the previous one, the
+        latent chosen there stands in. With ``n_action_steps`` < H the context assumes that spacing: drive such
+        a policy through ``select_action``.
         """
         self._warn_untrained_stage2()
         state = kwargs.get("state")  # select_action passes the planning state it has already built from ``batch``
@@ -622,10 +624,11 @@ class GralpPolicy(PreTrainedPolicy):
         return self._concat_state(batch, expected_ndim=2)
 
     def _executed_skill(self) -> Tensor | None:
-        """Posterior mean of the last H steps as executed (tokens [s_{t-H+h}, a_{t-H+h}], h < H), if there were H;
-        the previous call's latent when nothing was executed since it (direct ``predict_action_chunk`` calls)."""
-        if self._steps_since_plan == 0:
-            return self._last_z  # None at the first boundary
+        """At a boundary reached through ``select_action``: the posterior mean of the last H steps as executed
+        (tokens [s_{t-H+h}, a_{t-H+h}], h < H), if there were H. Otherwise (direct ``predict_action_chunk``
+        calls) the latent chosen at the previous boundary, None at the first."""
+        if self._steps_since_plan != self.config.action_steps:
+            return self._last_z
         if len(self._executed) == self.config.horizon:  # select_action resets on batch-size changes
             states = torch.stack([s for s, _ in self._executed], dim=1)
             actions = torch.stack([a for _, a in self._executed], dim=1)
@@ -640,7 +643,7 @@ class GralpPolicy(PreTrainedPolicy):
         b, length = state.shape[0], (c.planner_context - 1) * stride + 1
         if self._ctx is not None and self._ctx["states"].device != state.device:
             self._ctx = {k: v.to(state.device) for k, v in self._ctx.items()}
-        if self._ctx is None or self._ctx["states"].shape[0] != b:
+        if self._ctx is None or self._ctx["states"].shape[:2] != (b, length):
             dev = state.device
             self._ctx = {
                 "states": torch.zeros(b, length, self.state_dim, device=dev),

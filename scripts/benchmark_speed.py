@@ -146,7 +146,7 @@ def acting(args) -> None:
         if ptype == "gralp":
             policy._warned_untrained_stage2 = True  # untrained on purpose: timing only
             watch = Stopwatch(policy)
-        chunk = cfg.horizon if ptype == "gralp" else cfg.n_action_steps
+        chunk = cfg.action_steps if ptype == "gralp" else cfg.n_action_steps
         n_params = sum(p.numel() for p in policy.parameters())
         policies[name] = (policy, chunk, {b: observations(ds, pre, b) for b in args.batch_sizes}, watch, n_params)
 

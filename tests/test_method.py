@@ -72,6 +72,8 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_receding_horizon_executes_the_first_actions_and_keeps_tokens_h_steps_apart`` (test_policy.py)
 - ``receding_horizon_tokens_k_steps_apart``, with ``n_action_steps=k`` the planner's tokens are the last L
   boundaries, k steps apart, not H: the same test
+- ``oldest_token_keeps_its_previous_skill``, at acting time the oldest context token still has its previous
+  skill, which training never gives it: the same test
 - ``receding_horizon_partial_skill_is_the_cem_latent``, a boundary fewer than H steps into the episode gets the
   previous CEM latent as its skill: the same test
 - ``use_cql_ignored``, ``use_cql=false`` still adds the conservative term:

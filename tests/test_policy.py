@@ -421,7 +421,7 @@ def test_receding_horizon_executes_the_first_actions_and_keeps_tokens_h_steps_ap
 
     monkeypatch.setattr(policy, "predict_action_chunk", recording_chunk)
     monkeypatch.setattr(policy, "_act", recording_act)
-    steps = 2 * h + 3
+    steps = (length + 1) * h + 1  # the last boundaries' oldest token lies H steps into the episode
     observations = [obs(b=2, seed=t) for t in range(steps)]
     actions = [policy.select_action(o) for o in observations]
     assert len(chunks) == len(range(0, steps, k))
@@ -458,10 +458,13 @@ def test_set_acting_changes_n_action_steps():
     assert len(policy._queue) == 1
 
 
-def test_batch_size_change_resets_the_queue():
-    policy = GralpPolicy(small_config()).eval()
-    policy.select_action(obs(b=2))
+@pytest.mark.parametrize("n_action_steps", [None, 1, 2])
+def test_batch_size_change_resets_the_queue(n_action_steps):
+    policy = GralpPolicy(small_config(n_action_steps=n_action_steps)).eval()
+    for _ in range(policy.config.horizon):  # the change comes at a chunk boundary, with H steps executed
+        policy.select_action(obs(b=2))
     assert policy.select_action(obs(b=3)).shape == (3, A)
+    assert len(policy._executed) == 1 and not policy._ctx["has_prev"].any()
 
 
 def test_predict_action_chunk_shape_and_bounds():
