@@ -453,3 +453,20 @@ def test_stitching_figure_from_the_recorded_data(collected, tmp_path, monkeypatc
     out = capsys.readouterr().out
     assert "stitching check holds (medium)" in out and "data policy: " in out
     assert set(json.loads(record.read_text())["rollouts"]) == {"data policy"}
+
+
+def test_failure_probe_directions_and_way_out_by_hand():
+    """``scripts/maze_failures.py``: the 90-degree direction bins of a mean force (boundaries on the diagonals) and
+    the way out of a cell along the shortest path (medium maze, goal (6, 6))."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    import maze_failures
+
+    forces = np.array([[1.0, 0.2], [0.1, 1.0], [-1.0, 0.3], [0.2, -1.0], [-1.0, -1.01], [-1.0, -0.99], [1.0, 0.99]])
+    assert maze_failures.direction_names(forces) == ["right", "up", "left", "down", "down", "left", "right"]
+    # (2, 5): the goal lies below across a wall; the path leaves left to (2, 4). (5, 4): up to (4, 4).
+    # (4, 6): down to (5, 6). (6, 5): right, into the goal cell.
+    assert [maze_failures.way_out(MEDIUM, c) for c in [(2, 5), (5, 4), (4, 6), (6, 5), (6, 6)]] == [
+        "left", "up", "down", "right", "at the goal"]
