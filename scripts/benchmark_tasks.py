@@ -124,6 +124,8 @@ METHODS: dict[str, Method] = {
     "gralp_no_cql": replace(GRALP, flags=(*GRALP.flags, "--policy.use_cql=false")),
     "gralp_critic_ignore": replace(GRALP, flags=(*GRALP.flags, "--policy.use_cem=false")),
     "gralp_h1": replace(GRALP, flags=(*GRALP.flags, "--policy.horizon=1")),
+    # V's expectile at 0.9, as configs/policy/gralp_pointmaze.yaml (stitching data; docs/method.md "Expectile")
+    "gralp_e09": replace(GRALP, flags=(*GRALP.flags, "--policy.expectile=0.9")),
     "act": Method(("--policy.type=act", "--policy.chunk_size=20", "--policy.n_action_steps=10",
                    "--policy.dim_model=256", "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2",
                    "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4"),
