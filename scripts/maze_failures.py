@@ -2,20 +2,24 @@
 """Where a PointMaze GRALP checkpoint fails, and what its critic prefers there.
 
     python scripts/maze_failures.py --checkpoint runs/models/maze_medium/base/seed0 --split validation \\
-        --probe 1.4,1.1 --probe 0.5,1.5 --record results/diag_maze_medium/base__seed0.json
+        --probe 1.4,1.1 --probe 0.9,-1.9 --record results/diag_maze_medium/base__seed0.json
 
 1. Rolls the checkpoint out on ``--episodes`` episodes of ``--env.type=pointmaze`` (``--split``: validation or
    test env seeds, as ``scripts/sweep.py``; each episode by LeRobot's ``lerobot_eval.rollout``, torch seeded with
    the env seed, so the successes are the sweep's) and prints, per start cell, how many episodes reached the
-   goal, and for each failure the cell it spent most of its steps in (where it is trapped) and its last position.
+   goal, and how many failures spent most of their steps in each cell (where they are trapped); the record also
+   has each failure's start, steps in that cell and last position.
 2. At each ``--probe X,Y`` position (zero velocity; e.g. where a failure ended), prints V(s), the direction the
-   shortest path to the goal leaves that cell by, the mean force of the chunk the policy acts with there (planner
-   -> CEM -> DDIM, torch seeded as the rollouts), and, over ``--latents`` skills drawn from the CDAE's state prior
-   p(z|s) and decoded, min(Q1, Q2) grouped by the direction of each decoded chunk's mean force (right, up, left,
-   down; mean and max), and V at the cell centres (zero velocity) along the shortest path from that cell to the
-   goal. A critic that ranks pushing into a wall above the way out traps CEM there: it picks the latent of highest
-   min(Q1, Q2). Zero velocity is what a point pressed against a wall has, not what the data has mid-corridor, so V
-   at the centres of cells the data crosses at speed is a probe off the data, not its values.
+   shortest path to the goal leaves that cell by, the mean force of the chunk a freshly reset policy acts with
+   there (planner -> CEM -> DDIM with no planner context and no previous skill, torch seeded as the first
+   rollout; in env units, before the env's clip to [-1, 1]), and, over ``--latents`` skills drawn from the CDAE's
+   state prior p(z|s) and decoded, min(Q1, Q2) grouped by the direction of each decoded chunk's mean force
+   (right, up, left, down; mean and max), and V at the cell centres (zero velocity) along the shortest path from
+   that cell to the goal. CEM searches around the planner's Gaussian for the latent of highest min(Q1, Q2), so a
+   critic that ranks pushing into a wall above the way out may trap it there; the prior's draws only show how the
+   critic ranks the skills the data has at that state. Zero velocity is what a point pressed against a wall has,
+   not what the data has mid-corridor, so V at the centres of cells the data crosses at speed is a probe off the
+   data, not its values.
 """
 
 from __future__ import annotations
@@ -57,11 +61,11 @@ def failures(maze: Maze, checkpoint: str, first: int, episodes: int) -> dict:
     per_start, failed = collections.defaultdict(lambda: [0, 0]), []
     for seed in range(first, first + episodes):
         run = rollout_positions(checkpoint, maze.name, seed)
-        cells = [maze.xy_to_cell(p) for p in run["positions"]]
+        cells = [maze.xy_to_cell(p) for p in run["positions"]]  # the reset observation, then one per step
         per_start[cells[0]][0] += int(run["success"])
         per_start[cells[0]][1] += 1
         if not run["success"]:
-            trap, steps = collections.Counter(cells).most_common(1)[0]
+            trap, steps = collections.Counter(cells[1:]).most_common(1)[0]
             failed.append({"seed": seed, "start": list(cells[0]), "trapped_in": list(trap), "steps_there": steps,
                            "last_position": [round(float(v), 3) for v in run["positions"][-1]]})
     return {"per_start": {f"{r},{c}": v for (r, c), v in sorted(per_start.items())}, "failures": failed}
@@ -82,7 +86,7 @@ def probe(maze: Maze, checkpoint: str, points: list, latents: int, seed: int) ->
                                       preprocessor_overrides={"device_processor": {"device": "cpu"}})
     goal = torch.as_tensor(maze.goal_xy, dtype=torch.float32)
     out = {}
-    force = lambda chunk: post(chunk.reshape(-1, chunk.shape[-1])).reshape(chunk.shape)  # as the env gets it
+    force = lambda chunk: post(chunk.reshape(-1, chunk.shape[-1])).reshape(chunk.shape)  # env units
     for point in points:
         cell = maze.xy_to_cell(point)
         xy = torch.as_tensor(point, dtype=torch.float32)
@@ -130,7 +134,10 @@ def main() -> None:
         if len(point) != 2 or not maze.is_free(maze.xy_to_cell(point)):
             parser.error(f"--probe {item}: not an x,y position in a free cell of the {maze.name} maze")
 
-    record = {"command": "scripts/maze_failures.py " + " ".join(sys.argv[1:]), "split": args.split}
+    from sweep import git_commit
+
+    record = {"command": "scripts/maze_failures.py " + " ".join(sys.argv[1:]), "git": git_commit(),
+              "split": args.split}
     if args.episodes > 0:
         record.update(failures(maze, args.checkpoint, protocol.first_seed(args.split), args.episodes))
         reached = sum(s for s, _ in record["per_start"].values())

@@ -455,13 +455,12 @@ def test_stitching_figure_from_the_recorded_data(collected, tmp_path, monkeypatc
     assert set(json.loads(record.read_text())["rollouts"]) == {"data policy"}
 
 
-def test_failure_probe_directions_and_way_out_by_hand():
+def test_failure_probe_directions_and_way_out_by_hand(monkeypatch):
     """``scripts/maze_failures.py``: the 90-degree direction bins of a mean force (boundaries on the diagonals) and
     the way out of a cell along the shortest path (medium maze, goal (6, 6))."""
-    import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
     import maze_failures
 
     forces = np.array([[1.0, 0.2], [0.1, 1.0], [-1.0, 0.3], [0.2, -1.0], [-1.0, -1.01], [-1.0, -0.99], [1.0, 0.99]])

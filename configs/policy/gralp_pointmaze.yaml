@@ -3,9 +3,11 @@
 #   lerobot-train --config_path=configs/policy/gralp_pointmaze.yaml \
 #       --dataset.repo_id=local/maze-medium --dataset.root=DATA --output_dir=OUT
 #   lerobot-eval --policy.path=OUT/checkpoints/last/pretrained_model --env.type=pointmaze --env.maze=medium
-# The quickstart preset with V's expectile at 0.9 instead of 0.7 (IQL's AntMaze value), chosen on validation
-# episodes: at 0.7, V follows the average of the data's random-goal chunks and the critic cannot tell the way
-# out of a dead end from a push into its wall (docs/RESULTS.md, "Stitching"; docs/method.md, "Expectile").
+# The quickstart's sizes, 2000 + 2000 steps (the maze runs' budget) and V's expectile at 0.9 instead of 0.7
+# (IQL's AntMaze value), chosen on validation episodes: at 0.7, V stays near the value of the data's random-goal
+# wandering and GRALP gets stuck pushing into the wall beyond which the goal lies (docs/RESULTS.md,
+# "Stitching"; docs/method.md, "Expectile, and stitching data"). Measured with in-process training
+# (scripts/sweep.py); this preset through lerobot-train is not measured yet.
 # Command-line flags override any value here; --steps must be stage1_steps + stage2_steps.
 policy:
   type: gralp
