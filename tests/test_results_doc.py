@@ -1,6 +1,7 @@
 """The tables of docs/RESULTS.md and the README are what results/ holds (scripts/results_table.py --check), and
 the check can fail."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +21,8 @@ def check(doc: Path) -> subprocess.CompletedProcess:
 def test_results_doc_agrees_with_recorded_runs(doc):
     out = check(REPO / doc)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "0 tables" not in out.stdout
+    checked = re.search(r": (\d+) tables agree with results/", out.stdout)
+    assert checked and int(checked.group(1)) > 0, out.stdout  # a document without marked tables checks nothing
 
 
 def test_check_fails_on_a_changed_number_and_write_repairs_it(tmp_path):
