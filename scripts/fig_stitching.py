@@ -21,6 +21,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -46,19 +47,17 @@ def dataset_positions(root: Path) -> tuple[list[np.ndarray], dict]:
     return episodes, read_gralp_meta(root)
 
 
-def rollout_positions(checkpoint: str, maze: str, seed: int) -> dict:
-    """One ``lerobot_eval.rollout`` of a checkpoint from the env seeded ``seed``: positions, success, steps."""
-    import torch
+def load_checkpoint(checkpoint: str, maze: str) -> SimpleNamespace:
+    """A pretrained_model folder as lerobot-eval loads it for the ``pointmaze`` env of ``maze``: the policy (eval
+    mode, CPU), its pre/post processors, the env's processors and the env config."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.policies.factory import make_policy, make_pre_post_processors
-    from lerobot.scripts.lerobot_eval import rollout
 
     import lerobot_policy_gralp  # noqa: F401  (registers gralp and the envs, as LeRobot's plugin discovery does)
     from lerobot_gralp.envs.pointmaze import PointMazeEnvConfig
 
     env_cfg = PointMazeEnvConfig(maze=maze)
-    env = env_cfg.create_envs(1)["pointmaze"][0]
     cfg = PreTrainedConfig.from_pretrained(checkpoint)
     cfg.pretrained_path, cfg.device = checkpoint, "cpu"
     policy = make_policy(cfg=cfg, env_cfg=env_cfg)
@@ -66,14 +65,33 @@ def rollout_positions(checkpoint: str, maze: str, seed: int) -> dict:
     pre, post = make_pre_post_processors(policy_cfg=cfg, pretrained_path=checkpoint,
                                          preprocessor_overrides={"device_processor": {"device": "cpu"}})
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=cfg)
+    return SimpleNamespace(policy=policy, pre=pre, post=post, env_pre=env_pre, env_post=env_post, env_cfg=env_cfg)
+
+
+def rollout_loaded(loaded: SimpleNamespace, env, seed: int) -> dict:
+    """One ``lerobot_eval.rollout`` of a :func:`load_checkpoint` policy in ``env`` (a one-env vector env of
+    ``loaded.env_cfg``) from env seed ``seed``: positions, success, steps."""
+    import torch
+    from lerobot.scripts.lerobot_eval import rollout
+
     torch.manual_seed(seed)  # the policy's own draws (CEM), so the figure is the same on every run
     with torch.no_grad():
-        out = rollout(env, policy, env_pre, env_post, pre, post, seeds=[seed], return_observations=True)
-    env.close()
+        out = rollout(env, loaded.policy, loaded.env_pre, loaded.env_post, loaded.pre, loaded.post, seeds=[seed],
+                      return_observations=True)
     done = out["done"][0].numpy()
     steps = int(np.argmax(done)) + 1 if done.any() else len(done)
     xy = out["observation"]["observation.state"][0, : steps + 1, :2].numpy()
     return {"positions": xy, "success": bool(out["success"][0, :steps].any()), "steps": steps}
+
+
+def rollout_positions(checkpoint: str, maze: str, seed: int) -> dict:
+    """One ``lerobot_eval.rollout`` of a checkpoint from the env seeded ``seed``: positions, success, steps."""
+    loaded = load_checkpoint(checkpoint, maze)
+    env = loaded.env_cfg.create_envs(1)["pointmaze"][0]
+    try:
+        return rollout_loaded(loaded, env, seed)
+    finally:
+        env.close()
 
 
 def data_policy_positions(maze: Maze, meta: dict, seed: int) -> dict:

@@ -55,12 +55,13 @@ def way_out(maze: Maze, cell) -> str:
     return DIRECTIONS[(path[1][0] - path[0][0], path[1][1] - path[0][1])] if len(path) > 1 else "at the goal"
 
 
-def failures(maze: Maze, checkpoint: str, first: int, episodes: int) -> dict:
-    from fig_stitching import rollout_positions
+def failures(maze: Maze, loaded, first: int, episodes: int) -> dict:
+    from fig_stitching import rollout_loaded
 
     per_start, failed = collections.defaultdict(lambda: [0, 0]), []
+    env = loaded.env_cfg.create_envs(1)["pointmaze"][0]
     for seed in range(first, first + episodes):
-        run = rollout_positions(checkpoint, maze.name, seed)
+        run = rollout_loaded(loaded, env, seed)
         cells = [maze.xy_to_cell(p) for p in run["positions"]]  # the reset observation, then one per step
         per_start[cells[0]][0] += int(run["success"])
         per_start[cells[0]][1] += 1
@@ -68,30 +69,25 @@ def failures(maze: Maze, checkpoint: str, first: int, episodes: int) -> dict:
             trap, steps = collections.Counter(cells[1:]).most_common(1)[0]
             failed.append({"seed": seed, "start": list(cells[0]), "trapped_in": list(trap), "steps_there": steps,
                            "last_position": [round(float(v), 3) for v in run["positions"][-1]]})
+    env.close()
     return {"per_start": {f"{r},{c}": v for (r, c), v in sorted(per_start.items())}, "failures": failed}
 
 
-def probe(maze: Maze, checkpoint: str, points: list, latents: int, seed: int) -> dict:
+def probe(maze: Maze, loaded, points: list, latents: int, seed: int) -> dict:
     import torch
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    import lerobot_policy_gralp  # noqa: F401  (registers gralp and the envs)
-    from lerobot_gralp.envs.pointmaze import PointMazeEnvConfig
-
-    cfg = PreTrainedConfig.from_pretrained(checkpoint)
-    cfg.pretrained_path, cfg.device = checkpoint, "cpu"
-    policy = make_policy(cfg=cfg, env_cfg=PointMazeEnvConfig(maze=maze.name)).eval()
-    pre, post = make_pre_post_processors(policy_cfg=cfg, pretrained_path=checkpoint,
-                                      preprocessor_overrides={"device_processor": {"device": "cpu"}})
+    policy, pre, post = loaded.policy, loaded.pre, loaded.post
     goal = torch.as_tensor(maze.goal_xy, dtype=torch.float32)
-    out = {}
+
+    def at_rest(xy: torch.Tensor) -> dict:  # (N, 2) positions, zero velocity -> the normalized policy batch
+        return pre({"observation.state": torch.cat([xy, torch.zeros_like(xy)], 1),
+                    "observation.environment_state": torch.cat([xy, goal.expand_as(xy)], 1)})
+
     force = lambda chunk: post(chunk.reshape(-1, chunk.shape[-1])).reshape(chunk.shape)  # env units
+    out = {}
     for point in points:
         cell = maze.xy_to_cell(point)
-        xy = torch.as_tensor(point, dtype=torch.float32)
-        batch = pre({"observation.state": torch.cat([xy, torch.zeros(2)])[None],
-                     "observation.environment_state": torch.cat([xy, goal])[None]})
+        batch = at_rest(torch.as_tensor([point], dtype=torch.float32))
         torch.manual_seed(seed)
         policy.reset()
         with torch.no_grad():
@@ -101,10 +97,8 @@ def probe(maze: Maze, checkpoint: str, points: list, latents: int, seed: int) ->
             chunk = force(policy.cdae.decode(state, z))  # (N, H, 2)
             q = policy.critic.q_min(state, z).numpy()
             v = float(policy.critic.v(state[:1]).item())
-            path = maze.path(cell, maze.goal_cell)
-            centres = torch.as_tensor(np.stack([maze.cell_to_xy(c) for c in path]), dtype=torch.float32)
-            on_path = pre({"observation.state": torch.cat([centres, torch.zeros_like(centres)], 1),
-                           "observation.environment_state": torch.cat([centres, goal.expand_as(centres)], 1)})
+            centres = np.stack([maze.cell_to_xy(c) for c in maze.path(cell, maze.goal_cell)])
+            on_path = at_rest(torch.as_tensor(centres, dtype=torch.float32))
             v_path = policy.critic.v(policy._acting_state(on_path)).squeeze(-1).tolist()
         names = np.array(direction_names(chunk.mean(1).numpy()))
         out[f"{point[0]:g},{point[1]:g}"] = {
@@ -134,12 +128,14 @@ def main() -> None:
         if len(point) != 2 or not maze.is_free(maze.xy_to_cell(point)):
             parser.error(f"--probe {item}: not an x,y position in a free cell of the {maze.name} maze")
 
+    from fig_stitching import load_checkpoint
     from sweep import git_commit
 
+    loaded = load_checkpoint(args.checkpoint, maze.name)  # once: every rollout and the probe use it
     record = {"command": "scripts/maze_failures.py " + " ".join(sys.argv[1:]), "git": git_commit(),
               "split": args.split}
     if args.episodes > 0:
-        record.update(failures(maze, args.checkpoint, protocol.first_seed(args.split), args.episodes))
+        record.update(failures(maze, loaded, protocol.first_seed(args.split), args.episodes))
         reached = sum(s for s, _ in record["per_start"].values())
         print(f"reached the goal in {reached} of {args.episodes} {args.split} episodes; per start cell "
               "(reached / episodes):")
@@ -148,7 +144,7 @@ def main() -> None:
         for trap, n in traps.most_common():
             print(f"  {n} failure(s) spent most of their steps in cell {trap}")
     if points:
-        record["probe"] = probe(maze, args.checkpoint, points, args.latents, protocol.first_seed(args.split))
+        record["probe"] = probe(maze, loaded, points, args.latents, protocol.first_seed(args.split))
         for point, p in record["probe"].items():
             groups = ", ".join(f"{d} {g['mean']:.2f} / {g['max']:.2f} (n={g['n']})"
                                for d, g in p["q_by_direction"].items())
