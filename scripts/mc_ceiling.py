@@ -37,18 +37,15 @@ def main() -> None:
     args = parser.parse_args()
 
     dataset = LeRobotDataset(args.repo_id, root=args.root)
-    hf = dataset.hf_dataset.with_format("torch")
-
-    def col(key: str) -> torch.Tensor:
-        column = hf[key]
-        return column if isinstance(column, torch.Tensor) else torch.stack(list(column))
-
-    keys = [k for k in ("observation.state", "observation.environment_state") if k in hf.column_names]
-    state = torch.cat([col(k).float() for k in keys], -1)
-    actions = col("action").float()
-    episode = col("episode_index").long().view(-1)
-    rewards = col("next.reward").float().view(-1)
-    done = col("next.done").bool().view(-1)
+    keys = [k for k in ("observation.state", "observation.environment_state")
+            if k in dataset.hf_dataset.column_names]
+    columns = [*keys, "action", "episode_index", "next.reward", "next.done"]
+    table = dataset.hf_dataset.with_format("torch", columns=columns)[:]  # whole columns at once (fast)
+    state = torch.cat([table[k].float() for k in keys], -1)
+    actions = table["action"].float()
+    episode = table["episode_index"].long().view(-1)
+    rewards = table["next.reward"].float().view(-1)
+    done = table["next.done"].bool().view(-1)
     n_ep = int(episode.max()) + 1
     ends = torch.as_tensor(dataset.meta.episodes["dataset_to_index"]) - 1
     terminal = done[ends]
