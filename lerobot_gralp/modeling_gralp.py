@@ -272,7 +272,7 @@ class GralpPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One action per call (B, A); a new H-step chunk is planned when the queue is empty, and its first
         ``n_action_steps`` actions (all H by default) are queued."""
-        state = self._acting_state(batch)
+        state = self.acting_state(batch)
         if self._executed and self._executed[-1][0].shape[0] != state.shape[0]:
             logger.warning("batch size changed from %d to %d without reset(): resetting the policy",
                            self._executed[-1][0].shape[0], state.shape[0])
@@ -300,7 +300,7 @@ class GralpPolicy(PreTrainedPolicy):
         self._warn_untrained_stage2()
         state = kwargs.get("state")  # select_action passes the planning state it has already built from ``batch``
         if state is None:
-            state = self._acting_state(batch)
+            state = self.acting_state(batch)
         mean, std = self.plan_skill(state)
         z = self.refine_skill(state, mean, std)
         self._last_z = z
@@ -620,7 +620,9 @@ class GralpPolicy(PreTrainedPolicy):
         self.cameras.train(mode)
         return torch.cat([state, images], dim=-1)
 
-    def _acting_state(self, batch: dict[str, Tensor]) -> Tensor:
+    def acting_state(self, batch: dict[str, Tensor]) -> Tensor:
+        """The state s (B, S) that the prior, critics, planner and decoder read, from one normalized observation
+        per env (the preprocessor's output): the state features and, with cameras, their encoded frames."""
         return self._concat_state(batch, expected_ndim=2)
 
     def _executed_skill(self) -> Tensor | None:

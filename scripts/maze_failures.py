@@ -92,14 +92,14 @@ def probe(maze: Maze, loaded, points: list, latents: int, seed: int) -> dict:
         policy.reset()
         with torch.no_grad():
             acted = force(policy.predict_action_chunk(batch))[0].mean(0).numpy()
-            state = policy._acting_state(batch).expand(latents, -1)
+            state = policy.acting_state(batch).expand(latents, -1)
             z = policy.cdae.prior(state).sample()
             chunk = force(policy.cdae.decode(state, z))  # (N, H, 2)
             q = policy.critic.q_min(state, z).numpy()
             v = float(policy.critic.v(state[:1]).item())
             centres = np.stack([maze.cell_to_xy(c) for c in maze.path(cell, maze.goal_cell)])
             on_path = at_rest(torch.as_tensor(centres, dtype=torch.float32))
-            v_path = policy.critic.v(policy._acting_state(on_path)).squeeze(-1).tolist()
+            v_path = policy.critic.v(policy.acting_state(on_path)).squeeze(-1).tolist()
         names = np.array(direction_names(chunk.mean(1).numpy()))
         out[f"{point[0]:g},{point[1]:g}"] = {
             "cell": list(cell), "v": v, "shortest_path_leaves": way_out(maze, cell),

@@ -164,7 +164,7 @@ def test_camera_features_join_the_state_every_module_reads():
     assert policy.state_dim == S + E + 8
     policy.eval()
     o = {**obs(b=2), CAM: torch.rand(2, *IMG)}
-    s = policy._acting_state(o)
+    s = policy.acting_state(o)
     assert torch.equal(s[:, :S + E], torch.cat([o["observation.state"], o["observation.environment_state"]], -1))
     assert torch.equal(s[:, S + E:], policy.cameras(o, lead=(2,)))
     w = policy._window(with_images(make_batch(policy.config), 0))
@@ -199,7 +199,7 @@ def test_camera_policy_acts_deterministically_on_the_centre_crop():
     enc = policy.cameras.encoder
     by_hand = enc.out(enc.pool(enc.backbone(frames[0][CAM][:, :, 2:22, 2:22])))
     for _ in range(3):  # no reseeding between calls: a random crop would draw a new offset
-        assert torch.equal(policy._acting_state(frames[0])[:, S + E:], by_hand)
+        assert torch.equal(policy.acting_state(frames[0])[:, S + E:], by_hand)
 
     def roll():
         policy.reset()
@@ -242,9 +242,9 @@ def test_resize_shape_takes_env_frames_of_another_size():
     policy = GralpPolicy(camera_config(resize_shape=(24, 24))).eval()
     big = torch.rand(2, 3, 48, 48, generator=torch.Generator().manual_seed(1))
     o = obs(b=2)
-    assert torch.equal(policy._acting_state({**o, CAM: big}), policy._acting_state({**o, CAM: resize(big, (24, 24))}))
-    assert not torch.equal(policy._acting_state({**o, CAM: big}),
-                           policy._acting_state({**o, CAM: big[:, :, ::2, ::2].contiguous()}))
+    assert torch.equal(policy.acting_state({**o, CAM: big}), policy.acting_state({**o, CAM: resize(big, (24, 24))}))
+    assert not torch.equal(policy.acting_state({**o, CAM: big}),
+                           policy.acting_state({**o, CAM: big[:, :, ::2, ::2].contiguous()}))
     with pytest.raises(ValueError, match=r"has shape \(2, 1, 48, 48\); GRALP expects \(2, 3, 24, 24\) .*the C it "):
         policy.select_action({**o, CAM: big[:, :1]})
     without = GralpPolicy(camera_config()).eval()
