@@ -120,7 +120,9 @@ class GralpConfig(PreTrainedConfig):
         zforce_weight: lambda of the Z-force barrier in Eq. 7.
         zforce_eps: epsilon inside -log(||d pi_low / d z|| + eps) (Eq. 6).
         zforce_max_norm: optional cap of the Jacobian norm inside the log, where the barrier stops pushing
-            (the authors' code clamps it); None (default) is Eq. 6 as written.
+            (the authors' code clamps it); None (default) is Eq. 6 as written. On noisy demonstrations set 2.0:
+            uncapped, the decoder grows so sensitive to z that GRALP stops imitating them (docs/method.md,
+            "Z-force bound").
         beta_kl: weight of KL(q(z|tau) || p(z|s)) in Eq. 7 (summed over latent dims, averaged over the
             batch). Authors' code ramps 5e-4 -> 4e-2; ours: a constant in that range.
         latent_min_std: floor of the posterior / prior / planner standard deviations (authors: 0.005).

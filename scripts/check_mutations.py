@@ -54,6 +54,8 @@ MISH = f"{METHOD}::test_mish_is_mish_in_training_and_on_large_inputs_when_acting
 TRACED_ACTS_AS_EAGER = "tests/test_traced.py::test_traced_acting_gives_the_eager_actions"
 TRACES_FOLLOW = "tests/test_traced.py::test_traces_follow_new_weights_and_acting_settings"
 ZFORCE_IGNORES_PADDED_STEPS = f"{METHOD}::test_zforce_ignores_padded_steps"
+ZFORCE_CAP = f"{METHOD}::test_zforce_cap_stops_the_barrier_above_max_norm"
+ZFORCE_CAP_WIRING = f"{METHOD}::test_policy_passes_zforce_max_norm_to_the_barrier"
 MAZE = "tests/test_pointmaze.py"
 DICT_OBSERVATION_RULE = f"{MAZE}::test_dict_observation_rule"
 GOAL_RADIUS = f"{MAZE}::test_goal_radius_is_half_a_cell_by_hand"
@@ -183,6 +185,12 @@ MUTATIONS = [
     Mutation("zforce_unmasked", "lerobot_gralp/cdae.py",
              "v = v * (~action_is_pad).unsqueeze(-1).to(v.dtype)", "v = v",
              (ZFORCE_IGNORES_PADDED_STEPS,)),
+    Mutation("zforce_cap_ignored", "lerobot_gralp/cdae.py",
+             "barrier_norm = jac_norm if max_norm is None else jac_norm.clamp(max=max_norm)", "barrier_norm = jac_norm",
+             (ZFORCE_CAP,)),
+    Mutation("zforce_cap_not_passed", "lerobot_gralp/modeling_gralp.py",
+             "c.zforce_eps, c.zforce_max_norm,", "c.zforce_eps, None,",
+             (ZFORCE_CAP_WIRING,)),
     Mutation("use_zforce_ignored", "lerobot_gralp/modeling_gralp.py",
              "if c.use_zforce and c.zforce_weight > 0 and torch.is_grad_enabled():", "if False:",
              (STAGE1_LOSS_IS_DIFFUSION_PLUS_KL_PLUS_ZFORCE,)),

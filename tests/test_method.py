@@ -2,7 +2,7 @@
 
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
-change again in a scratch copy of the repository and checks that its tests fail (46 of 46 caught; the last
+change again in a scratch copy of the repository and checks that its tests fail (48 of 48 caught; the last
 nine are the stitching test's data and env, in ``tests/test_pointmaze.py``).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
@@ -62,6 +62,10 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_cem_first_round_uses_the_std_floor``
 - ``ddim_ignores_z``, DDIM decoding that ignores z: ``test_decode_is_ddim_of_the_denoiser_given_s_and_z``
 - ``zforce_unmasked``, Z-force's projection not masked by ``action_is_pad``: ``test_zforce_ignores_padded_steps``
+- ``zforce_cap_ignored``, ``zforce_max_norm`` not applied inside the barrier:
+  ``test_zforce_cap_stops_the_barrier_above_max_norm``
+- ``zforce_cap_not_passed``, the policy does not pass ``zforce_max_norm`` to the barrier:
+  ``test_policy_passes_zforce_max_norm_to_the_barrier``
 - ``use_zforce_ignored``, ``use_zforce=true`` adds no Z-force term:
   ``test_stage1_loss_is_diffusion_plus_kl_plus_zforce``
 - ``use_zforce_false_ignored``, ``use_zforce=false`` still adds the Z-force term:
@@ -449,6 +453,51 @@ def test_zforce_ignores_padded_steps():
     _, norm_all_padded = zforce_loss(*args, action_is_pad=torch.ones(n, h, dtype=torch.bool))
     _, norm_none_padded = zforce_loss(*args, action_is_pad=torch.zeros(n, h, dtype=torch.bool))
     assert norm_all_padded.item() == 0.0 and norm_none_padded.item() > 0.0
+
+
+@pytest.mark.parametrize("max_norm", [None, "between"])
+def test_zforce_cap_stops_the_barrier_above_max_norm(max_norm):
+    """A decoder whose one-step prediction is a0[n, h, a] = c z[n, 0]: its Jacobian in z is c in the first latent
+    dimension for every output, so with the projection v ~ N(0, I) the estimated norm is g_n = |c| |sum v_n|,
+    the loss -mean log(min(g_n, cap) + eps), and its gradient in c -mean [g_n < cap] S_n / (c S_n + eps) with
+    S_n = |sum v_n|: samples above the cap no longer push (the authors' clamp; ``zforce_max_norm``)."""
+    from types import SimpleNamespace
+
+    n, h, a, eps, seed = 6, 3, 2, 1e-3, 7
+    c = torch.tensor(1.5, requires_grad=True)
+    fake = SimpleNamespace(
+        config=SimpleNamespace(num_train_timesteps=2),
+        add_noise=lambda clean, noise, k: clean,
+        denoiser=lambda noisy, k, state, z, keep: c * z[:, :1, None].expand_as(noisy),
+        predict_clean=lambda noisy, eps_pred, k: eps_pred)
+    torch.manual_seed(seed)
+    torch.randn(n, h, a)  # zforce_loss's draw of the diffusion noise, then its projection v
+    s = torch.randn(n, h, a).sum(dim=(1, 2)).abs().double()
+    g = 1.5 * s
+    cap = None if max_norm is None else float(g.sort().values[2:4].mean())  # between the 3rd and 4th norm
+    kept = torch.ones(n, dtype=torch.bool) if cap is None else g < cap
+    expected_loss = -torch.log((g if cap is None else g.clamp(max=cap)) + eps).mean()
+    expected_grad = -(kept * s / (1.5 * s + eps)).mean()
+
+    z = torch.randn(n, 5)
+    torch.manual_seed(seed)
+    loss, norm = zforce_loss(fake, torch.zeros(n, h, a), torch.zeros(n, 4), z, torch.ones(n, 1), eps, max_norm=cap)
+    (grad,) = torch.autograd.grad(loss, c)
+    assert loss.item() == pytest.approx(expected_loss.item(), rel=1e-5)
+    assert norm.item() == pytest.approx(g.mean().item(), rel=1e-5)  # logged uncapped
+    assert grad.item() == pytest.approx(expected_grad.item(), rel=1e-5)
+    assert kept.sum() == (n if cap is None else 3)
+
+
+def test_policy_passes_zforce_max_norm_to_the_barrier():
+    """With a cap far below any Jacobian norm, the policy's Z-force loss is exactly -log(cap + eps)."""
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(zforce_max_norm=1e-6, zforce_eps=1e-3)).train()
+    for block in policy.cdae.denoiser.blocks:  # FiLM starts at zero (the decoder ignores z): make z matter
+        nn.init.normal_(block.film.weight, std=0.5)
+    _, info = policy.forward(make_batch(policy.config))
+    assert info["zforce_jacobian_norm"] > 1e-4
+    assert info["zforce_loss"] == pytest.approx(-math.log(1e-6 + 1e-3), rel=1e-6)
 
 
 # ---- acting ------------------------------------------------------------------------------------
