@@ -13,6 +13,12 @@ import torch
 from lerobot.datasets import LeRobotDataset
 
 
+def whole_columns(dataset: LeRobotDataset, keys: list[str]) -> dict[str, torch.Tensor]:
+    """The dataset's columns ``keys`` as tensors, each converted whole by one slice: 0.3 s for 100k frames,
+    where iterating a column's rows into ``torch.stack`` takes about 110 s per column."""
+    return dict(dataset.hf_dataset.with_format("torch", columns=list(keys))[:])
+
+
 class InMemoryWindows:
     """Random batches of delta windows from a LeRobotDataset held in memory.
 
@@ -30,9 +36,7 @@ class InMemoryWindows:
         missing = sorted(set(needed) - set(dataset.hf_dataset.column_names))
         if missing:
             raise KeyError(f"dataset {dataset.repo_id} has no column(s) {missing}")
-        # One slice converts each whole column at once: 0.3 s for 100k frames, where iterating a column's rows
-        # into torch.stack takes about 110 s per column.
-        self.columns = dict(dataset.hf_dataset.with_format("torch", columns=needed)[:])
+        self.columns = whole_columns(dataset, needed)
         self.delta_indices = {k: torch.as_tensor(v, dtype=torch.long) for k, v in delta_indices.items()}
         self.keys = keys
         bounds = dataset.meta.episodes

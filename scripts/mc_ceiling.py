@@ -26,6 +26,7 @@ def main() -> None:
 
     from lerobot_gralp import protocol
     from lerobot_gralp.diagnostics import discounted_returns
+    from lerobot_gralp.windows import whole_columns
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repo-id", required=True)
@@ -40,7 +41,7 @@ def main() -> None:
     keys = [k for k in ("observation.state", "observation.environment_state")
             if k in dataset.hf_dataset.column_names]
     columns = [*keys, "action", "episode_index", "next.reward", "next.done"]
-    table = dataset.hf_dataset.with_format("torch", columns=columns)[:]  # whole columns at once (fast)
+    table = whole_columns(dataset, columns)
     state = torch.cat([table[k].float() for k in keys], -1)
     actions = table["action"].float()
     episode = table["episode_index"].long().view(-1)
