@@ -20,6 +20,12 @@ from .optim import GralpAdamConfig, GralpSchedulerConfig
 BACKBONES = ("small_conv", "resnet18")
 POOLINGS = ("spatial_softmax", "mean")
 
+def default_action_steps(horizon: int) -> int:
+    """``n_action_steps=None``: half of each H-step chunk when H is even (a replan halfway through each skill),
+    the whole chunk otherwise (H = 1 included)."""
+    return horizon // 2 if horizon % 2 == 0 else horizon
+
+
 #: Fields that change only how a trained policy acts, not its weights (``GralpPolicy.set_acting``).
 ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std",
                            "decode_starts", "traced_acting", "n_action_steps"})
@@ -107,22 +113,23 @@ class GralpConfig(PreTrainedConfig):
             usual 100 (with 10 DDIM steps), since the short chain is learnt much faster.
         num_inference_steps: deterministic DDIM steps used to decode a latent at acting time (= K here).
         decode_starts: number M of fixed N(0, I) starting points whose deterministic DDIM decodes are averaged
-            into one chunk (ours; the paper only asks for a deterministic decode). 1 (default) decodes from a
-            single fixed draw. Where z does not pin the chunk down (noisy data), one draw adds the same
-            offset to every chunk; averaging M chains shrinks it, at M times the decode cost (measured in
-            docs/method.md: a closer decode of noisy data, no measured gain in success). It can be changed at
-            evaluation time (``lerobot-eval --policy.decode_starts=32``) as the starts are fixed draws, not
-            weights.
+            into one chunk (ours; the paper only asks for a deterministic decode). Where z does not pin the chunk
+            down (noisy data), one draw adds the same offset to every chunk; averaging M chains shrinks it, at M
+            times the decode cost. 32 (default), chosen on validation seeds with the capped Z-force (mixed Lift
+            85% with 32 starts against 0% with 1, docs/RESULTS.md, "Mixed Lift: the uncapped Z-force barrier");
+            1 decodes from a single fixed draw, a chunk boundary in half the time ("Acting speed"). It can be
+            changed at evaluation time (``lerobot-eval --policy.decode_starts=1``) as the starts are fixed draws,
+            not weights.
         beta_schedule: ``diffusers`` beta schedule name. Authors' code: cosine
             (``squaredcos_cap_v2``).
         state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3). The paper gives
             no value; ours: 0.3.
         zforce_weight: lambda of the Z-force barrier in Eq. 7.
         zforce_eps: epsilon inside -log(||d pi_low / d z|| + eps) (Eq. 6).
-        zforce_max_norm: optional cap of the Jacobian norm inside the log, where the barrier stops pushing
-            (the authors' code clamps it); None (default) is Eq. 6 as written. On noisy demonstrations set 2.0:
-            uncapped, the decoder grows so sensitive to z that GRALP stops imitating them (docs/method.md,
-            "Z-force bound").
+        zforce_max_norm: cap of the Jacobian norm inside the log, where the barrier stops pushing (the
+            authors' code clamps it). 2.0 (default): uncapped (None, Eq. 6 as written) the Jacobian norm grows to
+            23-35 on the RoboSuite data and GRALP stops imitating noisy demonstrations (docs/method.md,
+            "Z-force bound"); capped, it stays near 3.
         beta_kl: weight of KL(q(z|tau) || p(z|s)) in Eq. 7 (summed over latent dims, averaged over the
             batch). Authors' code ramps 5e-4 -> 4e-2; ours: a constant in that range.
         latent_min_std: floor of the posterior / prior / planner standard deviations (authors: 0.005).
@@ -200,11 +207,12 @@ class GralpConfig(PreTrainedConfig):
             ours: 0.1.
         cem_min_std: floor of the CEM standard deviation.
         n_action_steps: actions executed from each decoded chunk before the next chunk boundary (LeRobot's
-            name, as in ACT and diffusion). None (default) executes all H, as the paper does. A smaller value
-            replans every ``n_action_steps`` steps with the H-step skill still scored and decoded whole (receding
-            horizon); it must divide H, so that the planner's context tokens, H steps apart as in training,
-            are earlier chunk boundaries, each with the posterior of the H steps executed before it. Set it at
-            evaluation time (``lerobot-eval --policy.n_action_steps=2``) and choose it on validation seeds.
+            name, as in ACT and diffusion). A value below H replans every ``n_action_steps`` steps with the H-step
+            skill still scored and decoded whole (receding horizon); it must divide H, so that the planner's
+            context tokens, H steps apart as in training, are earlier chunk boundaries, each with the posterior
+            of the H steps executed before it. None (default) resolves to H/2 when H is even, else H (4 at
+            H = 8, chosen on validation seeds with the two settings above); H executes whole chunks, as the paper
+            does. It can be set at evaluation time (``lerobot-eval --policy.n_action_steps=8``).
         traced_acting: run the chunk boundary's modules (the posterior of the executed chunk, planner, CEM,
             DDIM decode) as TorchScript traces, one per batch size, made on first use
             (:mod:`lerobot_gralp.traced`): the same operations and actions, a chunk boundary in about two thirds
@@ -265,12 +273,12 @@ class GralpConfig(PreTrainedConfig):
     film_embed_dim: int = 128
     num_train_timesteps: int = 5
     num_inference_steps: int = 5
-    decode_starts: int = 1
+    decode_starts: int = 32
     beta_schedule: str = "squaredcos_cap_v2"
     state_dropout: float = 0.3
     zforce_weight: float = 0.01
     zforce_eps: float = 1e-3
-    zforce_max_norm: float | None = None
+    zforce_max_norm: float | None = 2.0
     beta_kl: float = 0.005
     latent_min_std: float = 0.005
 
@@ -381,6 +389,8 @@ class GralpConfig(PreTrainedConfig):
         n = self.n_action_steps
         _check(n is None or (isinstance(n, int) and 1 <= n <= self.horizon and self.horizon % n == 0),
                "n_action_steps", f"None or an integer in [1, horizon={self.horizon}] that divides the horizon", n)
+        if n is None:  # stored resolved, so a saved config says what the policy executes
+            self.n_action_steps = default_action_steps(self.horizon)
         _check(isinstance(self.drop_n_last_frames, int) and 0 <= self.drop_n_last_frames < self.horizon,
                "drop_n_last_frames", f"an integer in [0, horizon={self.horizon})", self.drop_n_last_frames)
         _check(self.vision_backbone in BACKBONES, "vision_backbone", f"one of {BACKBONES}", self.vision_backbone)
@@ -462,8 +472,8 @@ class GralpConfig(PreTrainedConfig):
 
     @property
     def action_steps(self) -> int:
-        """Actions executed per chunk boundary: ``n_action_steps``, or H when it is None."""
-        return self.horizon if self.n_action_steps is None else self.n_action_steps
+        """Actions executed per chunk boundary: ``n_action_steps`` (resolved by ``__post_init__``)."""
+        return default_action_steps(self.horizon) if self.n_action_steps is None else self.n_action_steps
 
     @property
     def history_frames(self) -> int:

@@ -192,9 +192,9 @@ class GralpPolicy(PreTrainedPolicy):
         ``decode_starts`` rebuilds the fixed DDIM starts. Clears the action queue and planner context."""
         if unknown := sorted(set(overrides) - ACTING_FIELDS):
             raise ValueError(f"set_acting: {unknown} are not acting-time fields (allowed: {sorted(ACTING_FIELDS)})")
-        replace(self.config, **overrides)  # runs GralpConfig.__post_init__'s checks on the new values
-        for key, value in overrides.items():
-            setattr(self.config, key, value)
+        checked = replace(self.config, **overrides)  # GralpConfig.__post_init__ checks and resolves the new values
+        for key in overrides:
+            setattr(self.config, key, getattr(checked, key))
         starts = self.cdae.decode_noise
         if starts.shape[0] != self.config.decode_starts:
             self.cdae.decode_noise = fixed_starts(self.config.decode_starts, *starts.shape[1:]).to(starts.device)

@@ -18,9 +18,10 @@ calls that planned a chunk, *worst* the slowest. The measurement is repeated ``-
 over policies and batch sizes, and the medians over repeats are printed, with ratios to ACT (LeRobot's
 defaults: 100-step chunks) measured beside it. GRALP's chunk boundary is broken down into the posterior of the
 executed chunk (the planner's previous-skill token), the planner, CEM and the DDIM decode. Policies: GRALP's
-defaults with ``decode_starts`` 1 and 32 and with ``traced_acting=false`` (eager), a diagnostic GRALP with a
-4x narrower decoder, ACT's defaults, diffusion's defaults and diffusion at the CPU size of the benchmark
-(``scripts/benchmark_tasks.py``).
+defaults (32 DDIM starts, a plan every 4 steps), with 1 start, with 1 start and whole 8-step chunks (the
+defaults before 2026-12-18), with 32 starts and whole chunks, eager (``traced_acting=false``), a diagnostic GRALP
+with a 4x narrower decoder (those two at 1 start and whole chunks, as first measured), ACT's defaults,
+diffusion's defaults and diffusion at the CPU size of the benchmark (``scripts/benchmark_tasks.py``).
 
 ``training``: median seconds per batch of LeRobotDataset loading and of one optimizer update for GRALP (each
 stage) and diffusion.
@@ -78,12 +79,17 @@ def cpu_sized_diffusion() -> dict:
 
 
 #: name -> (policy type, config overrides); ACT (LeRobot's defaults: 100-step chunks) is always measured
+#: The GRALP rows other than "gralp" (the defaults: 32 starts, a plan every 4 steps) pin the acting settings they
+#: were first measured with (before 2026-12-18 the defaults were 1 start and whole 8-step chunks).
+WHOLE_CHUNKS_ONE_START = {"decode_starts": 1, "n_action_steps": 8}
 POLICIES = {
     "gralp": ("gralp", {}),
-    "gralp decode_starts=32": ("gralp", {"decode_starts": 32}),
-    "gralp eager": ("gralp", {"traced_acting": False}),
+    "gralp 1 start": ("gralp", {"decode_starts": 1}),
+    "gralp 1 start, whole chunks": ("gralp", WHOLE_CHUNKS_ONE_START),
+    "gralp decode_starts=32": ("gralp", {"decode_starts": 32, "n_action_steps": 8}),
+    "gralp eager": ("gralp", {"traced_acting": False, **WHOLE_CHUNKS_ONE_START}),
     # a diagnostic, not a setting to use: 16x fewer decoder weights, to see how much of the decode is weight traffic
-    "gralp narrow decoder": ("gralp", {"decoder_hidden_dim": 128}),
+    "gralp narrow decoder": ("gralp", {"decoder_hidden_dim": 128, **WHOLE_CHUNKS_ONE_START}),
     "act": ("act", {}),
     "diffusion": ("diffusion", {}),
     "diffusion cpu-sized": ("diffusion", None),  # the benchmark's CPU size (scripts/benchmark_tasks.py)

@@ -132,8 +132,9 @@ def held_out_latents(policy, pre, data, labels: dict[int, list[int]]) -> tuple[n
 
 
 def run(args, horizon: int, seed: int, data, labels) -> dict:
-    policy, pre, _ = inprocess.build(data, seed, horizon=horizon, planner_context=2, stage1_steps=args.stage1,
-                                     stage2_steps=0)
+    # Eq. 6 uncapped, as the records were made (the default before 2026-12-18)
+    policy, pre, _ = inprocess.build(data, seed, horizon=horizon, planner_context=2, zforce_max_norm=None,
+                                     stage1_steps=args.stage1, stage2_steps=0)
     gen = torch.Generator().manual_seed(seed)
     seconds = inprocess.train(policy, pre, inprocess.optimizer(policy), inprocess.windows(policy, data),
                               range(args.stage1), args.batch_size, gen, name=f"H={horizon} seed {seed}")

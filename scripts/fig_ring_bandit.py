@@ -53,7 +53,9 @@ STATE_DIM = 2
 #: the toy model: H = 1, a 2-D latent, networks smaller than the defaults (the task is one 2-D action)
 TOY = {"horizon": 1, "planner_context": 2, "latent_dim": 2, "encoder_hidden_dim": 64, "encoder_layers": 1,
        "prior_hidden_dim": 64, "decoder_hidden_dim": 128, "film_embed_dim": 64, "critic_hidden_dim": 128,
-       "planner_layers": 2, "planner_heads": 4, "planner_dim": 64}
+       "planner_layers": 2, "planner_heads": 4, "planner_dim": 64,
+       # the records were made with these, the defaults before 2026-12-18: Eq. 6 uncapped, one DDIM start
+       "zforce_max_norm": None, "decode_starts": 1}
 VARIANTS = {"cql": {}, "no_cql": {"use_cql": False}}
 #: other critics, run with --extra NAME (diagnostics of why a critic does or does not rank the modes)
 EXTRA = {"cql_mean": {"cql_estimator": "mean"}, "cql_alpha0.05": {"cql_alpha": 0.05},

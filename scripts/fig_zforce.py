@@ -5,7 +5,7 @@
         --seeds 0 1 2 --results results/mechanisms/zforce --figure docs/fig_zforce.png
 
 Per training seed, trains stage 1 (the CDAE) twice on the same training episodes, data order and
-initialisation: with Z-force (the defaults) and without (``use_zforce=False``; state dropout stays on in
+initialisation: with Z-force (Eq. 6 uncapped, ``BASE``) and without (``use_zforce=False``; state dropout stays on in
 both, so the figure isolates the barrier). Then, on segments of the held-out episodes (``--eval-split``), it
 takes each segment's posterior mean z, perturbs it by ``r u`` for unit directions u drawn uniformly
 (``--directions`` per segment) and radii r = ||delta z||, decodes both latents as acting does (deterministic
@@ -33,8 +33,9 @@ import inprocess  # noqa: E402
 from sweep import git_commit  # noqa: E402
 
 VARIANTS = {"zforce": {}, "no_zforce": {"use_zforce": False}}
-#: the quickstart preset's architecture (configs/policy/gralp_quickstart.yaml)
-BASE = {"horizon": 8, "planner_context": 2}
+#: the quickstart preset's architecture (configs/policy/gralp_quickstart.yaml), with Eq. 6 uncapped and one DDIM
+#: start: the figure's records were made so, when these were the defaults (before 2026-12-18)
+BASE = {"horizon": 8, "planner_context": 2, "zforce_max_norm": None, "decode_starts": 1}
 
 
 def unnormalize_actions(post, chunk: torch.Tensor) -> torch.Tensor:

@@ -54,7 +54,7 @@ GROUPS = ("cdae", "critic", "planner")
 RECORDED_FIELDS = ("horizon", "planner_context", "cql_estimator", "cql_alpha", "cql_temperature", "use_cql",
                    "value_target", "expectile", "target_update_tau", "grad_clip_norm", "awr_temperature",
                    "use_cem", "decode_starts", "n_action_steps", "use_zforce", "use_state_dropout",
-                   "state_std_floor")
+                   "state_std_floor", "zforce_max_norm")
 
 
 def group_grad_norms(policy) -> dict[str, float]:

@@ -224,8 +224,12 @@ def test_mish_is_mish_in_training_and_on_large_inputs_when_acting():
     x = torch.cat([torch.linspace(-100.0, 100.0, 5001), torch.randn(5000) * 3])  # above Mish.MIN_NUMEL
     mish = Mish()
     assert torch.equal(mish.train()(x), F.mish(x))  # training: PyTorch's kernel, bit for bit
-    torch.testing.assert_close(mish.eval()(x), F.mish(x), rtol=1e-5, atol=1e-6)
-    assert torch.equal(mish.eval()(x[:10]), F.mish(x[:10]))
+    assert torch.equal(mish.eval()(x), F.mish(x))  # with autograd on (a gradient is wanted): the kernel too
+    with torch.no_grad():  # acting: the one-exponential form on large inputs, the kernel on small ones
+        one_exp = mish.eval()(x)
+        assert not torch.equal(one_exp, F.mish(x))  # the other formula did run
+        torch.testing.assert_close(one_exp, F.mish(x), rtol=1e-5, atol=1e-6)
+        assert torch.equal(mish.eval()(x[:10]), F.mish(x[:10]))
 
 
 def test_critic_paths_have_critic_layers_linear_layers_and_share_the_first():

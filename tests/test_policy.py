@@ -29,9 +29,10 @@ def small_config(**overrides) -> GralpConfig:
         horizon=4, latent_dim=4, encoder_hidden_dim=32, prior_hidden_dim=32, decoder_hidden_dim=64,
         film_embed_dim=32, critic_hidden_dim=32, planner_layers=2, planner_heads=2, planner_dim=32,
         planner_context=3, num_train_timesteps=20, num_inference_steps=4, cem_population=16,
-        stage1_steps=2, stage2_steps=2, episode_end="terminal",
+        stage1_steps=2, stage2_steps=2, episode_end="terminal", decode_starts=1,
     )
     kwargs.update(overrides)
+    kwargs.setdefault("n_action_steps", kwargs["horizon"])  # whole chunks unless a test asks for fewer
     return GralpConfig(**kwargs)
 
 
@@ -458,7 +459,25 @@ def test_set_acting_changes_n_action_steps():
     assert len(policy._queue) == 1
 
 
-@pytest.mark.parametrize("n_action_steps", [None, 1, 2])
+@pytest.mark.parametrize(("horizon", "expected"), [(8, 4), (4, 2), (1, 1), (5, 5)])
+def test_n_action_steps_none_resolves_to_half_the_chunk(horizon, expected):
+    """None (the default) is stored resolved, so a saved config says what the policy executes: H/2 for an even H,
+    else H; ``set_acting(n_action_steps=None)`` resolves it the same way."""
+    cfg = small_config(horizon=horizon, n_action_steps=None)
+    assert cfg.n_action_steps == expected and cfg.action_steps == expected
+    policy = GralpPolicy(small_config(n_action_steps=1)).eval()
+    policy.set_acting(n_action_steps=None)
+    assert policy.config.n_action_steps == 2 and policy._queue.maxlen == 2
+
+
+def test_defaults_are_the_settings_chosen_on_validation_seeds():
+    """docs/RESULTS.md, "Mixed Lift: the uncapped Z-force barrier": the barrier capped at 2, 32 DDIM starts and a
+    plan every 4 steps of the 8-step chunk."""
+    cfg = GralpConfig()
+    assert (cfg.zforce_max_norm, cfg.decode_starts, cfg.horizon, cfg.n_action_steps) == (2.0, 32, 8, 4)
+
+
+@pytest.mark.parametrize("n_action_steps", [4, 1, 2])
 def test_batch_size_change_resets_the_queue(n_action_steps):
     policy = GralpPolicy(small_config(n_action_steps=n_action_steps)).eval()
     for _ in range(policy.config.horizon):  # the change comes at a chunk boundary, with H steps executed
