@@ -20,6 +20,7 @@ from .optim import GralpAdamConfig, GralpSchedulerConfig
 BACKBONES = ("small_conv", "resnet18")
 POOLINGS = ("spatial_softmax", "mean")
 
+
 def default_action_steps(horizon: int) -> int:
     """``n_action_steps=None``: half of each H-step chunk when H is even (a replan halfway through each skill),
     the whole chunk otherwise (H = 1 included)."""
