@@ -32,9 +32,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import inprocess  # noqa: E402
 from sweep import git_commit  # noqa: E402
 
-VARIANTS = {"zforce": {}, "no_zforce": {"use_zforce": False}}
+VARIANTS = {"zforce": {}, "no_zforce": {"use_zforce": False}, "zforce_cap2": {"zforce_max_norm": 2.0}}
 #: the quickstart preset's architecture (configs/policy/gralp_quickstart.yaml), with Eq. 6 uncapped and one DDIM
-#: start: the figure's records were made so, when these were the defaults (before 2026-12-18)
+#: start: the figure's first records were made so, when these were the defaults (before 2026-12-18);
+#: ``zforce_cap2`` is the barrier capped as the defaults now cap it
 BASE = {"horizon": 8, "planner_context": 2, "zforce_max_norm": None, "decode_starts": 1}
 
 
@@ -73,7 +74,7 @@ def sensitivity(policy, pre, post, data, radii: list[float], directions: int, se
 
 
 def run(args, variant: str, seed: int, data) -> dict:
-    policy, pre, post = inprocess.build(data, seed, **BASE, **VARIANTS[variant], stage1_steps=args.stage1,
+    policy, pre, post = inprocess.build(data, seed, **{**BASE, **VARIANTS[variant]}, stage1_steps=args.stage1,
                                         stage2_steps=0)
     batches = inprocess.windows(policy, data)
     gen = torch.Generator().manual_seed(seed)  # the same data order for both variants
@@ -94,27 +95,28 @@ def report(rows: list[dict], radius: float) -> None:
     by_seed = {}
     for row in rows:
         by_seed.setdefault(row["seed"], {})[row["variant"]] = row
-    print(f"\n||delta a|| at ||delta z|| = {radius:g} (held-out segments, env action units)")
-    print("seed | Z-force | no Z-force | ratio | MSE own z / other z (Z-force) | (no Z-force)")
-    ratios = []
-    for seed in sorted(by_seed):
-        pair = by_seed[seed]
-        if set(pair) != set(VARIANTS):
-            continue
-        on, off = pair["zforce"], pair["no_zforce"]
-        ratio = at(on, radius) / at(off, radius)
-        ratios.append(ratio)
-        print(f"{seed} | {at(on, radius):.3f} | {at(off, radius):.3f} | {ratio:.2f}x | "
-              f"{on['mse_posterior']:.3f} / {on['mse_shuffled']:.3f} | {off['mse_posterior']:.3f} / "
-              f"{off['mse_shuffled']:.3f}")
+    for name, label in (("zforce", "Z-force"), ("zforce_cap2", "Z-force capped at 2")):
+        print(f"\n||delta a|| at ||delta z|| = {radius:g} (held-out segments, env action units), {label}")
+        print(f"seed | {label} | no Z-force | ratio | MSE own z / other z ({label}) | (no Z-force)")
+        ratios = []
+        for seed in sorted(by_seed):
+            pair = by_seed[seed]
+            if name not in pair or "no_zforce" not in pair:
+                continue
+            on, off = pair[name], pair["no_zforce"]
+            ratio = at(on, radius) / at(off, radius)
+            ratios.append(ratio)
+            print(f"{seed} | {at(on, radius):.3f} | {at(off, radius):.3f} | {ratio:.2f}x | "
+                  f"{on['mse_posterior']:.3f} / {on['mse_shuffled']:.3f} | {off['mse_posterior']:.3f} / "
+                  f"{off['mse_shuffled']:.3f}")
+        if ratios:
+            print(f"{label}: ratio over {len(ratios)} seeds: {np.mean(ratios):.2f} +- {np.std(ratios):.2f} "
+                  f"(per seed {', '.join(f'{r:.2f}' for r in ratios)}; goal >= 5x)")
     for variant in VARIANTS:
         norms = [r["latent_norm"] for r in rows if r["variant"] == variant]
         if norms:
             print(f"{variant}: mean ||z|| of the held-out posterior latents {np.mean(norms):.2f} "
                   f"(per seed {', '.join(f'{n:.2f}' for n in norms)})")
-    if ratios:
-        print(f"ratio over {len(ratios)} seeds: {np.mean(ratios):.2f} +- {np.std(ratios):.2f} "
-              f"(per seed {', '.join(f'{r:.2f}' for r in ratios)}; goal >= 5x)")
 
 
 def figure(rows: list[dict], path: Path, radius: float) -> None:
@@ -124,7 +126,8 @@ def figure(rows: list[dict], path: Path, radius: float) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(4.8, 3.6))
-    for variant, colour, label in (("zforce", "tab:red", "with Z-force"), ("no_zforce", "tab:blue", "without")):
+    for variant, colour, label in (("zforce", "tab:red", "with Z-force"), ("zforce_cap2", "tab:orange", "capped at 2"),
+                                   ("no_zforce", "tab:blue", "without")):
         mine = [r for r in rows if r["variant"] == variant]
         if not mine:
             continue
