@@ -126,8 +126,9 @@ def figure(rows: list[dict], path: Path, radius: float) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(4.8, 3.6))
-    for variant, colour, label in (("zforce", "tab:red", "with Z-force"), ("zforce_cap2", "tab:orange", "capped at 2"),
-                                   ("no_zforce", "tab:blue", "without")):
+    for variant, colour, label in (("zforce", "tab:red", "Z-force, Eq. 6 uncapped"),
+                                   ("zforce_cap2", "tab:orange", "Z-force capped at 2 (default)"),
+                                   ("no_zforce", "tab:blue", "without Z-force")):
         mine = [r for r in rows if r["variant"] == variant]
         if not mine:
             continue
