@@ -112,14 +112,20 @@ class Method:
 GRALP = Method(("--config_path=configs/policy/gralp_quickstart.yaml", "--policy.stage1_steps={half}",
                 "--policy.stage2_steps={rest}"), {"Lift": 3000, "PickPlaceCan": 5000, "PointMazeMedium": 4000},
                checkpoints=8, candidates_from=0.5)
+#: GRALP before the defaults of 2026-12-18 (docs/RESULTS.md "The defaults since 2026-12-18")
+GRALP_UNCAPPED = replace(GRALP, flags=(*GRALP.flags, "--policy.zforce_max_norm=null", "--policy.decode_starts=1",
+                                       "--policy.n_action_steps=8"))
 
 #: CPU-sized LeRobot baselines (their defaults are sized for a GPU: ACT 100-step chunks; diffusion 249M parameters
 #: and 100 DDPM steps). Step budgets give each at least the training wall-clock of GRALP's lerobot-train run on
 #: the same task on this machine (measured: docs/RESULTS.md "Benchmark").
 METHODS: dict[str, Method] = {
     "gralp": GRALP,
-    # GRALP as it was before state_std_floor (plain standardization): the benchmark's first GRALP row
-    "gralp_floor0": replace(GRALP, flags=(*GRALP.flags, "--policy.state_std_floor=0")),
+    # GRALP as it was before the defaults of 2026-12-18 (Z-force unbounded, one decode start, whole chunks):
+    # the benchmark's GRALP rows made before then
+    "gralp_uncapped": GRALP_UNCAPPED,
+    # GRALP as it was before state_std_floor too (plain standardization): the benchmark's first GRALP row
+    "gralp_floor0": replace(GRALP_UNCAPPED, flags=(*GRALP_UNCAPPED.flags, "--policy.state_std_floor=0")),
     # Table 2's ablations (docs/method.md "Table 2 ablations")
     "gralp_no_cql": replace(GRALP, flags=(*GRALP.flags, "--policy.use_cql=false")),
     "gralp_critic_ignore": replace(GRALP, flags=(*GRALP.flags, "--policy.use_cem=false")),

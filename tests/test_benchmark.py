@@ -140,3 +140,22 @@ def test_ddp_log_ratios_skip_values_the_log_rounds_away():
     # only the first window has both values above 10x the log's 3-decimal resolution: |log(0.05 / 0.1)|
     assert ddp.distance({"windows": windows}, {"windows": other}, 2, "td_loss") == pytest.approx(0.6931, abs=1e-4)
     assert len(ddp.differences({"windows": windows}, {"windows": other}, 2, "td_loss")) == 1
+
+
+def test_gralp_uncapped_reruns_the_settings_of_records_made_before_the_defaults_flip():
+    """The renamed records (made as ``--method gralp`` before 2026-12-18) must be rerun by the method named in their
+    note: its flags parsed as lerobot-train parses them give the old settings, ``gralp`` the new defaults."""
+    import draccus
+
+    from lerobot_gralp.configuration_gralp import GralpConfig
+
+    def parsed(name: str) -> GralpConfig:
+        policy_flags = [f.replace("--policy.", "--") for f in bench.METHODS[name].train_flags(3000)
+                        if f.startswith("--policy.")]
+        return draccus.parse(GralpConfig, args=policy_flags)
+
+    old, new = parsed("gralp_uncapped"), parsed("gralp")
+    assert (old.zforce_max_norm, old.decode_starts, old.n_action_steps) == (None, 1, 8)
+    assert (new.zforce_max_norm, new.decode_starts, new.n_action_steps) == (2.0, 32, 4)
+    floor0 = parsed("gralp_floor0")
+    assert (floor0.zforce_max_norm, floor0.decode_starts, floor0.state_std_floor) == (None, 1, 0.0)
