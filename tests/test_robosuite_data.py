@@ -348,21 +348,49 @@ def test_robomimic_controller_and_rate_are_compared_with_the_eval_env(rs, tmp_pa
     assert "other.hdf5" in text and "control_freq is 10" in text and "--env.fps=10" in text and "kp is 100" in text
 
 
-def test_robomimic_can_first_frame_matches_the_eval_env_after_reset(rs, tmp_path):
-    """robomimic's dataset_states_to_obs leaves Can_to_robot0_eef_* of frame 0 from the cache of another
-    state; the eval env emits zeros there after reset. The converter writes the eval env's frame 0."""
+def test_eval_env_first_frame_has_the_current_relative_pose_and_nothing_else_changes():
+    """RoboSuite's Can_to_robot0_eef_* read the can pose from the observation cache before refreshing it: zero on
+    an episode's first frame in RoboSuite's own env. The eval env reads frame 0 twice (the cache filled from the
+    frame itself), so those dims are the can's current pose in the gripper frame; every other observation, and
+    every Lift observation, is what a single read gives."""
     from lerobot_gralp.data.layout import ROBOSUITE_CACHED_OBJECT_DIMS
+    from lerobot_gralp.data.robomimic import object_in_gripper
     from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
 
+    for task, cached in (("Lift", set()), ("PickPlaceCan", {"Can_to_robot0_eef_pos", "Can_to_robot0_eef_quat",
+                                                            "object-state"})):
+        env = RobosuiteGymEnv(task=task, episode_length=5, obs_type="state", render_mode=None)
+        obs, _ = env.reset(seed=3)
+        raw = env.raw_observation
+        base = env.robosuite_env
+        saved, base._obs_cache = base._obs_cache, {}
+        single = dict(base._get_observations(force_update=True))  # one read from an empty cache
+        base._obs_cache = saved
+        assert set(single) == set(raw)
+        for key in set(raw) - cached:
+            np.testing.assert_array_equal(raw[key], single[key], err_msg=f"{task} {key}")
+        if task == "PickPlaceCan":
+            dims = ROBOSUITE_CACHED_OBJECT_DIMS[task]
+            assert not single["object-state"][dims].any()  # RoboSuite's own frame 0
+            expected = object_in_gripper(raw["Can_pos"], raw["Can_quat"], raw["robot0_eef_pos"], raw["robot0_eef_quat"])
+            np.testing.assert_allclose(obs["environment_state"][dims], expected, atol=1e-6)
+            assert np.abs(expected[:3]).max() > 0.05  # the can is not at the gripper
+            np.testing.assert_array_equal(raw["object-state"][7:], single["object-state"][7:])
+            env.step(np.zeros(7))
+            raw = env.raw_observation  # later frames: the dims are RoboSuite's cached relative features
+            np.testing.assert_array_equal(raw["object-state"][dims],
+                                          np.concatenate([raw["Can_to_robot0_eef_pos"], raw["Can_to_robot0_eef_quat"]]))
+        env.close()
+
+
+def test_robomimic_can_first_frame_matches_the_eval_env_after_reset(rs, tmp_path):
+    """robomimic's dataset_states_to_obs leaves Can_to_robot0_eef_* of frame 0 from the cache of another
+    state; the eval env emits the can's current pose in the gripper frame there after reset. The converter writes
+    the eval env's frame 0."""
+    from lerobot_gralp.data.layout import ROBOSUITE_CACHED_OBJECT_DIMS
+    from lerobot_gralp.data.robomimic import object_in_gripper
+
     dims = ROBOSUITE_CACHED_OBJECT_DIMS["PickPlaceCan"]
-    env = RobosuiteGymEnv(task="PickPlaceCan", episode_length=5, obs_type="state", render_mode=None)
-    obs, _ = env.reset(seed=3)
-    assert not obs["environment_state"][dims].any()  # the eval env after reset
-    env.step(np.zeros(7))
-    raw = env.raw_observation  # and the dims are the cached relative features
-    np.testing.assert_array_equal(raw["object-state"][dims],
-                                  np.concatenate([raw["Can_to_robot0_eef_pos"], raw["Can_to_robot0_eef_quat"]]))
-    env.close()
 
     def stale_cache(f):  # as dataset_states_to_obs writes frame 0: values from the reset state's cache
         for demo in f["data"]:
@@ -371,20 +399,27 @@ def test_robomimic_can_first_frame_matches_the_eval_env_after_reset(rs, tmp_path
             _replace(f, f"data/{demo}/obs/object", obj)
 
     src = rs["dir"] / rs["PickPlaceCan"]["robomimic_hdf5"]
+    robomimic.convert(src, repo_id="local/test", root=tmp_path / "fresh", keep_after_success=True)
+    assert read_gralp_meta(tmp_path / "fresh")["first_frame_cached_dims_recomputed"] == []  # written by the env
     stale = _edited(src, tmp_path / "stale.hdf5", stale_cache)
     robomimic.convert(stale, repo_id="local/test", root=tmp_path / "out", keep_after_success=True)
     ds, cols = load(tmp_path / "out")
     starts = np.concatenate([[0], np.cumsum(lengths(ds))[:-1]])
     env_state = cols["observation.environment_state"]
-    assert not env_state[starts][:, dims].any()
+    np.testing.assert_array_equal(env_state, load(tmp_path / "fresh")[1]["observation.environment_state"])
     with h5py.File(stale, "r") as f:
         names = sorted(f["data"], key=lambda n: int(n[5:]))
         stored = np.concatenate([f["data"][d]["obs"]["object"][()] for d in names])
+        eef = np.concatenate([np.concatenate([f["data"][d]["obs"]["robot0_eef_pos"][()],
+                                              f["data"][d]["obs"]["robot0_eef_quat"][()]], axis=1) for d in names])
+    for t in starts:
+        np.testing.assert_allclose(env_state[t, dims], object_in_gripper(stored[t, 7:10], stored[t, 10:14],
+                                                                         eef[t, :3], eef[t, 3:]), atol=1e-6)
     rest = np.ones(len(stored), bool)
     rest[starts] = False
     np.testing.assert_array_equal(env_state[rest], stored[rest].astype(np.float32))  # nothing else changed
     np.testing.assert_array_equal(env_state[starts][:, 7:], stored[starts][:, 7:].astype(np.float32))
-    assert len(read_gralp_meta(tmp_path / "out")["first_frame_cached_dims_zeroed"]) == len(starts)
+    assert len(read_gralp_meta(tmp_path / "out")["first_frame_cached_dims_recomputed"]) == len(starts)
 
 
 def test_robomimic_can_from_robosuite_before_1_5_is_converted_to_the_eval_envs_layout(rs, tmp_path):

@@ -81,9 +81,10 @@ ROBOSUITE_OBJECT_KEY = "object-state"
 ROBOMIMIC_OBJECT_KEY = "object"
 ROBOSUITE_OBJECT_DIMS: dict[str, int] = {"Lift": 10, "PickPlaceCan": 14}
 #: the ``object-state`` dims RoboSuite computes from its observation cache (PickPlace's ``Can_to_robot0_eef_pos``
-#: and ``_quat``): zero on the first frame of an episode in RoboSuite's env, the eval env and the collector
-#: (:mod:`lerobot_gralp.data.robosuite_common`), but whatever was cached before in robomimic's
-#: ``dataset_states_to_obs`` (it resets the env to a random state before setting the demo's first state)
+#: and ``_quat``): zero on the first frame of an episode in RoboSuite's env, the current relative pose in the eval
+#: env and the collector (:mod:`lerobot_gralp.data.robosuite_common`, which fills the cache from the first frame),
+#: whatever was cached before in robomimic's ``dataset_states_to_obs`` (it resets the env to a random state
+#: before setting the demo's first state)
 ROBOSUITE_CACHED_OBJECT_DIMS: dict[str, slice] = {"PickPlaceCan": slice(0, 7)}
 ROBOSUITE_ACTION_DIM = 7
 ROBOSUITE_TASK_TEXT: dict[str, str] = {

@@ -20,15 +20,16 @@ success (``next.done`` True), as the eval env terminates there; ``--keep-after-s
 PickPlaceCan's ``object`` from RoboSuite < 1.5 (``env_args['env_version']``; robomimic's released datasets) is
 ``[Can_pos, Can_quat, Can_to_robot0_eef_pos, _quat]``; RoboSuite 1.5, which the eval env runs, orders it
 ``[Can_to_robot0_eef_pos, _quat, Can_pos, Can_quat]`` and pairs the current gripper pose with the previous
-frame's can pose. Such files are converted to the 1.5 layout and semantics
+frame's can pose (on frame 0, the current one). Such files are converted to the 1.5 layout and semantics
 (:func:`can_object_state_as_robosuite15`, recorded as ``object_layout`` in ``meta/gralp.json``); a
 PickPlaceCan file without ``env_version`` is refused.
 
 Frame 0 of PickPlaceCan (1.5 files): ``Can_to_robot0_eef_pos`` / ``_quat`` (``object`` dims 0-6) are computed by
-RoboSuite from its observation cache, which the eval env (like RoboSuite's own ``reset``) starts empty, so they are
-zero on the first frame there; robomimic's ``dataset_states_to_obs`` fills them from the cache of the random
-state it reset to before setting the demo's first state. The converter sets them to the eval env's zeros on
-frame 0 and lists the demos it changed in ``meta/gralp.json`` (``first_frame_cached_dims_zeroed``).
+RoboSuite from its observation cache, which RoboSuite's own ``reset`` starts empty (zeros there) and robomimic's
+``dataset_states_to_obs`` leaves filled from the random state it reset to before setting the demo's first state.
+The eval env fills the cache from the first frame itself (:class:`~lerobot_gralp.data.robosuite_common.
+ObservationReader`), so the converter sets them to the can's pose in the gripper frame of frame 0, from the
+stored poses, and lists the demos it changed in ``meta/gralp.json`` (``first_frame_cached_dims_recomputed``).
 
 The dataset's ``controller_configs`` and ``control_freq`` are compared with the ``--env.type=robosuite`` eval
 env's (:func:`~lerobot_gralp.data.robosuite_common.eval_env_mismatch`: the arm controller's type, input
@@ -148,7 +149,8 @@ def read_robomimic_file(path: str | Path, filter_key: str | None = None) -> Robo
 
 
 def read_demo(f, rf: RobomimicFile, demo: str) -> dict[str, np.ndarray]:
-    """The checked arrays of one demo: ``state``, ``environment_state``, ``actions``, ``rewards``, ``dones``."""
+    """The checked arrays of one demo: ``state``, ``environment_state``, ``actions``, ``rewards``, ``dones`` (and the
+    gripper pose, ``robot0_eef_pos`` / ``_quat``)."""
     path = rf.path
     grp = rc.hdf5_group(f["data"], demo, file=path, episode=demo)
     obs = rc.hdf5_group(grp, "obs", file=path, episode=demo)
@@ -173,6 +175,8 @@ def read_demo(f, rf: RobomimicFile, demo: str) -> dict[str, np.ndarray]:
         environment_state = robosuite_environment_state(arrays)
     return {
         "state": robosuite_state(arrays),
+        "robot0_eef_pos": arrays["robot0_eef_pos"],  # the gripper pose at full precision, for frame 0's fix
+        "robot0_eef_quat": arrays["robot0_eef_quat"],
         "environment_state": environment_state,
         "actions": actions.astype(np.float32),
         "rewards": rewards.astype(np.float32),
@@ -184,32 +188,42 @@ def can_object_state_as_robosuite15(arrays: dict[str, np.ndarray]) -> np.ndarray
     """PickPlaceCan's ``object`` of a RoboSuite < 1.5 file, ``[Can_pos, Can_quat, Can_to_robot0_eef_pos, _quat]``
     with the relative pose of the current frame, in the eval env's RoboSuite 1.5 layout and semantics:
     ``[Can_to_robot0_eef_pos, _quat, Can_pos, Can_quat]``, the relative pose being the previous frame's can pose in
-    the current gripper frame (1.5 reads the can pose from its observation cache before refreshing it), zero on
-    frame 0. Exact: it recomputes RoboSuite 1.5's ``_get_rel_obj_eef_sensor`` from the stored poses."""
-    import robosuite.utils.transform_utils as T
-
+    the current gripper frame (1.5 reads the can pose from its observation cache before refreshing it), on frame 0
+    the current one (the eval env fills the cache from frame 0 itself). Exact: it recomputes RoboSuite 1.5's
+    ``_get_rel_obj_eef_sensor`` from the stored poses."""
     obj = np.asarray(arrays[ROBOMIMIC_OBJECT_KEY], dtype=np.float64)
-    eef_pos = np.asarray(arrays["robot0_eef_pos"], dtype=np.float64)
-    eef_quat = np.asarray(arrays["robot0_eef_quat"], dtype=np.float64)
     can_pos, can_quat = obj[:, 0:3], obj[:, 3:7]
-    rel = np.zeros((len(obj), 7))
-    for t in range(1, len(obj)):
-        world_in_gripper = T.pose_inv(T.pose2mat((eef_pos[t], eef_quat[t])))
-        pos, quat = T.mat2pose(T.pose_in_A_to_pose_in_B(T.pose2mat((can_pos[t - 1], can_quat[t - 1])),
-                                                         world_in_gripper))
-        rel[t] = np.concatenate([pos, quat])
+    rel = np.stack([object_in_gripper(can_pos[max(t - 1, 0)], can_quat[max(t - 1, 0)], arrays["robot0_eef_pos"][t],
+                                      arrays["robot0_eef_quat"][t]) for t in range(len(obj))]).reshape(len(obj), 7)
     return np.concatenate([rel, can_pos, can_quat], axis=1).astype(np.float32)
 
 
-def first_frame_as_eval_env(environment_state: np.ndarray, task: str) -> tuple[np.ndarray, bool]:
-    """``environment_state`` with frame 0's cache-computed dims (``ROBOSUITE_CACHED_OBJECT_DIMS``) set to what
-    the eval env emits after reset (zero), and whether anything changed. robomimic's ``dataset_states_to_obs``
-    fills them from the observation cache of the random state it reset to before the demo's first state."""
+def object_in_gripper(obj_pos, obj_quat, eef_pos, eef_quat) -> np.ndarray:
+    """[pos (3), quat xyzw (4)] of an object's pose in the gripper frame, as RoboSuite's ``_get_rel_obj_eef_sensor``
+    computes it (float64)."""
+    import robosuite.utils.transform_utils as T
+
+    world_in_gripper = T.pose_inv(T.pose2mat((np.asarray(eef_pos, np.float64), np.asarray(eef_quat, np.float64))))
+    pose = T.pose_in_A_to_pose_in_B(T.pose2mat((np.asarray(obj_pos, np.float64), np.asarray(obj_quat, np.float64))),
+                                    world_in_gripper)
+    return np.concatenate(T.mat2pose(pose))
+
+
+def first_frame_as_eval_env(environment_state: np.ndarray, eef_pos: np.ndarray, eef_quat: np.ndarray,
+                            task: str) -> tuple[np.ndarray, bool]:
+    """``environment_state`` (RoboSuite 1.5 layout) with frame 0's cache-computed dims
+    (``ROBOSUITE_CACHED_OBJECT_DIMS``) set to what the eval env emits after reset, the object's frame-0 pose in the
+    frame-0 gripper frame, and whether anything changed. robomimic's ``dataset_states_to_obs`` fills them from the
+    observation cache of the random state it reset to before the demo's first state."""
     dims = ROBOSUITE_CACHED_OBJECT_DIMS.get(task)
-    if dims is None or not len(environment_state) or not np.any(environment_state[0, dims]):
+    if dims is None or not len(environment_state):
+        return environment_state, False
+    pose = environment_state[0, dims.stop:dims.stop + 7]  # the object's pos and quat follow the relative pose
+    first = object_in_gripper(pose[:3], pose[3:], eef_pos[0], eef_quat[0]).astype(environment_state.dtype)
+    if np.allclose(environment_state[0, dims], first, atol=1e-6):
         return environment_state, False
     out = environment_state.copy()
-    out[0, dims] = 0.0
+    out[0, dims] = first
     return out, True
 
 
@@ -247,12 +261,13 @@ def convert(path: str | Path, *, repo_id: str, root: str | Path, filter_key: str
         with rc.open_hdf5(rf.path) as f:
             for demo in rf.demos:
                 arrays = read_demo(f, rf, demo)
-                arrays["environment_state"], fixed = first_frame_as_eval_env(arrays["environment_state"], rf.task)
+                arrays["environment_state"], fixed = first_frame_as_eval_env(
+                    arrays["environment_state"], arrays["robot0_eef_pos"], arrays["robot0_eef_quat"], rf.task)
                 if fixed:
                     first_frames_fixed.append(demo)
                 yield episode_from_demo(arrays, reward_scale=rf.reward_scale,
                                         keep_after_success=keep_after_success, task_text=text, demo=demo)
-        meta["first_frame_cached_dims_zeroed"] = first_frames_fixed
+        meta["first_frame_cached_dims_recomputed"] = first_frames_fixed
 
     meta = {
         "source": "gralp-convert robomimic",

@@ -15,9 +15,12 @@ Observations are a function of the simulator state
     (:class:`ObservationReader`) that is private to the reader, emptied at the start of each episode and
     carried from frame to frame. (RoboSuite's PickPlace relative features ``Can_to_robot0_eef_*`` read the
     can pose from that cache before refreshing it, i.e. they pair the current gripper pose with the
-    previous frame's can pose, and are zero on the first frame: RoboSuite's own semantics, kept as is; the
-    robomimic converter writes the same zeros on frame 0, where robomimic's ``dataset_states_to_obs`` leaves
-    values cached from another state.)
+    previous frame's can pose: RoboSuite's own semantics, kept as is. On the first frame of an episode the
+    cache is empty and RoboSuite returns zeros there, which hides where the can is from the relative
+    features on exactly the frame that plans the first approach; the reader reads the first frame twice,
+    so that its "previous frame" is the frame itself and the relative pose is the current one. The robomimic
+    converter writes the same frame 0, where robomimic's ``dataset_states_to_obs`` leaves values cached
+    from another state.)
 
 Images
     Camera frames are rendered from the same state with ``sim.render`` (reflections off) and flipped to the
@@ -250,11 +253,16 @@ class ObservationReader:
         self._cache = {}
 
     def read_raw(self, env: MujocoEnv) -> dict[str, np.ndarray]:
-        """RoboSuite's full observation dict (``robot0_eef_pos``, ``object-state``...) for the current state."""
+        """RoboSuite's full observation dict (``robot0_eef_pos``, ``object-state``...) for the current state.
+
+        The first read of an episode fills the empty cache first (a read of the same state), so that
+        cache-lagged features (``Can_to_robot0_eef_*``) are those of the current poses instead of zeros."""
         env.sim.forward()
         live_cache = env._obs_cache
         env._obs_cache = self._cache
         try:
+            if not self._cache:
+                env._get_observations(force_update=True)
             return dict(env._get_observations(force_update=True))
         finally:
             env._obs_cache = live_cache
