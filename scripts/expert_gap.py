@@ -13,7 +13,8 @@ policy reached and its phase machine advances as if it were acting, but the poli
 executed. Printed per episode: success, length, closest gripper-object distance, the steps the expert spent
 in each phase, and per action dimension the mean (bias) and RMS of policy action - expert action, in
 env action units ([-1, 1]; OSC_POSE: 1 = a 5 cm / 0.5 rad step). ``--acting`` sets acting-time
-GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``) before the rollout.
+GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``) before the rollout; ``--trace K`` also
+prints every K-th step (phase, distance, policy and expert actions).
 
 ``data``: frames with the gripper within 3 cm of the object horizontally, binned by its height above the
 object; per bin and by whether the episode succeeded, the number of frames and the mean z and gripper
@@ -64,6 +65,9 @@ def policy_gap(args) -> None:
             with torch.no_grad():
                 action = post(policy.select_action(batch))[0].numpy()
             episode_gaps.append(np.clip(action, -1, 1) - expert_action)
+            if args.trace and len(episode_gaps) % args.trace == 1:
+                print(f"    step {len(episode_gaps) - 1:3d} {expert.phase:>8} {distances[-1]:.3f} m  policy "
+                      f"{_vector(np.clip(action, -1, 1))}  expert {_vector(expert_action)}")
             obs, _, terminated, truncated, info = env.step(action)
             done = terminated or truncated
         gap = np.asarray(episode_gaps)
@@ -108,6 +112,10 @@ def _object_name(task: str) -> str:
     return {"Lift": "cube", "PickPlaceCan": "Can"}[task]
 
 
+def _vector(v: np.ndarray) -> str:
+    return "[" + " ".join(f"{x:+.2f}" for x in v) + "]"
+
+
 def _bias_rms(gap: np.ndarray) -> str:
     """Per action dimension: mean (signed) and RMS of (steps, A) gaps."""
     bias = " ".join(f"{v:+.2f}" for v in gap.mean(0))
@@ -128,6 +136,8 @@ def main() -> None:
                    help=f"first env seed (default {VALIDATION_SEED}: the validation seeds, lerobot_gralp.protocol)")
     p.add_argument("--acting", default="{}", help="JSON acting-time GralpConfig overrides")
     p.add_argument("--episode-length", type=int, help="steps before a time-out (default: the task's)")
+    p.add_argument("--trace", type=int, default=0, metavar="K",
+                   help="also print every K-th step: expert phase, gripper-object distance, both actions")
     d = sub.add_parser("data", help="vertical actions near the object, by episode outcome")
     d.add_argument("--repo-id", required=True)
     d.add_argument("--root", required=True)
