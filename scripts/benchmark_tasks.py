@@ -19,7 +19,8 @@ is evaluated with ``lerobot-eval --env.type=robosuite`` on validation episodes (
 ``results/bench_<data>/<method>__seed<k>.json``, has the command lines, git commit, machine, training seconds,
 per-episode validation successes of every checkpoint, the step chosen and the per-episode test successes,
 in the row format ``scripts/results_table.py`` reads. A finished record is not run again; a run interrupted
-after training re-uses the trained checkpoints (delete ``--work/<data>/<method>/seed<k>`` to retrain).
+after training re-uses the trained checkpoints (delete ``--work/<data>/<method>/seed<k>`` to retrain;
+always after a change of the method's flags or defaults, as the folder does not record them).
 """
 
 from __future__ import annotations

@@ -65,7 +65,7 @@ def policy_gap(args) -> None:
             with torch.no_grad():
                 action = post(policy.select_action(batch))[0].numpy()
             episode_gaps.append(np.clip(action, -1, 1) - expert_action)
-            if args.trace and len(episode_gaps) % args.trace == 1:
+            if args.trace and (len(episode_gaps) - 1) % args.trace == 0:
                 print(f"    step {len(episode_gaps) - 1:3d} {expert.phase:>8} {distances[-1]:.3f} m  policy "
                       f"{_vector(np.clip(action, -1, 1))}  expert {_vector(expert_action)}")
             obs, _, terminated, truncated, info = env.step(action)

@@ -150,7 +150,7 @@ def read_robomimic_file(path: str | Path, filter_key: str | None = None) -> Robo
 
 def read_demo(f, rf: RobomimicFile, demo: str) -> dict[str, np.ndarray]:
     """The checked arrays of one demo: ``state``, ``environment_state``, ``actions``, ``rewards``, ``dones`` (and the
-    gripper pose, ``robot0_eef_pos`` / ``_quat``)."""
+    gripper pose, ``robot0_eef_pos`` / ``_quat``, and ``object_pose``, the pose of PickPlaceCan's can, else None)."""
     path = rf.path
     grp = rc.hdf5_group(f["data"], demo, file=path, episode=demo)
     obs = rc.hdf5_group(grp, "obs", file=path, episode=demo)
@@ -169,14 +169,20 @@ def read_demo(f, rf: RobomimicFile, demo: str) -> dict[str, np.ndarray]:
         raise DataError(f"ragged demo: per-key lengths {lengths}", file=path, key=f"data/{demo}", episode=demo)
     if len(actions) == 0:
         raise DataError("empty demo (0 frames)", file=path, key=f"data/{demo}/actions", episode=demo)
+    object_pose = None  # [pos, quat] of the object whose cached relative pose starts object-state (PickPlaceCan)
     if rf.task == "PickPlaceCan" and rf.env_version < OBJECT_LAYOUT_SINCE:
         environment_state = can_object_state_as_robosuite15(arrays)
+        object_pose = np.asarray(arrays[ROBOMIMIC_OBJECT_KEY][:, 0:7], dtype=np.float64)
     else:
         environment_state = robosuite_environment_state(arrays)
+        if rf.task in ROBOSUITE_CACHED_OBJECT_DIMS:
+            object_pose = np.asarray(arrays[ROBOMIMIC_OBJECT_KEY][:, 7:14], dtype=np.float64)
     return {
         "state": robosuite_state(arrays),
-        "robot0_eef_pos": arrays["robot0_eef_pos"],  # the gripper pose at full precision, for frame 0's fix
+        # the gripper's and the object's poses at the file's precision, for frame 0's relative pose
+        "robot0_eef_pos": arrays["robot0_eef_pos"],
         "robot0_eef_quat": arrays["robot0_eef_quat"],
+        "object_pose": object_pose,
         "environment_state": environment_state,
         "actions": actions.astype(np.float32),
         "rewards": rewards.astype(np.float32),
@@ -209,17 +215,18 @@ def object_in_gripper(obj_pos, obj_quat, eef_pos, eef_quat) -> np.ndarray:
     return np.concatenate(T.mat2pose(pose))
 
 
-def first_frame_as_eval_env(environment_state: np.ndarray, eef_pos: np.ndarray, eef_quat: np.ndarray,
-                            task: str) -> tuple[np.ndarray, bool]:
+def first_frame_as_eval_env(environment_state: np.ndarray, object_pose: np.ndarray | None, eef_pos: np.ndarray,
+                            eef_quat: np.ndarray, task: str) -> tuple[np.ndarray, bool]:
     """``environment_state`` (RoboSuite 1.5 layout) with frame 0's cache-computed dims
-    (``ROBOSUITE_CACHED_OBJECT_DIMS``) set to what the eval env emits after reset, the object's frame-0 pose in the
-    frame-0 gripper frame, and whether anything changed. robomimic's ``dataset_states_to_obs`` fills them from the
-    observation cache of the random state it reset to before the demo's first state."""
+    (``ROBOSUITE_CACHED_OBJECT_DIMS``) set to what the eval env emits after reset, the object's frame-0 pose
+    (``object_pose``, (T, 7) [pos, quat]) in the frame-0 gripper frame, and whether anything changed. robomimic's
+    ``dataset_states_to_obs`` fills them from the observation cache of the random state it reset to before the
+    demo's first state."""
     dims = ROBOSUITE_CACHED_OBJECT_DIMS.get(task)
-    if dims is None or not len(environment_state):
+    if dims is None or object_pose is None or not len(environment_state):
         return environment_state, False
-    pose = environment_state[0, dims.stop:dims.stop + 7]  # the object's pos and quat follow the relative pose
-    first = object_in_gripper(pose[:3], pose[3:], eef_pos[0], eef_quat[0]).astype(environment_state.dtype)
+    first = object_in_gripper(object_pose[0, :3], object_pose[0, 3:], eef_pos[0], eef_quat[0])
+    first = first.astype(environment_state.dtype)
     if np.allclose(environment_state[0, dims], first, atol=1e-6):
         return environment_state, False
     out = environment_state.copy()
@@ -262,7 +269,8 @@ def convert(path: str | Path, *, repo_id: str, root: str | Path, filter_key: str
             for demo in rf.demos:
                 arrays = read_demo(f, rf, demo)
                 arrays["environment_state"], fixed = first_frame_as_eval_env(
-                    arrays["environment_state"], arrays["robot0_eef_pos"], arrays["robot0_eef_quat"], rf.task)
+                    arrays["environment_state"], arrays["object_pose"], arrays["robot0_eef_pos"],
+                    arrays["robot0_eef_quat"], rf.task)
                 if fixed:
                     first_frames_fixed.append(demo)
                 yield episode_from_demo(arrays, reward_scale=rf.reward_scale,
