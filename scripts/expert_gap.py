@@ -118,9 +118,8 @@ def _vector(v: np.ndarray) -> str:
 
 def _bias_rms(gap: np.ndarray) -> str:
     """Per action dimension: mean (signed) and RMS of (steps, A) gaps."""
-    bias = " ".join(f"{v:+.2f}" for v in gap.mean(0))
     rms = " ".join(f"{v: .2f}" for v in np.sqrt((gap ** 2).mean(0)))
-    return f"bias [{bias}]  rms [{rms}]"
+    return f"bias {_vector(gap.mean(0))}  rms [{rms}]"
 
 
 def main() -> None:

@@ -150,7 +150,8 @@ def read_robomimic_file(path: str | Path, filter_key: str | None = None) -> Robo
 
 def read_demo(f, rf: RobomimicFile, demo: str) -> dict[str, np.ndarray]:
     """The checked arrays of one demo: ``state``, ``environment_state``, ``actions``, ``rewards``, ``dones`` (and the
-    gripper pose, ``robot0_eef_pos`` / ``_quat``, and ``object_pose``, the pose of PickPlaceCan's can, else None)."""
+    gripper pose, ``robot0_eef_pos`` / ``_quat``, and ``object_pose``, the can's pose in a RoboSuite 1.5 PickPlaceCan
+    file, else None)."""
     path = rf.path
     grp = rc.hdf5_group(f["data"], demo, file=path, episode=demo)
     obs = rc.hdf5_group(grp, "obs", file=path, episode=demo)
@@ -169,10 +170,11 @@ def read_demo(f, rf: RobomimicFile, demo: str) -> dict[str, np.ndarray]:
         raise DataError(f"ragged demo: per-key lengths {lengths}", file=path, key=f"data/{demo}", episode=demo)
     if len(actions) == 0:
         raise DataError("empty demo (0 frames)", file=path, key=f"data/{demo}/actions", episode=demo)
-    object_pose = None  # [pos, quat] of the object whose cached relative pose starts object-state (PickPlaceCan)
+    # [pos, quat] of the object whose cached relative pose starts a 1.5 object-state (PickPlaceCan), for frame 0;
+    # a converted < 1.5 object-state has its frame 0 right already
+    object_pose = None
     if rf.task == "PickPlaceCan" and rf.env_version < OBJECT_LAYOUT_SINCE:
         environment_state = can_object_state_as_robosuite15(arrays)
-        object_pose = np.asarray(arrays[ROBOMIMIC_OBJECT_KEY][:, 0:7], dtype=np.float64)
     else:
         environment_state = robosuite_environment_state(arrays)
         if rf.task in ROBOSUITE_CACHED_OBJECT_DIMS:
@@ -200,7 +202,7 @@ def can_object_state_as_robosuite15(arrays: dict[str, np.ndarray]) -> np.ndarray
     obj = np.asarray(arrays[ROBOMIMIC_OBJECT_KEY], dtype=np.float64)
     can_pos, can_quat = obj[:, 0:3], obj[:, 3:7]
     rel = np.stack([object_in_gripper(can_pos[max(t - 1, 0)], can_quat[max(t - 1, 0)], arrays["robot0_eef_pos"][t],
-                                      arrays["robot0_eef_quat"][t]) for t in range(len(obj))]).reshape(len(obj), 7)
+                                      arrays["robot0_eef_quat"][t]) for t in range(len(obj))])
     return np.concatenate([rel, can_pos, can_quat], axis=1).astype(np.float32)
 
 
