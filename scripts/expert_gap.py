@@ -17,9 +17,10 @@ GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``) before t
 prints every K-th step (phase, distance, policy and expert actions).
 
 ``data``: frames with the gripper within 3 cm of the object horizontally, binned by its height above the
-object; per bin and by whether the episode succeeded, the number of frames and the mean z and gripper
-actions. The object position is the first 3 entries of ``observation.environment_state`` (Lift's cube,
-PickPlaceCan's can, ``lerobot_gralp.data.layout``).
+object; per bin and by whether the episode succeeded, the number of frames, the mean z and gripper
+actions, the share of frames that close the gripper (action > 0) and the share that hold the arm still
+with the gripper open (all six arm actions exactly 0: a ``--varied`` pause). The object position is the first
+3 entries of ``observation.environment_state`` (Lift's cube, PickPlaceCan's can, ``lerobot_gralp.data.layout``).
 """
 
 from __future__ import annotations
@@ -99,13 +100,17 @@ def data_profile(args) -> None:
     aligned = np.linalg.norm(state[:, :2] - env_state[:, :2], axis=1) < 0.03
     print(f"{len(action)} frames, {len(succeeded)} episodes, {succeeded.sum()} successful; frames with the "
           f"gripper within 3 cm of the object horizontally:")
-    print(f"{'height above object':>22} | {'episode':>9} | {'frames':>6} | {'mean a_z':>8} | {'mean gripper':>12}")
+    still = np.all(action[:, :6] == 0, axis=1)  # a pause: the arm's action exactly zero
+    print(f"{'height above object':>22} | {'episode':>9} | {'frames':>6} | {'mean a_z':>8} | {'mean gripper':>12} | "
+          f"{'closing':>7} | {'still, open':>11}")
     for lo, hi in zip(HEIGHT_BINS[:-1], HEIGHT_BINS[1:], strict=True):
         for outcome in (False, True):
             mask = aligned & (height >= lo) & (height < hi) & (frame_succeeded == outcome)
             if mask.any():
+                closing, still_open = (action[mask, 6] > 0).mean(), (still[mask] & (action[mask, 6] < 0)).mean()
                 print(f"{f'[{lo:+.2f}, {hi:+.2f}) m':>22} | {'success' if outcome else 'failure':>9} | "
-                      f"{mask.sum():>6} | {action[mask, 2].mean():>+8.3f} | {action[mask, 6].mean():>+12.2f}")
+                      f"{mask.sum():>6} | {action[mask, 2].mean():>+8.3f} | {action[mask, 6].mean():>+12.2f} | "
+                      f"{closing:>7.0%} | {still_open:>11.0%}")
 
 
 def _object_name(task: str) -> str:

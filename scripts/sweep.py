@@ -41,7 +41,9 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import shlex
 import subprocess
+import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -408,8 +410,9 @@ def main() -> None:
             new = run_variant(name, {**base, **json.loads(spec)}, seed, args, meta, cache, split)
             rows.extend(new)
             if path is not None:
-                record = {"command": "scripts/sweep.py", "repo_id": args.repo_id, "task": args.task,
-                          "base": base, "git": git_commit(), "rows": new}
+                record = {"command": "scripts/sweep.py " + shlex.join(sys.argv[1:]), "repo_id": args.repo_id,
+                          "root": args.root, "frames": meta.total_frames, "episodes": meta.total_episodes,
+                          "task": args.task, "base": base, "git": git_commit(), "rows": new}
                 tmp = path.with_suffix(".tmp")
                 tmp.write_text(json.dumps(record, indent=1))
                 tmp.rename(path)
