@@ -2,10 +2,13 @@
 """docs/results.png: test success per method and benchmark dataset, mean +- std over training seeds with each
 seed's value as a point, from the records ``scripts/benchmark_tasks.py`` and ``scripts/bc_baseline.py`` write.
 
-    python scripts/results_figure.py                     # results/bench_* -> docs/results.png
-    python scripts/results_figure.py --out /tmp/r.png results/bench_lift-clean
+    python scripts/results_figure.py                     # results/bench_* (+ IN_PROCESS) -> docs/results.png
+    python scripts/results_figure.py --out /tmp/r.png results/bench_lift-clean --in-process
 
-Prints the numbers it plots (one line per dataset and method).
+GRALP's in-process test runs at the defaults (``scripts/sweep.py --results``; ``--in-process`` folders, by
+default ``IN_PROCESS``: the datasets whose GRALP has not run through ``lerobot-train`` yet) are plotted as
+the method ``gralp in-process``, their dataset named by the record's repo id. Prints the numbers it plots
+(one line per dataset and method).
 """
 
 from __future__ import annotations
@@ -17,7 +20,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-METHOD_ORDER = ("gralp", "act", "diffusion", "bc")
+METHOD_ORDER = ("gralp", "gralp in-process", "act", "diffusion", "bc")
+#: scripts/sweep.py test records of GRALP at the defaults (docs/RESULTS.md, "PickPlaceCan and the varied demos")
+IN_PROCESS = ("test_can_frame0", "test_lift_varied", "test_can_varied")
 
 
 def load(folders: list[Path]) -> dict[str, dict[str, list[float]]]:
@@ -26,18 +31,25 @@ def load(folders: list[Path]) -> dict[str, dict[str, list[float]]]:
     for folder in folders:
         for path in sorted(folder.glob("*.json")):
             record = json.loads(path.read_text())
+            in_process = "data" not in record  # a scripts/sweep.py record
+            dataset = record["repo_id"].split("/")[-1] if in_process else record["data"]
             for row in record["rows"]:
                 if row.get("eval_split") == "test":
-                    out.setdefault(record["data"], {}).setdefault(row["variant"], []).append(100 * row["success"])
+                    method = "gralp in-process" if in_process else row["variant"]
+                    out.setdefault(dataset, {}).setdefault(method, []).append(100 * row["success"])
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folders", nargs="*", type=Path)
+    parser.add_argument("--in-process", nargs="*", type=Path, metavar="FOLDER",
+                        default=[REPO / "results" / name for name in IN_PROCESS],
+                        help="scripts/sweep.py test records of GRALP (no value: none)")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results.png")
     args = parser.parse_args()
     folders = args.folders or sorted((REPO / "results").glob("bench_*"))
+    folders += [f for f in args.in_process if f.is_dir()]
     data = load(folders)
     if not data:
         raise SystemExit(f"no test records in {[str(f) for f in folders]}")
@@ -49,28 +61,34 @@ def main() -> None:
     datasets = sorted(data)
     methods = [m for m in METHOD_ORDER if any(m in data[d] for d in datasets)]
     methods += sorted({m for d in datasets for m in data[d]} - set(methods))
-    width = 0.8 / len(methods)
-    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(datasets) * len(methods) / 3, 3.6))
+    colors = plt.get_cmap("tab20")
+    n_bars = sum(len(data[d]) for d in datasets)
+    fig, ax = plt.subplots(figsize=(2.5 + 0.42 * n_bars + 0.4 * len(datasets), 4.2))
     rng = np.random.default_rng(0)  # horizontal jitter of the per-seed points
     labelled: set[str] = set()  # one legend entry per method
-    for j, method in enumerate(methods):
-        for i, dataset in enumerate(datasets):
-            values = data[dataset].get(method)
-            if not values:
-                continue
-            x = i + (j - (len(methods) - 1) / 2) * width
-            ax.bar(x, np.mean(values), width * 0.9, yerr=np.std(values) if len(values) > 1 else None, capsize=3,
-                   color=f"C{j}", alpha=0.6, label=None if method in labelled else method)
+    x, ticks = 0.0, []
+    for dataset in datasets:  # each dataset's methods side by side, in the order of `methods`
+        present = [m for m in methods if data[dataset].get(m)]
+        ticks.append(x + (len(present) - 1) / 2)
+        for method in present:
+            values = data[dataset][method]
+            ax.bar(x, np.mean(values), 0.85, yerr=np.std(values) if len(values) > 1 else None, capsize=3,
+                   color=colors(methods.index(method) % 20), label=None if method in labelled else method)
             labelled.add(method)
-            ax.scatter(x + rng.uniform(-width / 5, width / 5, len(values)), values, s=12, color="k", zorder=3)
+            ax.scatter(x + rng.uniform(-0.17, 0.17, len(values)), values, s=12, color="k", zorder=3)
             print(f"{dataset:22s} {method:10s} {np.mean(values):5.1f} +- {np.std(values):4.1f} "
                   f"({', '.join(f'{v:.0f}' for v in values)})")
-    ax.set_xticks(range(len(datasets)), datasets)
+            x += 1
+        x += 0.8  # a gap between datasets
+    ax.set_xticks(ticks, datasets, rotation=20, ha="right", fontsize=8)
     ax.set_ylabel("test success (%)")
     ax.set_ylim(0, 118)
     ax.set_yticks(range(0, 101, 20))
-    ax.set_title("RoboSuite benchmark: mean +- std over training seeds, points = seeds")
-    ax.legend(loc="upper right", fontsize=8, ncols=len(methods))
+    ax.set_title("Benchmark (RoboSuite, PointMaze): test success, mean +- std over training seeds, points = seeds")
+    handles, labels = ax.get_legend_handles_labels()
+    order = sorted(range(len(labels)), key=lambda k: methods.index(labels[k]))
+    ax.legend([handles[k] for k in order], [labels[k] for k in order], loc="upper left", bbox_to_anchor=(1.0, 1.0),
+              fontsize=7)
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=120)
