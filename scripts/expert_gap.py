@@ -3,7 +3,7 @@
 
     # roll a saved policy out and compare each action with the clean expert's action at the same state
     python scripts/expert_gap.py policy CKPT --task Lift --episodes 3 [--acting '{"use_cem": false}']
-    # the dataset side: mean vertical action by height above the object, split by episode outcome
+    # the dataset side: mean vertical and gripper actions, closing and still shares by height above the object
     python scripts/expert_gap.py data --repo-id local/lift-noisy --root runs/noisy/lift-noisy
 
 ``policy``: CKPT is a folder with the policy and its processors (``lerobot-train``'s
@@ -19,7 +19,7 @@ prints every K-th step (phase, distance, policy and expert actions).
 ``data``: frames with the gripper within 3 cm of the object horizontally, binned by its height above the
 object; per bin and by whether the episode succeeded, the number of frames, the mean z and gripper
 actions, the share of frames that close the gripper (action > 0) and the share that hold the arm still
-with the gripper open (all six arm actions exactly 0: a ``--varied`` pause). The object position is the first
+with the gripper open (all six arm actions exactly 0: a noise-free ``--varied`` pause). The object position is the first
 3 entries of ``observation.environment_state`` (Lift's cube, PickPlaceCan's can, ``lerobot_gralp.data.layout``).
 """
 

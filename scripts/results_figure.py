@@ -5,24 +5,29 @@ seed's value as a point, from the records ``scripts/benchmark_tasks.py`` and ``s
     python scripts/results_figure.py                     # results/bench_* (+ IN_PROCESS) -> docs/results.png
     python scripts/results_figure.py --out /tmp/r.png results/bench_lift-clean --in-process
 
-GRALP's in-process test runs at the defaults (``scripts/sweep.py --results``; ``--in-process`` folders, by
-default ``IN_PROCESS``: the datasets whose GRALP has not run through ``lerobot-train`` yet) are plotted as
-the method ``gralp in-process``, their dataset named by the record's repo id. Prints the numbers it plots
-(one line per dataset and method).
+GRALP's in-process test runs (``scripts/sweep.py --results`` records; the ``--in-process`` folders, by default
+``IN_PROCESS`` when no folder is named) are plotted as the method ``gralp in-process`` (variant ``defaults``;
+another variant as ``gralp in-process (<variant>)``), their dataset named by the record's repo id. Records
+without rows (figure and diagnosis records) are skipped. Prints the numbers it plots (one line per dataset
+and method).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 METHOD_ORDER = ("gralp", "gralp in-process", "act", "diffusion", "bc")
-#: scripts/sweep.py test records of GRALP at the defaults (docs/RESULTS.md, "PickPlaceCan and the varied demos")
+#: scripts/sweep.py test records of GRALP at the defaults on the datasets where it has no lerobot-train row yet
+#: (docs/RESULTS.md, "PickPlaceCan and the varied demos")
 IN_PROCESS = ("test_can_frame0", "test_lift_varied", "test_can_varied")
+#: one colour per method: GRALP's rows in blues, the baselines in other hues (tab10, then tab20's light shades)
+COLORS = {"gralp": "C0", "gralp in-process": "#9ecae1", "act": "C1", "diffusion": "C2", "bc": "C3"}
 
 
 def load(folders: list[Path]) -> dict[str, dict[str, list[float]]]:
@@ -31,11 +36,15 @@ def load(folders: list[Path]) -> dict[str, dict[str, list[float]]]:
     for folder in folders:
         for path in sorted(folder.glob("*.json")):
             record = json.loads(path.read_text())
+            if "rows" not in record:
+                continue
             in_process = "data" not in record  # a scripts/sweep.py record
             dataset = record["repo_id"].split("/")[-1] if in_process else record["data"]
             for row in record["rows"]:
                 if row.get("eval_split") == "test":
-                    method = "gralp in-process" if in_process else row["variant"]
+                    method = row["variant"]
+                    if in_process:
+                        method = "gralp in-process" + ("" if method == "defaults" else f" ({method})")
                     out.setdefault(dataset, {}).setdefault(method, []).append(100 * row["success"])
     return out
 
@@ -48,8 +57,10 @@ def main() -> None:
                         help="scripts/sweep.py test records of GRALP (no value: none)")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results.png")
     args = parser.parse_args()
-    folders = args.folders or sorted((REPO / "results").glob("bench_*"))
-    folders += [f for f in args.in_process if f.is_dir()]
+    if args.folders:
+        folders = args.folders + (args.in_process if "--in-process" in sys.argv else [])
+    else:
+        folders = sorted((REPO / "results").glob("bench_*")) + [f for f in args.in_process if f.is_dir()]
     data = load(folders)
     if not data:
         raise SystemExit(f"no test records in {[str(f) for f in folders]}")
@@ -61,7 +72,9 @@ def main() -> None:
     datasets = sorted(data)
     methods = [m for m in METHOD_ORDER if any(m in data[d] for d in datasets)]
     methods += sorted({m for d in datasets for m in data[d]} - set(methods))
-    colors = plt.get_cmap("tab20")
+    palette = [f"C{k}" for k in range(4, 10)] + [plt.get_cmap("tab20")(k) for k in range(3, 20, 2)]
+    others = [m for m in methods if m not in COLORS]
+    color = {**COLORS, **{m: palette[k % len(palette)] for k, m in enumerate(others)}}
     n_bars = sum(len(data[d]) for d in datasets)
     fig, ax = plt.subplots(figsize=(2.5 + 0.42 * n_bars + 0.4 * len(datasets), 4.2))
     rng = np.random.default_rng(0)  # horizontal jitter of the per-seed points
@@ -73,10 +86,10 @@ def main() -> None:
         for method in present:
             values = data[dataset][method]
             ax.bar(x, np.mean(values), 0.85, yerr=np.std(values) if len(values) > 1 else None, capsize=3,
-                   color=colors(methods.index(method) % 20), label=None if method in labelled else method)
+                   color=color[method], label=None if method in labelled else method)
             labelled.add(method)
             ax.scatter(x + rng.uniform(-0.17, 0.17, len(values)), values, s=12, color="k", zorder=3)
-            print(f"{dataset:22s} {method:10s} {np.mean(values):5.1f} +- {np.std(values):4.1f} "
+            print(f"{dataset:24s} {method:18s} {np.mean(values):5.1f} +- {np.std(values):4.1f} "
                   f"({', '.join(f'{v:.0f}' for v in values)})")
             x += 1
         x += 0.8  # a gap between datasets

@@ -27,8 +27,10 @@ the same CDAE weights, data-order state and noise seed (a variant with the criti
 the first is then bitwise the model a run from scratch would give).
 
 With ``--results DIR`` each finished (variant, seed) run is written at once to ``DIR/<variant>__seed<k>.json``
-(its config overrides, the health report, the success rate, timings, thread count, git commit), and a later
-run of the same command skips the runs whose file exists, so an interrupted sweep continues. The table at
+(its config overrides, the health report, the success rate, timings, thread count, git commit; the command
+line that wrote it, ``--root`` as given and the whole dataset's frame and episode counts, held-out episodes
+included), and a later run of the same command skips the runs whose file exists, so an interrupted sweep
+continues (its new files then carry the resuming command line). The table at
 the end shows every run and, for variants with several seeds, mean +- std over seeds.
 
 Runs are bitwise reproducible for a given torch thread count (``OMP_NUM_THREADS``; each row records
@@ -411,7 +413,8 @@ def main() -> None:
             rows.extend(new)
             if path is not None:
                 record = {"command": "scripts/sweep.py " + shlex.join(sys.argv[1:]), "repo_id": args.repo_id,
-                          "root": args.root, "frames": meta.total_frames, "episodes": meta.total_episodes,
+                          "root": args.root, "dataset_frames": meta.total_frames,
+                          "dataset_episodes": meta.total_episodes,
                           "task": args.task, "base": base, "git": git_commit(), "rows": new}
                 tmp = path.with_suffix(".tmp")
                 tmp.write_text(json.dumps(record, indent=1))
