@@ -159,3 +159,22 @@ def test_gralp_uncapped_reruns_the_settings_of_records_made_before_the_defaults_
     assert (new.zforce_max_norm, new.decode_starts, new.n_action_steps) == (2.0, 32, 4)
     floor0 = parsed("gralp_floor0")
     assert (floor0.zforce_max_norm, floor0.decode_starts, floor0.state_std_floor) == (None, 1, 0.0)
+
+
+def test_results_figure_reads_bench_and_in_process_records_by_dataset_and_method(tmp_path):
+    import results_figure
+
+    bench_dir, sweep_dir = tmp_path / "bench_can-clean", tmp_path / "test_can"
+    bench_dir.mkdir()
+    sweep_dir.mkdir()
+    rows = [{"variant": "bc_raw", "seed": 0, "eval_split": "test", "success": 0.92},
+            {"variant": "bc_raw", "seed": 0, "eval_split": "validation", "success": 0.5}]  # validation: not plotted
+    (bench_dir / "bc_raw__seed0.json").write_text(json.dumps({"data": "can-clean", "rows": rows}))
+    for seed, success in ((0, 0.96), (1, 0.90)):
+        rows = [{"variant": "defaults", "seed": seed, "eval_split": "test", "success": success},
+                {"variant": "defaults+n8", "seed": seed, "eval_split": "test", "success": 0.5}]
+        (sweep_dir / f"defaults__seed{seed}.json").write_text(json.dumps({"repo_id": "local/can-clean", "rows": rows}))
+    (sweep_dir / "figure.json").write_text(json.dumps({"policy": "gralp"}))  # a record without rows is skipped
+    assert results_figure.load([bench_dir, sweep_dir]) == {
+        "can-clean": {"bc_raw": [92.0], "gralp in-process": [96.0, 90.0],
+                      "gralp in-process (defaults+n8)": [50.0, 50.0]}}
