@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -53,14 +52,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folders", nargs="*", type=Path)
     parser.add_argument("--in-process", nargs="*", type=Path, metavar="FOLDER",
-                        default=[REPO / "results" / name for name in IN_PROCESS],
-                        help="scripts/sweep.py test records of GRALP (no value: none)")
+                        help="scripts/sweep.py test records of GRALP (default: IN_PROCESS when no folder is named; "
+                             "no value: none)")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results.png")
     args = parser.parse_args()
     if args.folders:
-        folders = args.folders + (args.in_process if "--in-process" in sys.argv else [])
+        folders = args.folders + (args.in_process or [])
     else:
-        folders = sorted((REPO / "results").glob("bench_*")) + [f for f in args.in_process if f.is_dir()]
+        in_process = args.in_process if args.in_process is not None else [REPO / "results" / n for n in IN_PROCESS]
+        folders = sorted((REPO / "results").glob("bench_*")) + [f for f in in_process if f.is_dir()]
     data = load(folders)
     if not data:
         raise SystemExit(f"no test records in {[str(f) for f in folders]}")
