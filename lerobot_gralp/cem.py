@@ -53,3 +53,47 @@ def cem_refine(
         mean = elites.mean(dim=1)
         std = elites.std(dim=1, unbiased=False).clamp(min=min_std) if n_elites > 1 else std.clamp(min=min_std)
     return best_z, best_score
+
+
+@torch.no_grad()
+def mixture_cem_refine(
+    score: Callable[[Tensor], Tensor],
+    weights: Tensor,
+    means: Tensor,
+    stds: Tensor,
+    iterations: int,
+    population: int,
+    elite_fraction: float,
+    min_std: float,
+    min_weight: float,
+) -> tuple[Tensor, Tensor]:
+    """CEM inside every component of a Gaussian mixture at once; the best latent over the components.
+
+    One CEM over the whole mixture would refit a single Gaussian to elites drawn from several modes and put
+    its mean between them; here each component keeps its own Gaussian (its own ``population`` per round, all
+    B x K scored in one call), and the components are compared by their best scores. Components whose
+    mixing weight is below ``min_weight`` are not chosen (the AWR fit leaves such components where no data
+    pulled them, i.e. off the data's support, where the critic is untrained), except that the heaviest
+    component always takes part. With one component this is :func:`cem_refine`, draw for draw.
+
+    Args:
+        score: maps candidates (B, N, D) to scores (B, N); higher is better.
+        weights: (B, K) mixing weights; means, stds: (B, K, D) the components.
+        min_weight: the smallest mixing weight a chosen component may have.
+        iterations, population, elite_fraction, min_std: as :func:`cem_refine`, per component.
+
+    Returns:
+        (best latent (B, D), its score (B,)).
+    """
+    b, k, d = means.shape
+
+    def score_components(candidates: Tensor) -> Tensor:  # (B * K, N, D) -> (B * K, N), one critic call
+        n = candidates.shape[1]
+        return score(candidates.reshape(b, k * n, d)).reshape(b * k, n)
+
+    z, best = cem_refine(score_components, means.reshape(b * k, d), stds.reshape(b * k, d), iterations,
+                         population, elite_fraction, min_std)
+    z, best = z.view(b, k, d), best.view(b, k)
+    eligible = (weights >= min_weight) | (weights == weights.max(dim=1, keepdim=True).values)
+    choice = best.masked_fill(~eligible, float("-inf")).argmax(dim=1)
+    return z[torch.arange(b, device=z.device), choice], best.gather(1, choice[:, None]).squeeze(1)

@@ -29,14 +29,15 @@ def default_action_steps(horizon: int) -> int:
 
 #: Fields that change only how a trained policy acts, not its weights (``GralpPolicy.set_acting``).
 ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std",
-                           "decode_starts", "traced_acting", "n_action_steps"})
+                           "planner_min_component_weight", "decode_starts", "traced_acting", "n_action_steps"})
 
 #: Fields that stage 1 never reads (critics, planner, CEM, their schedule): models that differ only in these
 #: can share one trained CDAE (``scripts/sweep.py`` does).
 STAGE2_FIELDS = ACTING_FIELDS | frozenset({
     "critic_hidden_dim", "critic_layers", "discount", "expectile", "value_target", "cql_alpha", "cql_estimator",
     "cql_temperature", "cql_num_samples", "cql_noise_std", "target_update_tau", "reward_scale", "episode_end",
-    "reward_from", "planner_layers", "planner_heads", "planner_dim", "planner_dropout", "use_rtg", "awr_temperature",
+    "reward_from", "planner_layers", "planner_heads", "planner_dim", "planner_dropout", "planner_components",
+    "use_rtg", "awr_temperature",
     "awr_weight_clip", "planner_kl_weight", "use_cql", "stage2_steps", "critic_lr", "planner_lr",
 })
 
@@ -189,6 +190,11 @@ class GralpConfig(PreTrainedConfig):
             the previous ``planner_context - 1`` chunk-boundary states with the skills executed between
             them. The dataset window therefore spans ``(planner_context - 1) * H`` frames of history.
         planner_dropout: dropout inside the Transformer.
+        planner_components: number of Gaussians in the planner's output. 1 (default) is the paper's Gaussian;
+            K > 1 a mixture of K (:mod:`lerobot_gralp.planner`) for data with several distinct skills at a state,
+            where one Gaussian's mean falls between them: CEM then runs inside each component and keeps the
+            best (:func:`lerobot_gralp.cem.mixture_cem_refine`), and the planner's KL terms use the mixture's
+            closed-form upper bound.
         use_rtg: add a return-to-go token input. At training time it is the chunk's H-step target y
             (Eq. 8), at acting time the critic's V(s) (an upper expectile of the returns the data reaches
             from s), so the planner is asked for better-than-average skills.
@@ -207,6 +213,8 @@ class GralpConfig(PreTrainedConfig):
         cem_elite_fraction: fraction of the population refitted as the next Gaussian. Authors' code: 0.2;
             ours: 0.1.
         cem_min_std: floor of the CEM standard deviation.
+        planner_min_component_weight: with ``planner_components`` > 1, the smallest mixing weight of a component
+            CEM may choose (the heaviest one always may): unused components sit where no data pulled them.
         n_action_steps: actions executed from each decoded chunk before the next chunk boundary (LeRobot's
             name, as in ACT and diffusion). A value below H replans every ``n_action_steps`` steps with the H-step
             skill still scored and decoded whole (receding horizon); it must divide H, so that the planner's
@@ -306,6 +314,7 @@ class GralpConfig(PreTrainedConfig):
     planner_dim: int = 128
     planner_context: int = 4
     planner_dropout: float = 0.1
+    planner_components: int = 1
     use_rtg: bool = False
     awr_temperature: float = 0.3
     awr_weight_clip: float = 100.0
@@ -317,6 +326,7 @@ class GralpConfig(PreTrainedConfig):
     cem_population: int = 64
     cem_elite_fraction: float = 0.1
     cem_min_std: float = 0.05
+    planner_min_component_weight: float = 0.05
     n_action_steps: int | None = None
     traced_acting: bool = True
 
@@ -339,8 +349,8 @@ class GralpConfig(PreTrainedConfig):
             "horizon", "latent_dim", "encoder_layers", "encoder_hidden_dim", "prior_hidden_dim",
             "prior_layers", "decoder_hidden_dim", "decoder_blocks", "film_embed_dim", "num_train_timesteps",
             "num_inference_steps", "decode_starts", "critic_hidden_dim", "critic_layers", "cql_num_samples",
-            "planner_layers", "planner_heads", "planner_dim", "planner_context", "cem_iterations", "cem_population",
-            "spatial_softmax_num_keypoints", "vision_feature_dim",
+            "planner_layers", "planner_heads", "planner_dim", "planner_context", "planner_components",
+            "cem_iterations", "cem_population", "spatial_softmax_num_keypoints", "vision_feature_dim",
         ]
         for name in positive_ints:
             value = getattr(self, name)
@@ -361,6 +371,8 @@ class GralpConfig(PreTrainedConfig):
             _check(0.0 < value < 1.0, name, "in (0, 1)", value)
         _check(0.0 < self.target_update_tau <= 1.0, "target_update_tau", "in (0, 1]", self.target_update_tau)
         _check(0.0 < self.cem_elite_fraction <= 1.0, "cem_elite_fraction", "in (0, 1]", self.cem_elite_fraction)
+        _check(0.0 <= self.planner_min_component_weight < 1.0, "planner_min_component_weight", "in [0, 1)",
+               self.planner_min_component_weight)
         for name in ("state_std_floor", "zforce_weight", "beta_kl", "cql_alpha", "cql_noise_std", "planner_kl_weight",
                      "cem_min_std", "grad_clip_norm"):
             value = getattr(self, name)

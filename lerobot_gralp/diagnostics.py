@@ -26,8 +26,9 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from .cem import cem_refine
+from .cem import mixture_cem_refine
 from .modeling_gralp import GralpPolicy
+from .planner import plan_components
 from .protocol import split_episodes
 
 
@@ -118,8 +119,8 @@ def chunk_values(policy: GralpPolicy, batch: dict[str, Tensor], generator: torch
 
     ``q_data``: min(Q1, Q2)(s, z_D) on the posterior latent of the chunk; ``informative``: the TD term trains
     this segment (False e.g. for a time-out's last frame); ``q_offsupport``: min Q at a sample of the planner's
-    Gaussian widened to ``offsupport_sigma`` times its std (where CEM searches, farther out than the
-    planner's own samples); ``q_planner_mean``: min Q at the planner mean; ``q_cem``: min Q of the latent CEM
+    Gaussian (a mixture planner's heaviest component) widened to ``offsupport_sigma`` times its std (where CEM
+    searches, farther out than the planner's own samples); ``q_planner_mean``: min Q at that Gaussian's mean; ``q_cem``: min Q of the latent CEM
     picks (as at acting time); ``v``: V(s); ``mse_posterior`` / ``mse_shuffled``: decode error of the chunk
     from its posterior latent and from another chunk's, per valid step; ``valid_steps``.
     """
@@ -128,8 +129,11 @@ def chunk_values(policy: GralpPolicy, batch: dict[str, Tensor], generator: torch
     z = policy.encode_window(w)
     y, informative = policy.h_step_targets(w, batch)
     s, z_data = w.boundary[:, -2], z[:, -1]
-    plan = policy.plan_over_window(w, z, rtg=y if c.use_rtg else None)
-    mean, std = plan.mean[:, -1], plan.stddev[:, -1]
+    weights, means, stds = (x[:, -1] for x in plan_components(policy.plan_over_window(w, z, rtg=y if c.use_rtg
+                                                                                      else None)))
+    heaviest = weights.argmax(dim=1)
+    rows = torch.arange(len(weights), device=weights.device)
+    mean, std = means[rows, heaviest], stds[rows, heaviest]  # the planner's Gaussian (its heaviest component)
     q = policy.critic.q_min
     eps = torch.randn(mean.shape, generator=generator).to(mean.device)
     z_off = mean + offsupport_sigma * std * eps
@@ -139,8 +143,8 @@ def chunk_values(policy: GralpPolicy, batch: dict[str, Tensor], generator: torch
 
     with torch.random.fork_rng():
         torch.manual_seed(int(torch.randint(0, 2**31 - 1, (), generator=generator)))
-        _, q_cem = cem_refine(score, mean, std, c.cem_iterations, c.cem_population, c.cem_elite_fraction,
-                              c.cem_min_std)
+        _, q_cem = mixture_cem_refine(score, weights, means, stds, c.cem_iterations, c.cem_population,
+                                      c.cem_elite_fraction, c.cem_min_std, c.planner_min_component_weight)
     actions, pad = w.seg_actions[:, -1], w.action_is_pad[:, -1]
     valid = (~pad).to(actions.dtype)
     perm = torch.randperm(len(s), generator=generator).to(s.device)

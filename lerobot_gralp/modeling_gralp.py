@@ -44,7 +44,6 @@ import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, DONE, OBS_STATE, REWARD, SUCCESS, TRUNCATED
 from torch import Tensor, nn
-from torch.distributions import Independent
 
 from .cdae import CDAE, diffusion_loss, fixed_starts, kl_loss, zforce_loss
 from .configuration_gralp import ACTING_FIELDS, GralpConfig
@@ -58,7 +57,7 @@ from .critics import (
     polyak_update,
 )
 from .nn_utils import detached
-from .planner import CausalPlanner, ProposalHead, awr_planner_loss, awr_weights, proposal_matching_loss
+from .planner import CausalPlanner, Plan, ProposalHead, awr_planner_loss, awr_weights, proposal_matching_loss
 from .traced import CriticCEM, Decode, PlannerLast, PosteriorMean, TracedCalls
 from .vision import CameraEncoder
 
@@ -118,7 +117,7 @@ class GralpPolicy(PreTrainedPolicy):
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.planner = CausalPlanner(self.state_dim, dz, config.planner_dim, config.planner_layers,
                                      config.planner_heads, config.planner_context, config.planner_dropout,
-                                     config.use_rtg, config.latent_min_std)
+                                     config.use_rtg, config.latent_min_std, config.planner_components)
         self.proposal = ProposalHead(self.state_dim, dz, config.critic_hidden_dim, config.latent_min_std)
         # Number of training forward passes so far; selects the stage and is checkpointed.
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
@@ -217,7 +216,7 @@ class GralpPolicy(PreTrainedPolicy):
         module, c = self._acting[name], self.config
         if c.traced_acting and not self.training:  # a trace holds the eval mode (no dropout) fixed
             settings = (c.cem_iterations, c.cem_population, c.cem_elite_fraction, c.cem_min_std,
-                        c.num_inference_steps)
+                        c.planner_min_component_weight, c.num_inference_steps)
             return self._traced(name, module, *inputs, settings=settings)
         return module(*inputs)
 
@@ -301,24 +300,24 @@ class GralpPolicy(PreTrainedPolicy):
         state = kwargs.get("state")  # select_action passes the planning state it has already built from ``batch``
         if state is None:
             state = self.acting_state(batch)
-        mean, std = self.plan_skill(state)
-        z = self.refine_skill(state, mean, std)
+        z = self.refine_skill(state, *self.plan_skill(state))
         self._last_z = z
         return self._act("decode", state, z)
 
-    def plan_skill(self, state: Tensor) -> tuple[Tensor, Tensor]:
-        """Push this chunk boundary onto the planner context; the planner's Gaussian (mean, std), each (B, Dz)."""
+    def plan_skill(self, state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Push this chunk boundary onto the planner context; the planner's components: weights (B, K), means
+        and stds (B, K, Dz) (K = ``planner_components``, 1 for the paper's Gaussian)."""
         c = self.config
         ctx = self._push_context(state, self._executed_skill())
         self._steps_since_plan = 0
         rtg = [ctx["rtg"]] if c.use_rtg else []
         return self._act("planner", ctx["states"], ctx["prev"], ctx["has_prev"], ctx["pad"], *rtg)
 
-    def refine_skill(self, state: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-        """CEM from the planner's Gaussian, scored by min(Q1, Q2): the skill to decode (B, Dz)."""
-        if not self.config.use_cem:  # "Critic Ignore" ablation: decode the planner mean.
-            return mean
-        return self._act("cem", state, mean, std)
+    def refine_skill(self, state: Tensor, weights: Tensor, means: Tensor, stds: Tensor) -> Tensor:
+        """CEM from the planner's components, scored by min(Q1, Q2): the skill to decode (B, Dz)."""
+        if not self.config.use_cem:  # "Critic Ignore" ablation: decode the planner mean (its heaviest component's).
+            return means[torch.arange(len(means), device=means.device), weights.argmax(dim=1)]
+        return self._act("cem", state, weights, means, stds)
 
     # ------------------------------------------------------------------------------------------
     # Stage 1: CDAE (Eq. 5-7)
@@ -419,8 +418,8 @@ class GralpPolicy(PreTrainedPolicy):
                                         w.action_is_pad.flatten(0, 1))
         return posterior.mean.view(b, length, -1)
 
-    def plan_over_window(self, w: Window, z: Tensor, rtg: Tensor | None = None) -> Independent:
-        """The planner's Gaussian over the next skill at every position of the window (batch shape (B, L)).
+    def plan_over_window(self, w: Window, z: Tensor, rtg: Tensor | None = None) -> Plan:
+        """The planner's Gaussian (or mixture) over the next skill at every position of the window (batch shape (B, L)).
 
         Token j holds the state at the start of segment j and the skill z_{j-1} executed before it (none for
         the first token and for tokens whose previous segment lies before the episode start); padded segments

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
-from torch.distributions import Independent, Normal
+from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
 
 
 class Mish(nn.Mish):
@@ -61,7 +61,17 @@ def gaussian_head(params: Tensor, min_std: float) -> Independent:
     return diag_gaussian(mean, F.softplus(raw) + min_std)
 
 
-def detached(dist: Independent) -> Independent:
+def gaussian_mixture(logits: Tensor, mean: Tensor, std: Tensor) -> MixtureSameFamily:
+    """A mixture of diagonal Gaussians: ``logits`` (..., K) mixing weights, ``mean`` / ``std`` (..., K, D)."""
+    return MixtureSameFamily(Categorical(logits=logits, validate_args=False), diag_gaussian(mean, std),
+                             validate_args=False)
+
+
+def detached(dist: Independent | MixtureSameFamily) -> Independent | MixtureSameFamily:
+    """The same distribution with its parameters cut from the graph."""
+    if isinstance(dist, MixtureSameFamily):
+        comp = dist.component_distribution
+        return gaussian_mixture(dist.mixture_distribution.logits.detach(), comp.mean.detach(), comp.stddev.detach())
     return diag_gaussian(dist.mean.detach(), dist.stddev.detach())
 
 

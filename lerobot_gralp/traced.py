@@ -31,7 +31,8 @@ import warnings
 import torch
 from torch import Tensor, nn
 
-from .cem import cem_refine
+from .cem import mixture_cem_refine
+from .planner import plan_components
 
 logger = logging.getLogger(__name__)
 
@@ -76,30 +77,32 @@ class TracedCalls:
 
 
 class PlannerLast(nn.Module):
-    """The planner's Gaussian at the last context position: (mean, std), each (B, Dz)."""
+    """The planner's components at the last context position: weights (B, K), means and stds (B, K, Dz)
+    (K = 1 for the Gaussian planner)."""
 
     def __init__(self, planner: nn.Module):
         super().__init__()
         self.planner = planner
 
     def forward(self, states: Tensor, prev: Tensor, has_prev: Tensor, pad: Tensor,
-                rtg: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        plan = self.planner(states, prev, has_prev, pad, rtg=rtg)
-        return plan.mean[:, -1], plan.stddev[:, -1]
+                rtg: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        weights, means, stds = plan_components(self.planner(states, prev, has_prev, pad, rtg=rtg))
+        return weights[:, -1], means[:, -1], stds[:, -1]
 
 
 class CriticCEM(nn.Module):
-    """CEM from the planner's Gaussian, scored by the critic's min(Q1, Q2): the best latent (B, Dz)."""
+    """CEM from the planner's components, scored by the critic's min(Q1, Q2): the best latent (B, Dz)."""
 
     def __init__(self, critic: nn.Module, config):
         super().__init__()
         self.critic = critic
         self.config = config
 
-    def forward(self, state: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    def forward(self, state: Tensor, weights: Tensor, means: Tensor, stds: Tensor) -> Tensor:
         c = self.config
-        z, _ = cem_refine(lambda candidates: self.critic.q_min_candidates(state, candidates), mean, std,
-                          c.cem_iterations, c.cem_population, c.cem_elite_fraction, c.cem_min_std)
+        z, _ = mixture_cem_refine(lambda candidates: self.critic.q_min_candidates(state, candidates), weights,
+                                  means, stds, c.cem_iterations, c.cem_population, c.cem_elite_fraction,
+                                  c.cem_min_std, c.planner_min_component_weight)
         return z
 
 

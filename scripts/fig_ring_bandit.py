@@ -146,7 +146,8 @@ def maps(policy, pre, batches, rewards: np.ndarray, grid: int, seed: int) -> tup
     zz = torch.as_tensor(np.stack(np.meshgrid(gx, gy), -1).reshape(1, -1, 2), dtype=torch.float32)
     q_map = policy.critic.q_min_candidates(state, zz).view(grid, grid)
     policy.reset()
-    mean, std = policy.plan_skill(state)
+    _, means, stds = policy.plan_skill(state)
+    mean, std = means[:, 0], stds[:, 0]  # the figure's planner is one Gaussian (planner_components=1)
     rounds = []
 
     def score(candidates):
