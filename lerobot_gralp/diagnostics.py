@@ -120,9 +120,10 @@ def chunk_values(policy: GralpPolicy, batch: dict[str, Tensor], generator: torch
     ``q_data``: min(Q1, Q2)(s, z_D) on the posterior latent of the chunk; ``informative``: the TD term trains
     this segment (False e.g. for a time-out's last frame); ``q_offsupport``: min Q at a sample of the planner's
     Gaussian (a mixture planner's heaviest component) widened to ``offsupport_sigma`` times its std (where CEM
-    searches, farther out than the planner's own samples); ``q_planner_mean``: min Q at that Gaussian's mean; ``q_cem``: min Q of the latent CEM
-    picks (as at acting time); ``v``: V(s); ``mse_posterior`` / ``mse_shuffled``: decode error of the chunk
-    from its posterior latent and from another chunk's, per valid step; ``valid_steps``.
+    searches, farther out than the planner's own samples); ``q_planner_mean``: min Q at that Gaussian's mean;
+    ``q_cem``: min Q of the latent CEM picks (as at acting time); ``v``: V(s); ``mse_posterior`` /
+    ``mse_shuffled``: decode error of the chunk from its posterior latent and from another chunk's, per valid
+    step; ``valid_steps``.
     """
     c = policy.config
     w = policy._window(batch)

@@ -56,6 +56,9 @@ TRACES_FOLLOW = "tests/test_traced.py::test_traces_follow_new_weights_and_acting
 ZFORCE_IGNORES_PADDED_STEPS = f"{METHOD}::test_zforce_ignores_padded_steps"
 ZFORCE_CAP = f"{METHOD}::test_zforce_cap_stops_the_barrier_above_max_norm"
 ZFORCE_CAP_WIRING = f"{METHOD}::test_policy_passes_zforce_max_norm_to_the_barrier"
+MIXTURE_PLANNER_BY_HAND = f"{METHOD}::test_mixture_planner_head_nll_and_kl_bound_by_hand"
+MIXTURE_CEM = f"{METHOD}::test_mixture_cem_searches_inside_each_component_and_skips_light_ones"
+MIXTURE_ACTING = f"{METHOD}::test_mixture_planner_acts_from_its_best_eligible_component"
 MAZE = "tests/test_pointmaze.py"
 DICT_OBSERVATION_RULE = f"{MAZE}::test_dict_observation_rule"
 GOAL_RADIUS = f"{MAZE}::test_goal_radius_is_half_a_cell_by_hand"
@@ -170,11 +173,31 @@ MUTATIONS = [
              (CEM_RETURNS_ITS_BEST_CANDIDATE,
               ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN)),
     Mutation("acting_ignores_cems_latent", "lerobot_gralp/traced.py",
-             "        z, _ = cem_refine(", "        z, _ = mean, cem_refine(",
+             "        z, _ = mixture_cem_refine(", "        z, _ = means[:, 0], mixture_cem_refine(",
              (ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN,)),
     Mutation("use_cem_ignored", "lerobot_gralp/modeling_gralp.py",
              "        if not self.config.use_cem:  #", "        if False:  #",
              (ACTING_DECODES_THE_CEM_LATENT_OR_THE_PLANNER_MEAN,)),
+    Mutation("mixture_kl_unweighted", "lerobot_gralp/planner.py",
+             "return (weights * kl_divergence(plan.component_distribution, other_k)).sum(dim=-1)",
+             "return kl_divergence(plan.component_distribution, other_k).mean(dim=-1)",
+             (MIXTURE_PLANNER_BY_HAND,)),
+    Mutation("mixture_head_logits_last", "lerobot_gralp/planner.py",
+             "logits, params = out.split([self.components, self.components * 2 * self.latent_dim], dim=-1)",
+             "params, logits = out.split([self.components * 2 * self.latent_dim, self.components], dim=-1)",
+             (MIXTURE_PLANNER_BY_HAND,)),
+    Mutation("mixture_cem_ignores_min_weight", "lerobot_gralp/cem.py",
+             "eligible = (weights >= min_weight) |", "eligible = (weights >= 0.0) |",
+             (MIXTURE_CEM, MIXTURE_ACTING)),
+    Mutation("mixture_cem_one_gaussian", "lerobot_gralp/cem.py",
+             "    z, best = cem_refine(score_components, means.reshape(b * k, d), stds.reshape(b * k, d), iterations,",
+             "    means, stds = (weights[..., None] * means).sum(1, keepdim=True).expand(-1, k, -1), stds\n"
+             "    z, best = cem_refine(score_components, means.reshape(b * k, d), stds.reshape(b * k, d), iterations,",
+             (MIXTURE_CEM,)),
+    Mutation("critic_ignore_decodes_the_mixture_mean", "lerobot_gralp/modeling_gralp.py",
+             "return means[torch.arange(len(means), device=means.device), weights.argmax(dim=1)]",
+             "return (weights[..., None] * means).sum(dim=1)",
+             (MIXTURE_ACTING,)),
     Mutation("cem_first_round_without_floor", "lerobot_gralp/cem.py",
              "    std = std.clamp(min=min_std)  # the planner's std", "    std = std  # the planner's std",
              (CEM_FIRST_ROUND_USES_THE_STD_FLOOR,)),

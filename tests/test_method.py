@@ -3,7 +3,8 @@
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (64 of 64 caught on
-2026-12-18; some catch errors in the data, env and camera code, in the test files named beside them).
+2026-12-18, and the five ``mixture_*`` ones with ``acting_ignores_cems_latent`` on 2026-12-22; some catch
+errors in the data, env and camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
@@ -58,6 +59,17 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``acting_ignores_cems_latent``, acting decodes the planner mean although CEM ran:
   ``test_acting_decodes_the_cem_latent_or_the_planner_mean``
 - ``use_cem_ignored``, ``use_cem=false`` still runs CEM: ``test_acting_decodes_the_cem_latent_or_the_planner_mean``
+- ``mixture_kl_unweighted``, a mixture planner's KL bound not weighted by the mixing weights:
+  ``test_mixture_planner_head_nll_and_kl_bound_by_hand``
+- ``mixture_head_logits_last``, the mixture head's mixing logits read from the end of its output:
+  ``test_mixture_planner_head_nll_and_kl_bound_by_hand``
+- ``mixture_cem_ignores_min_weight``, CEM may choose a component below ``planner_min_component_weight``:
+  ``test_mixture_cem_searches_inside_each_component_and_skips_light_ones``,
+  ``test_mixture_planner_acts_from_its_best_eligible_component``
+- ``mixture_cem_one_gaussian``, CEM over a mixture started from the mixture's mean in every component:
+  ``test_mixture_cem_searches_inside_each_component_and_skips_light_ones``
+- ``critic_ignore_decodes_the_mixture_mean``, without CEM a mixture planner decodes the mixture's mean, not its
+  heaviest component's: ``test_mixture_planner_acts_from_its_best_eligible_component``
 - ``cem_first_round_without_floor``, CEM's first round without the ``cem_min_std`` floor:
   ``test_cem_first_round_uses_the_std_floor``
 - ``ddim_ignores_z``, DDIM decoding that ignores z: ``test_decode_is_ddim_of_the_denoiser_given_s_and_z``
@@ -140,7 +152,7 @@ from torch import nn
 
 from lerobot_gralp import modeling_gralp
 from lerobot_gralp.cdae import kl_loss, zforce_loss
-from lerobot_gralp.cem import cem_refine
+from lerobot_gralp.cem import cem_refine, mixture_cem_refine
 from lerobot_gralp.critics import (
     LatentCritic,
     conservative_gap,
@@ -150,7 +162,7 @@ from lerobot_gralp.critics import (
 )
 from lerobot_gralp.modeling_gralp import GralpPolicy
 from lerobot_gralp.nn_utils import Mish, diag_gaussian
-from lerobot_gralp.planner import awr_planner_loss, awr_weights
+from lerobot_gralp.planner import awr_planner_loss, awr_weights, plan_components, plan_kl, proposal_matching_loss
 
 
 def grad_of(value_fn, *leaves):
@@ -587,6 +599,94 @@ def test_acting_decodes_the_cem_latent_or_the_planner_mean(monkeypatch, use_cem)
         assert ((decoded[0] - target) ** 2).sum(-1).max() < ((mean - target) ** 2).sum(-1).min()
     else:
         torch.testing.assert_close(decoded[0], mean, rtol=0, atol=0)
+
+
+def _fix_planner_output(policy: GralpPolicy, logits: list[float], means: list[float], stds: list[float]) -> None:
+    """Make the mixture planner output these components (the same in every latent dimension) for any input:
+    the head's last layer gets zero weights and a bias of (logits, then each component's mean and raw std)."""
+    planner, dz = policy.planner, policy.config.latent_dim
+    mean = torch.tensor(means)[:, None].expand(-1, dz)
+    raw = torch.log(torch.expm1(torch.tensor(stds) - planner.min_std))[:, None].expand(-1, dz)  # softplus^-1
+    last = planner.head[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.cat([torch.tensor(logits), torch.cat([mean, raw], dim=-1).flatten()]))
+
+
+def test_mixture_planner_head_nll_and_kl_bound_by_hand():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(planner_components=2)).eval()
+    dz = policy.config.latent_dim
+    _fix_planner_output(policy, [0.0, math.log(3.0)], [-1.0, 2.0], [1.0, 0.5])  # weights 1/4, 3/4
+    plan = policy.planner(torch.randn(1, 1, S + E), torch.zeros(1, 1, dz), torch.zeros(1, 1, dtype=torch.bool),
+                          torch.zeros(1, 1, dtype=torch.bool))
+    weights, means, stds = plan_components(plan)
+    assert weights[0, 0].tolist() == pytest.approx([0.25, 0.75])
+    assert means[0, 0, :, 0].tolist() == pytest.approx([-1.0, 2.0])
+    assert stds[0, 0, :, 0].tolist() == pytest.approx([1.0, 0.5], rel=1e-5)
+    # -log p(z = 0): log N(0; -1, 1) = -log(2 pi) / 2 - 1/2 and log N(0; 2, 1/2) = -log(2 pi) / 2 + log 2 - 8 per dim
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+    log_a, log_b = dz * (-half_log_2pi - 0.5), dz * (-half_log_2pi + math.log(2.0) - 8.0)
+    nll = -math.log(0.25 * math.exp(log_a) + 0.75 * math.exp(log_b))
+    # KL bound to N(0, 1): 1/4 KL(N(-1, 1) || N(0, 1)) + 3/4 KL(N(2, 1/2) || N(0, 1)), KL = -log s + (s^2 + m^2 - 1)/2
+    kl = dz * (0.25 * 0.5 + 0.75 * (math.log(2.0) + (0.25 + 4.0 - 1.0) / 2))
+    standard = diag_gaussian(torch.zeros(1, 1, dz), torch.ones(1, 1, dz))
+    assert plan_kl(plan, standard).item() == pytest.approx(kl, rel=1e-5)
+    loss, mean_kl = awr_planner_loss(plan, torch.zeros(1, 1, dz), torch.full((1, 1), 2.0), standard, kl_weight=0.5,
+                                     valid=torch.ones(1, 1, dtype=torch.bool))
+    assert mean_kl.item() == pytest.approx(kl, rel=1e-5)
+    assert loss.item() == pytest.approx(2.0 * nll + 0.5 * kl, rel=1e-5)
+    assert proposal_matching_loss(standard, plan, torch.ones(1, 1, dtype=torch.bool)).item() == pytest.approx(
+        kl, rel=1e-5)
+
+
+def test_mixture_cem_searches_inside_each_component_and_skips_light_ones():
+    target = torch.tensor([3.0, 3.0])
+
+    def score(c):
+        return -((c - target) ** 2).sum(-1)
+
+    weights = torch.tensor([[0.9, 0.1]])
+    means, stds = torch.tensor([[[0.0, 0.0], [3.0, 3.0]]]), torch.full((1, 2, 2), 0.3)
+    settings = dict(iterations=3, population=32, elite_fraction=0.25, min_std=0.05)
+    # The light component sits on the peak: its own CEM finds it (one Gaussian at the mixture's mean would not).
+    torch.manual_seed(0)
+    z, best = mixture_cem_refine(score, weights, means, stds, **settings, min_weight=0.05)
+    assert z[0].tolist() == pytest.approx(target.tolist()) and best.item() == pytest.approx(0.0)
+    # Below min_weight it is not chosen: the heavy component's CEM, near the origin, is.
+    torch.manual_seed(0)
+    z, best = mixture_cem_refine(score, weights, means, stds, **settings, min_weight=0.2)
+    assert best.item() < -4.0 and z[0].norm() < 2.0
+    torch.testing.assert_close(score(z[:, None])[:, 0], best)
+    # The heaviest component may always be chosen, whatever the floor.
+    torch.manual_seed(0)
+    z_floor, _ = mixture_cem_refine(score, weights, means, stds, **settings, min_weight=0.95)
+    torch.testing.assert_close(z_floor, z)
+    # One component is cem_refine, draw for draw.
+    torch.manual_seed(1)
+    expected = cem_refine(score, means[:, 0], stds[:, 0], **settings)
+    torch.manual_seed(1)
+    got = mixture_cem_refine(score, torch.ones(1, 1), means[:, :1], stds[:, :1], **settings, min_weight=0.05)
+    torch.testing.assert_close(got, expected, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("use_cem", [True, False])
+def test_mixture_planner_acts_from_its_best_eligible_component(monkeypatch, use_cem):
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(planner_components=3, use_cem=use_cem, cem_min_std=0.05,
+                                      planner_min_component_weight=0.2)).eval()
+    # weights 0.6, 0.3, 0.1 at means 0, 2, 4; the critic's peak is at the light component (below the floor)
+    _fix_planner_output(policy, [math.log(0.6), math.log(0.3), math.log(0.1)], [0.0, 2.0, 4.0], [0.1, 0.1, 0.1])
+    target = torch.full((policy.config.latent_dim,), 4.0)
+    monkeypatch.setattr(policy.critic, "q_min_candidates", lambda s, z: -((z - target) ** 2).sum(-1))
+    decoded = []
+    original = policy.cdae.decode
+    monkeypatch.setattr(policy.cdae, "decode", lambda s, z, **k: decoded.append(z) or original(s, z, **k))
+    policy.predict_action_chunk(obs(b=2))
+    if use_cem:  # the eligible component nearest the peak (mean 2), searched by its own CEM
+        assert ((decoded[0] - 2.0).abs() < 0.8).all() and (decoded[0] > 2.0).float().mean() > 0.5
+    else:  # Critic Ignore: the heaviest component's mean
+        torch.testing.assert_close(decoded[0], torch.zeros_like(decoded[0]), rtol=0, atol=1e-6)
 
 
 def test_horizon_one_plans_every_step_with_one_step_targets(monkeypatch):
