@@ -381,7 +381,12 @@ def main() -> None:
     parser.add_argument("--load", metavar="DIR", help="instead of training, load each --variant NAME from "
                                                        "DIR/NAME/seedK (saved by --save; the variant's JSON is "
                                                        "then ignored)")
+    parser.add_argument("--acting-only", action="store_true",
+                        help="with --load: evaluate only the --acting settings, not the saved models' own "
+                             "(measured already, e.g. by the run that saved them)")
     args = parser.parse_args()
+    if args.acting_only and not (args.load and args.acting):
+        parser.error("--acting-only needs --load and at least one --acting")
 
     base = json.loads(args.base)
     variants = [v.split("=", 1) for v in args.variant] or [["base", "{}"]]
@@ -391,7 +396,7 @@ def main() -> None:
         print(f"--eval-split {args.eval_split} holds no episode out: no health report (it is of held-out episodes)")
     print(f"{args.repo_id}: training on {len(split[0])} episodes, {len(split[1])} held out {split[1]}", flush=True)
     acting = [v.split("=", 1) for v in args.acting]
-    args.acting = [["", {}]] + [[name, json.loads(spec)] for name, spec in acting]
+    args.acting = ([] if args.acting_only else [["", {}]]) + [[name, json.loads(spec)] for name, spec in acting]
     for name, overrides in args.acting:
         if unknown := sorted(set(overrides) - ACTING_FIELDS):
             parser.error(f"--acting {name} sets {unknown}, not acting-time fields; use one of "
