@@ -23,29 +23,6 @@ from torch.distributions import Independent, kl_divergence
 from .nn_utils import Mish, gaussian_head, mlp
 
 
-def combine_chains(chunks: Tensor, how: str) -> Tensor:
-    """One chunk (N, H, A) from the M decoded chains of each sample (N, M, H, A).
-
-    ``"mean"``: their mean, the decoder's mean chunk given (s, z) as M grows. Where the chains spread around
-    one chunk (noisy demonstrations) it removes the spread; where they split between distinct chunks (two
-    strategies that z does not tell apart) it is a blend of them that no demonstration executed.
-    ``"mode"``: the mean of the ceil(M / 2) chains nearest (in Euclidean distance over the whole chunk) to
-    the medoid, the chain with the smallest summed distance to the others: the mean of the majority of
-    one spread, and of the largest group of a split, never a blend of distinct groups.
-    """
-    if how == "mean" or chunks.shape[1] == 1:
-        return chunks.mean(dim=1)
-    if how != "mode":
-        raise ValueError(f"unknown way to combine decoded chains: {how!r}")
-    flat = chunks.flatten(2)  # (N, M, H * A)
-    dist = torch.cdist(flat, flat)  # (N, M, M)
-    medoid = dist.sum(dim=2).argmin(dim=1)  # (N,)
-    near = dist[torch.arange(len(flat), device=flat.device), medoid]  # (N, M): distance of each chain to it
-    keep = near.topk((chunks.shape[1] + 1) // 2, dim=1, largest=False).indices  # the medoid itself included
-    picked = chunks.gather(1, keep[:, :, None, None].expand(-1, -1, *chunks.shape[2:]))
-    return picked.mean(dim=1)
-
-
 def fixed_starts(m: int, horizon: int, action_dim: int) -> Tensor:
     """M fixed draws of N(0, I), shape (M, H, A), from torch's CPU generator seeded with 0."""
     return torch.randn(m, horizon, action_dim, generator=torch.Generator().manual_seed(0))
@@ -217,8 +194,7 @@ class CDAE(nn.Module):
     # ---- acting ------------------------------------------------------------------------------
     @torch.no_grad()
     def decode(self, state: Tensor, z: Tensor, starts: Tensor | None = None) -> Tensor:
-        """Deterministic DDIM (eta = 0) decode of a chunk: the chains run from M fixed starts, combined by
-        ``config.decode_combine`` (:func:`combine_chains`: their mean by default).
+        """Deterministic DDIM (eta = 0) decode of a chunk: the mean of the chains run from M fixed starts.
 
         A fixed start makes the latent -> action map f_s(z) a function, as the paper's planning assumes
         (Sec. 3.2): the same (s, z) always decodes to the same actions. The starts ``decode_noise`` (M, H, A)
@@ -243,7 +219,7 @@ class CDAE(nn.Module):
             eps = self.denoiser.denoise(x, [f[i] for f in film])
             x0 = ((x - sqrt_1m_abar * eps) / sqrt_abar).clamp_(-clip, clip)
             x = x0.mul_(sqrt_abar_prev).add_(eps, alpha=sqrt_1m_abar_prev)
-        return combine_chains(x, self.config.decode_combine)
+        return x.mean(dim=1)
 
     def _ddim_schedule(self, device: torch.device) -> tuple[Tensor, list[tuple[float, float, float, float]]]:
         """The DDIM steps k of ``scheduler.set_timesteps(num_inference_steps)`` and, per step, the scalars of

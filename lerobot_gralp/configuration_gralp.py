@@ -29,8 +29,7 @@ def default_action_steps(horizon: int) -> int:
 
 #: Fields that change only how a trained policy acts, not its weights (``GralpPolicy.set_acting``).
 ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std",
-                           "planner_min_component_weight", "decode_starts", "decode_combine", "traced_acting",
-                           "n_action_steps"})
+                           "planner_min_component_weight", "decode_starts", "traced_acting", "n_action_steps"})
 
 #: Fields that stage 1 never reads (critics, planner, CEM, their schedule): models that differ only in these
 #: can share one trained CDAE (``scripts/sweep.py`` does).
@@ -123,9 +122,6 @@ class GralpConfig(PreTrainedConfig):
             1 decodes from a single fixed draw, a chunk boundary in half the time ("Acting speed"). It can be
             changed at evaluation time (``lerobot-eval --policy.decode_starts=1``) as the starts are fixed draws,
             not weights.
-        decode_combine: how the ``decode_starts`` chains become one chunk (:func:`lerobot_gralp.cdae.combine_chains`):
-            ``"mean"`` (default) their mean; ``"mode"`` the mean of the half of them nearest their medoid, which
-            does not blend chains that split between distinct chunks (several strategies at one (s, z)).
         beta_schedule: ``diffusers`` beta schedule name. Authors' code: cosine
             (``squaredcos_cap_v2``).
         state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3). The paper gives
@@ -287,7 +283,6 @@ class GralpConfig(PreTrainedConfig):
     num_train_timesteps: int = 5
     num_inference_steps: int = 5
     decode_starts: int = 32
-    decode_combine: Literal["mean", "mode"] = "mean"
     beta_schedule: str = "squaredcos_cap_v2"
     state_dropout: float = 0.3
     zforce_weight: float = 0.01
@@ -393,7 +388,6 @@ class GralpConfig(PreTrainedConfig):
         _check(self.planner_dim % self.planner_heads == 0, "planner_dim",
                f"divisible by planner_heads ({self.planner_heads})", self.planner_dim)
         _check(self.value_target in ("q", "y"), "value_target", "'q' or 'y'", self.value_target)
-        _check(self.decode_combine in ("mean", "mode"), "decode_combine", "'mean' or 'mode'", self.decode_combine)
         _check(self.episode_end in ("auto", "terminal", "timeout"), "episode_end",
                "one of 'auto', 'terminal', 'timeout'", self.episode_end)
         _check(self.reward_from in ("dataset", "success", "episode_end"), "reward_from",

@@ -59,8 +59,6 @@ ZFORCE_CAP_WIRING = f"{METHOD}::test_policy_passes_zforce_max_norm_to_the_barrie
 MIXTURE_PLANNER_BY_HAND = f"{METHOD}::test_mixture_planner_head_nll_and_kl_bound_by_hand"
 MIXTURE_CEM = f"{METHOD}::test_mixture_cem_searches_inside_each_component_and_skips_light_ones"
 MIXTURE_ACTING = f"{METHOD}::test_mixture_planner_acts_from_its_best_eligible_component"
-COMBINE_CHAINS_BY_HAND = f"{METHOD}::test_combine_chains_mean_and_mode_by_hand"
-DECODE_COMBINES = f"{METHOD}::test_decode_combines_the_chains_of_its_starts"
 MAZE = "tests/test_pointmaze.py"
 DICT_OBSERVATION_RULE = f"{MAZE}::test_dict_observation_rule"
 GOAL_RADIUS = f"{MAZE}::test_goal_radius_is_half_a_cell_by_hand"
@@ -200,13 +198,6 @@ MUTATIONS = [
              "return means[torch.arange(len(means), device=means.device), weights.argmax(dim=1)]",
              "return (weights[..., None] * means).sum(dim=1)",
              (MIXTURE_ACTING,)),
-    Mutation("mode_keeps_the_far_half", "lerobot_gralp/cdae.py",
-             "keep = near.topk((chunks.shape[1] + 1) // 2, dim=1, largest=False).indices",
-             "keep = near.topk((chunks.shape[1] + 1) // 2, dim=1, largest=True).indices",
-             (COMBINE_CHAINS_BY_HAND,)),
-    Mutation("decode_combine_ignored", "lerobot_gralp/cdae.py",
-             "return combine_chains(x, self.config.decode_combine)", "return x.mean(dim=1)",
-             (DECODE_COMBINES,)),
     Mutation("cem_first_round_without_floor", "lerobot_gralp/cem.py",
              "    std = std.clamp(min=min_std)  # the planner's std", "    std = std  # the planner's std",
              (CEM_FIRST_ROUND_USES_THE_STD_FLOOR,)),

@@ -57,7 +57,7 @@ GROUPS = ("cdae", "critic", "planner")
 #: GralpConfig fields every row records with their resolved values, so a table stays readable when defaults change.
 RECORDED_FIELDS = ("horizon", "planner_context", "cql_estimator", "cql_alpha", "cql_temperature", "use_cql",
                    "value_target", "expectile", "target_update_tau", "grad_clip_norm", "awr_temperature",
-                   "use_cem", "decode_starts", "decode_combine", "planner_components", "n_action_steps",
+                   "use_cem", "decode_starts", "planner_components", "n_action_steps",
                    "use_zforce", "use_state_dropout", "state_std_floor", "zforce_max_norm")
 
 

@@ -3,7 +3,7 @@
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (64 of 64 caught on
-2026-12-18, and the seven added since and ``acting_ignores_cems_latent`` on 2026-12-22; some catch
+2026-12-18, and the five ``mixture_*`` ones with ``acting_ignores_cems_latent`` on 2026-12-22; some catch
 errors in the data, env and camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
@@ -70,10 +70,6 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_mixture_cem_searches_inside_each_component_and_skips_light_ones``
 - ``critic_ignore_decodes_the_mixture_mean``, without CEM a mixture planner decodes the mixture's mean, not its
   heaviest component's: ``test_mixture_planner_acts_from_its_best_eligible_component``
-- ``mode_keeps_the_far_half``, ``decode_combine="mode"`` averages the chains farthest from the medoid:
-  ``test_combine_chains_mean_and_mode_by_hand``
-- ``decode_combine_ignored``, the decode averages its chains whatever ``decode_combine`` says:
-  ``test_decode_combines_the_chains_of_its_starts``
 - ``cem_first_round_without_floor``, CEM's first round without the ``cem_min_std`` floor:
   ``test_cem_first_round_uses_the_std_floor``
 - ``ddim_ignores_z``, DDIM decoding that ignores z: ``test_decode_is_ddim_of_the_denoiser_given_s_and_z``
@@ -155,7 +151,7 @@ from test_policy import A, E, S, make_batch, obs, small_config, train_steps
 from torch import nn
 
 from lerobot_gralp import modeling_gralp
-from lerobot_gralp.cdae import combine_chains, kl_loss, zforce_loss
+from lerobot_gralp.cdae import kl_loss, zforce_loss
 from lerobot_gralp.cem import cem_refine, mixture_cem_refine
 from lerobot_gralp.critics import (
     LatentCritic,
@@ -553,29 +549,6 @@ def test_decode_is_ddim_of_the_denoiser_given_s_and_z():
             eps = cdae.denoiser(x, k.expand(9), s.repeat_interleave(3, 0), z.repeat_interleave(3, 0), torch.ones(9, 1))
             x = cdae.scheduler.step(eps, k, x, eta=0.0).prev_sample
     torch.testing.assert_close(cdae.decode(s, z), x.view(3, 3, *x.shape[1:]).mean(1), rtol=1e-5, atol=1e-6)
-
-
-def test_combine_chains_mean_and_mode_by_hand():
-    chains = torch.tensor([0.0, 0.1, 0.3, 5.0, 5.2]).view(1, 5, 1, 1)  # (N, M, H, A)
-    assert combine_chains(chains, "mean").item() == pytest.approx(2.12)
-    # medoid 0.3 (summed distances 10.6, 10.3, 10.1, 14.8, 15.6); its ceil(5 / 2) = 3 nearest: 0.3, 0.1, 0.0
-    assert combine_chains(chains, "mode").item() == pytest.approx(0.4 / 3)
-    # a split between two chunks: the larger group's mean, not a blend (per sample of the batch)
-    split = torch.stack([torch.tensor([1.0, 1.1, 0.9, -1.0, -1.2]), torch.tensor([2.0, -3.0, -3.2, 2.2, -3.1])])
-    chunks = split[:, :, None, None].expand(-1, -1, 2, 3)
-    got = combine_chains(chunks, "mode")
-    torch.testing.assert_close(got, torch.tensor([1.0, -3.1])[:, None, None].expand(-1, 2, 3))
-    torch.testing.assert_close(combine_chains(chains[:, :1], "mode"), chains[:, 0])  # one chain: itself
-
-
-def test_decode_combines_the_chains_of_its_starts():
-    torch.manual_seed(0)
-    policy = GralpPolicy(small_config(decode_starts=5, decode_combine="mode")).eval()
-    cdae = policy.cdae
-    s, z = torch.randn(3, S + E), torch.randn(3, policy.config.latent_dim)
-    chains = torch.stack([cdae.decode(s, z, starts=cdae.decode_noise[i:i + 1]) for i in range(5)], dim=1)
-    torch.testing.assert_close(cdae.decode(s, z), combine_chains(chains, "mode"))
-    assert (combine_chains(chains, "mode") - chains.mean(dim=1)).abs().max() > 1e-4  # the two differ here
 
 
 def test_cem_returns_its_best_candidate():
