@@ -86,6 +86,8 @@ def mixture_cem_refine(
         (best latent (B, D), its score (B,)).
     """
     b, k, d = means.shape
+    if k == 1:  # the paper's Gaussian planner: no components to compare
+        return cem_refine(score, means[:, 0], stds[:, 0], iterations, population, elite_fraction, min_std)
 
     def score_components(candidates: Tensor) -> Tensor:  # (B * K, N, D) -> (B * K, N), one critic call
         n = candidates.shape[1]
