@@ -59,6 +59,7 @@ ZFORCE_CAP_WIRING = f"{METHOD}::test_policy_passes_zforce_max_norm_to_the_barrie
 MIXTURE_PLANNER_BY_HAND = f"{METHOD}::test_mixture_planner_head_nll_and_kl_bound_by_hand"
 MIXTURE_CEM = f"{METHOD}::test_mixture_cem_searches_inside_each_component_and_skips_light_ones"
 MIXTURE_ACTING = f"{METHOD}::test_mixture_planner_acts_from_its_best_eligible_component"
+MIXTURE_ROWS = f"{METHOD}::test_mixture_cem_keeps_each_rows_components_and_states_apart"
 MAZE = "tests/test_pointmaze.py"
 DICT_OBSERVATION_RULE = f"{MAZE}::test_dict_observation_rule"
 GOAL_RADIUS = f"{MAZE}::test_goal_radius_is_half_a_cell_by_hand"
@@ -188,7 +189,12 @@ MUTATIONS = [
              (MIXTURE_PLANNER_BY_HAND,)),
     Mutation("mixture_cem_ignores_min_weight", "lerobot_gralp/cem.py",
              "eligible = (weights >= min_weight) |", "eligible = (weights >= 0.0) |",
-             (MIXTURE_CEM, MIXTURE_ACTING)),
+             (MIXTURE_CEM, MIXTURE_ACTING, MIXTURE_ROWS)),
+    Mutation("mixture_rows_mixed_up", "lerobot_gralp/cem.py",
+             "z, best = cem_refine(score_components, means.reshape(b * k, d), stds.reshape(b * k, d), iterations,",
+             "z, best = cem_refine(score_components, means.transpose(0, 1).reshape(b * k, d), stds.reshape(b * k, d), "
+             "iterations,",
+             (MIXTURE_ROWS,)),
     Mutation("mixture_cem_one_gaussian", "lerobot_gralp/cem.py",
              "    z, best = cem_refine(score_components, means.reshape(b * k, d), stds.reshape(b * k, d), iterations,",
              "    means, stds = (weights[..., None] * means).sum(1, keepdim=True).expand(-1, k, -1), stds\n"

@@ -3,7 +3,7 @@
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (64 of 64 caught on
-2026-12-18, and the five ``mixture_*`` ones with ``acting_ignores_cems_latent`` on 2026-12-22; some catch
+2026-12-18, and the six mixture-planner ones with ``acting_ignores_cems_latent`` on 2026-12-22; some catch
 errors in the data, env and camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
@@ -65,7 +65,10 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_mixture_planner_head_nll_and_kl_bound_by_hand``
 - ``mixture_cem_ignores_min_weight``, CEM may choose a component below ``planner_min_component_weight``:
   ``test_mixture_cem_searches_inside_each_component_and_skips_light_ones``,
-  ``test_mixture_planner_acts_from_its_best_eligible_component``
+  ``test_mixture_planner_acts_from_its_best_eligible_component``,
+  ``test_mixture_cem_keeps_each_rows_components_and_states_apart``
+- ``mixture_rows_mixed_up``, the components of different envs interleaved in CEM's batch:
+  ``test_mixture_cem_keeps_each_rows_components_and_states_apart``
 - ``mixture_cem_one_gaussian``, CEM over a mixture started from the mixture's mean in every component:
   ``test_mixture_cem_searches_inside_each_component_and_skips_light_ones``
 - ``critic_ignore_decodes_the_mixture_mean``, without CEM a mixture planner decodes the mixture's mean, not its
@@ -624,15 +627,18 @@ def test_mixture_planner_head_nll_and_kl_bound_by_hand():
     assert weights[0, 0].tolist() == pytest.approx([0.25, 0.75])
     assert means[0, 0, :, 0].tolist() == pytest.approx([-1.0, 2.0])
     assert stds[0, 0, :, 0].tolist() == pytest.approx([1.0, 0.5], rel=1e-5)
-    # -log p(z = 0): log N(0; -1, 1) = -log(2 pi) / 2 - 1/2 and log N(0; 2, 1/2) = -log(2 pi) / 2 + log 2 - 8 per dim
+    # -log p(z) at z = 0.9 in every dim, where both components count: per dim log N(0.9; -1, 1) = -log(2 pi) / 2
+    # - 1.9^2 / 2 and log N(0.9; 2, 1/2) = -log(2 pi) / 2 + log 2 - 2 * 1.1^2
     half_log_2pi = 0.5 * math.log(2 * math.pi)
-    log_a, log_b = dz * (-half_log_2pi - 0.5), dz * (-half_log_2pi + math.log(2.0) - 8.0)
+    log_a, log_b = dz * (-half_log_2pi - 0.5 * 1.9**2), dz * (-half_log_2pi + math.log(2.0) - 2 * 1.1**2)
     nll = -math.log(0.25 * math.exp(log_a) + 0.75 * math.exp(log_b))
+    assert min(-math.log(0.25) - log_a, -math.log(0.75) - log_b) > nll + 0.1  # neither component alone
     # KL bound to N(0, 1): 1/4 KL(N(-1, 1) || N(0, 1)) + 3/4 KL(N(2, 1/2) || N(0, 1)), KL = -log s + (s^2 + m^2 - 1)/2
     kl = dz * (0.25 * 0.5 + 0.75 * (math.log(2.0) + (0.25 + 4.0 - 1.0) / 2))
     standard = diag_gaussian(torch.zeros(1, 1, dz), torch.ones(1, 1, dz))
     assert plan_kl(plan, standard).item() == pytest.approx(kl, rel=1e-5)
-    loss, mean_kl = awr_planner_loss(plan, torch.zeros(1, 1, dz), torch.full((1, 1), 2.0), standard, kl_weight=0.5,
+    loss, mean_kl = awr_planner_loss(plan, torch.full((1, 1, dz), 0.9), torch.full((1, 1), 2.0), standard,
+                                     kl_weight=0.5,
                                      valid=torch.ones(1, 1, dtype=torch.bool))
     assert mean_kl.item() == pytest.approx(kl, rel=1e-5)
     assert loss.item() == pytest.approx(2.0 * nll + 0.5 * kl, rel=1e-5)
@@ -649,7 +655,8 @@ def test_mixture_cem_searches_inside_each_component_and_skips_light_ones():
     weights = torch.tensor([[0.9, 0.1]])
     means, stds = torch.tensor([[[0.0, 0.0], [3.0, 3.0]]]), torch.full((1, 2, 2), 0.3)
     settings = dict(iterations=3, population=32, elite_fraction=0.25, min_std=0.05)
-    # The light component sits on the peak: its own CEM finds it (one Gaussian at the mixture's mean would not).
+    # The light component's mean is the peak, and it is chosen over the heavy one's search (CEM from one Gaussian at
+    # the mixture's mean would not reach it in three rounds).
     torch.manual_seed(0)
     z, best = mixture_cem_refine(score, weights, means, stds, **settings, min_weight=0.05)
     assert z[0].tolist() == pytest.approx(target.tolist()) and best.item() == pytest.approx(0.0)
@@ -668,6 +675,24 @@ def test_mixture_cem_searches_inside_each_component_and_skips_light_ones():
     torch.manual_seed(1)
     got = mixture_cem_refine(score, torch.ones(1, 1), means[:, :1], stds[:, :1], **settings, min_weight=0.05)
     torch.testing.assert_close(got, expected, rtol=0, atol=0)
+
+
+def test_mixture_cem_keeps_each_rows_components_and_states_apart():
+    # two envs, three components each, different per env; the score peaks at a different latent per env
+    targets = torch.tensor([[4.0, 0.0], [-4.0, 1.0]])
+
+    def score(c):  # (B, N, D) -> (B, N), row b scored against its own target
+        return -((c - targets[:, None]) ** 2).sum(-1)
+
+    weights = torch.tensor([[0.5, 0.3, 0.2], [0.02, 0.49, 0.49]])
+    means = torch.tensor([[[0.0, 0.0], [3.0, 0.0], [-3.0, 0.0]],
+                          [[-4.0, 1.0], [0.0, 0.0], [-2.0, 1.0]]])
+    z, best = mixture_cem_refine(score, weights, means, torch.full((2, 3, 2), 0.1), iterations=0, population=8,
+                                 elite_fraction=0.25, min_std=0.05, min_weight=0.05)
+    # row 0: component 1 (3, 0) is nearest (4, 0); row 1: component 0 sits on the peak but weighs 0.02 < 0.05,
+    # so component 2 (-2, 1)
+    torch.testing.assert_close(z, torch.tensor([[3.0, 0.0], [-2.0, 1.0]]))
+    torch.testing.assert_close(best, torch.tensor([-1.0, -4.0]))
 
 
 @pytest.mark.parametrize("use_cem", [True, False])

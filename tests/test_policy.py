@@ -583,9 +583,10 @@ def test_cem_improves_on_the_proposal_and_never_returns_worse():
 
 
 # ---- checkpoints -------------------------------------------------------------------------------
-def test_save_load_round_trip_gives_identical_actions(tmp_path):
+@pytest.mark.parametrize("components", [1, 3])
+def test_save_load_round_trip_gives_identical_actions(tmp_path, components):
     torch.manual_seed(0)
-    policy = GralpPolicy(small_config(stage1_steps=1))
+    policy = GralpPolicy(small_config(stage1_steps=1, planner_components=components))
     train_steps(policy, 2)
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = GralpPolicy.from_pretrained(tmp_path / "ckpt")
