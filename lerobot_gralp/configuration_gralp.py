@@ -207,7 +207,8 @@ class GralpConfig(PreTrainedConfig):
 
     CEM at acting time (Sec. 3.4):
         use_cem: refine the planner Gaussian with CEM scored by min(Q1, Q2). False is the paper's
-            "Critic Ignore" ablation: the planner mean is decoded directly.
+            "Critic Ignore" ablation: the planner mean (a mixture planner's heaviest component's) is decoded
+            directly.
         cem_iterations: CEM rounds. Paper: 3.
         cem_population: latents sampled per round (per env). Authors' code: 256; ours: 64.
         cem_elite_fraction: fraction of the population refitted as the next Gaussian. Authors' code: 0.2;

@@ -349,7 +349,8 @@ def main() -> None:
     parser.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
                         help="a named set of GralpConfig overrides (repeatable)")
     parser.add_argument("--acting", action="append", default=[], metavar="NAME=JSON",
-                        help="acting-time overrides (use_cem, cem_*, decode_starts, n_action_steps) evaluated on "
+                        help="acting-time overrides (use_cem, cem_*, planner_min_component_weight, decode_starts, "
+                             "n_action_steps) evaluated on "
                              "every trained variant besides its own config, as row VARIANT+NAME (repeatable)")
     parser.add_argument("--base", default="{}", help="JSON overrides shared by all variants")
     parser.add_argument("--stage1", type=int, default=800)
@@ -383,7 +384,8 @@ def main() -> None:
                                                        "then ignored)")
     parser.add_argument("--acting-only", action="store_true",
                         help="with --load: evaluate only the --acting settings, not the saved models' own "
-                             "(measured already, e.g. by the run that saved them)")
+                             "(measured already, e.g. by the run that saved them); give it a --results folder of "
+                             "its own, as a later run without it would skip the seeds whose file exists")
     args = parser.parse_args()
     if args.acting_only and not (args.load and args.acting):
         parser.error("--acting-only needs --load and at least one --acting")
