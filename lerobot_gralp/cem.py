@@ -55,6 +55,12 @@ def cem_refine(
     return best_z, best_score
 
 
+def eligible_components(weights: Tensor, min_weight: float) -> Tensor:
+    """(B, K) bool: the mixture components CEM may choose, those weighing at least ``min_weight`` and each
+    row's heaviest one."""
+    return (weights >= min_weight) | (weights == weights.max(dim=1, keepdim=True).values)
+
+
 @torch.no_grad()
 def mixture_cem_refine(
     score: Callable[[Tensor], Tensor],
@@ -96,6 +102,5 @@ def mixture_cem_refine(
     z, best = cem_refine(score_components, means.reshape(b * k, d), stds.reshape(b * k, d), iterations,
                          population, elite_fraction, min_std)
     z, best = z.view(b, k, d), best.view(b, k)
-    eligible = (weights >= min_weight) | (weights == weights.max(dim=1, keepdim=True).values)
-    choice = best.masked_fill(~eligible, float("-inf")).argmax(dim=1)
+    choice = best.masked_fill(~eligible_components(weights, min_weight), float("-inf")).argmax(dim=1)
     return z[torch.arange(b, device=z.device), choice], best.gather(1, choice[:, None]).squeeze(1)

@@ -28,7 +28,7 @@ from torch import Tensor
 
 from .cem import mixture_cem_refine
 from .modeling_gralp import GralpPolicy
-from .planner import plan_components
+from .planner import heaviest_component, plan_components
 from .protocol import split_episodes
 
 
@@ -132,9 +132,7 @@ def chunk_values(policy: GralpPolicy, batch: dict[str, Tensor], generator: torch
     s, z_data = w.boundary[:, -2], z[:, -1]
     weights, means, stds = (x[:, -1] for x in plan_components(policy.plan_over_window(w, z, rtg=y if c.use_rtg
                                                                                       else None)))
-    heaviest = weights.argmax(dim=1)
-    rows = torch.arange(len(weights), device=weights.device)
-    mean, std = means[rows, heaviest], stds[rows, heaviest]  # the planner's Gaussian (its heaviest component)
+    mean, std = heaviest_component(weights, means, stds)  # the planner's Gaussian (its heaviest component)
     q = policy.critic.q_min
     eps = torch.randn(mean.shape, generator=generator).to(mean.device)
     z_off = mean + offsupport_sigma * std * eps

@@ -57,7 +57,15 @@ from .critics import (
     polyak_update,
 )
 from .nn_utils import detached
-from .planner import CausalPlanner, Plan, ProposalHead, awr_planner_loss, awr_weights, proposal_matching_loss
+from .planner import (
+    CausalPlanner,
+    Plan,
+    ProposalHead,
+    awr_planner_loss,
+    awr_weights,
+    heaviest_component,
+    proposal_matching_loss,
+)
 from .traced import CriticCEM, Decode, PlannerLast, PosteriorMean, TracedCalls
 from .vision import CameraEncoder
 
@@ -316,7 +324,7 @@ class GralpPolicy(PreTrainedPolicy):
     def refine_skill(self, state: Tensor, weights: Tensor, means: Tensor, stds: Tensor) -> Tensor:
         """CEM from the planner's components, scored by min(Q1, Q2): the skill to decode (B, Dz)."""
         if not self.config.use_cem:  # "Critic Ignore" ablation: decode the planner mean (its heaviest component's).
-            return means[torch.arange(len(means), device=means.device), weights.argmax(dim=1)]
+            return heaviest_component(weights, means)[0]
         return self._act("cem", state, weights, means, stds)
 
     # ------------------------------------------------------------------------------------------

@@ -21,8 +21,8 @@ of them; a mixture gives each strategy its own component, and CEM then searches 
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
 import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
 from torch.distributions import Independent, MixtureSameFamily, kl_divergence
 
 from .nn_utils import diag_gaussian, gaussian_head, gaussian_mixture, mlp
@@ -90,6 +90,13 @@ def plan_components(plan: Plan) -> tuple[Tensor, Tensor, Tensor]:
         comp = plan.component_distribution
         return plan.mixture_distribution.probs, comp.mean, comp.stddev
     return torch.ones_like(plan.mean[..., :1]), plan.mean.unsqueeze(-2), plan.stddev.unsqueeze(-2)
+
+
+def heaviest_component(weights: Tensor, *per_component: Tensor) -> list[Tensor]:
+    """Each tensor of ``per_component`` (B, K, ...) at each row's heaviest component (B, ...): a plan's mean,
+    or std, as one Gaussian (the component "Critic Ignore" decodes)."""
+    rows, heaviest = torch.arange(len(weights), device=weights.device), weights.argmax(dim=1)
+    return [x[rows, heaviest] for x in per_component]
 
 
 def plan_kl(plan: Plan, other: Independent) -> Tensor:

@@ -55,9 +55,9 @@ def main(argv: list[str] | None = None) -> dict:
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_gralp import diagnostics
-    from lerobot_gralp.cem import mixture_cem_refine
+    from lerobot_gralp.cem import eligible_components, mixture_cem_refine
     from lerobot_gralp.modeling_gralp import GralpPolicy
-    from lerobot_gralp.planner import plan_components
+    from lerobot_gralp.planner import heaviest_component, plan_components
     from lerobot_gralp.windows import InMemoryWindows, policy_delta_indices
 
     styles = json.loads((Path(args.root) / "meta" / "gralp.json").read_text())["stats"].get("styles")
@@ -85,9 +85,8 @@ def main(argv: list[str] | None = None) -> dict:
     weights, means, stds = (x[:, last] for x in plan_components(policy.plan_over_window(w, z)))
     s, z_data = w.boundary[:, last], z[:, last]
     actions, valid = w.seg_actions[:, last], (~w.action_is_pad[:, last]).float()
-    rows = torch.arange(len(s))
-    heaviest = means[rows, weights.argmax(dim=1)]
-    eligible = (weights >= c.planner_min_component_weight) | (weights == weights.max(dim=1, keepdim=True).values)
+    (heaviest,) = heaviest_component(weights, means)
+    eligible = eligible_components(weights, c.planner_min_component_weight)
     dist = (means - z_data[:, None]).norm(dim=-1).masked_fill(~eligible, float("inf"))  # (N, K)
     torch.manual_seed(args.seed)
     z_cem, _ = mixture_cem_refine(lambda cand: policy.critic.q_min_candidates(s, cand), weights, means, stds,
