@@ -81,6 +81,8 @@ def train_steps(policy: GralpPolicy, n: int, seed: int = 0) -> list[dict]:
         ("beta_schedule", "cubic", "beta_schedule must be one of"),
         ("critic_layers", 1, "critic_layers must be an integer >= 2"),
         ("cql_estimator", "max", "cql_estimator must be one of"),
+        ("planner_components", 0, "planner_components must be an integer >= 1"),
+        ("planner_min_component_weight", 1.0, "planner_min_component_weight must be in [0, 1)"),
     ],
 )
 def test_config_validation_names_field_and_range(field, value, message):
