@@ -204,6 +204,10 @@ class CDAE(nn.Module):
         chains approaches the decoder's mean chunk. ``starts`` overrides the buffer (diagnostics).
         Returns (N, H, A) in normalised action units.
         """
+        return self.decode_chains(state, z, starts).mean(dim=1)
+
+    def decode_chains(self, state: Tensor, z: Tensor, starts: Tensor | None = None) -> Tensor:
+        """The M chains of :meth:`decode`, before their mean: (N, M, H, A) in normalised action units."""
         starts = self.decode_noise if starts is None else starts
         n = state.shape[0]
         ks, coefficients = self._ddim_schedule(state.device)
@@ -219,7 +223,7 @@ class CDAE(nn.Module):
             eps = self.denoiser.denoise(x, [f[i] for f in film])
             x0 = ((x - sqrt_1m_abar * eps) / sqrt_abar).clamp_(-clip, clip)
             x = x0.mul_(sqrt_abar_prev).add_(eps, alpha=sqrt_1m_abar_prev)
-        return x.mean(dim=1)
+        return x
 
     def _ddim_schedule(self, device: torch.device) -> tuple[Tensor, list[tuple[float, float, float, float]]]:
         """The DDIM steps k of ``scheduler.set_timesteps(num_inference_steps)`` and, per step, the scalars of

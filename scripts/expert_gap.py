@@ -14,7 +14,9 @@ executed. Printed per episode: success, length, closest gripper-object distance,
 in each phase, and per action dimension the mean (bias) and RMS of policy action - expert action, in
 env action units ([-1, 1]; OSC_POSE: 1 = a 5 cm / 0.5 rad step). ``--acting`` sets acting-time
 GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``) before the rollout; ``--trace K`` also
-prints every K-th step (phase, distance, policy and expert actions).
+prints every K-th step (phase, distance, policy and expert actions). ``--chains``: at every chunk boundary, the
+share of the decode's ``decode_starts`` DDIM chains (``GralpCDAE.decode_chains``, before their mean) whose first
+action closes the gripper, per episode split by whether the expert closes it there (and on traced steps).
 
 ``data``: frames with the gripper within 3 cm of the object horizontally, binned by its height above the
 object; per bin and by whether the episode succeeded, the number of frames, the mean z and gripper
@@ -57,18 +59,27 @@ def policy_gap(args) -> None:
         policy.reset()
         expert.reset()
         done, info, episode_gaps, distances, phases = False, {}, [], [], []
+        closing = {True: [], False: []}  # expert closes at the boundary -> shares of the chains that close
         while not done:
             raw = env.raw_observation
             expert_action = expert.act(raw, env.robosuite_env)
             phases.append(expert.phase)
             distances.append(float(np.linalg.norm(raw[f"{_object_name(args.task)}_pos"] - raw["robot0_eef_pos"])))
             batch = pre(preprocess_observation(obs))  # env keys -> policy keys, as lerobot-eval maps them
+            last_z = policy._last_z
             with torch.no_grad():
                 action = post(policy.select_action(batch))[0].numpy()
+            chains = ""
+            if args.chains and policy._last_z is not last_z:  # a chunk boundary: decode the chosen skill's chains
+                with torch.no_grad():
+                    first = policy.cdae.decode_chains(policy.acting_state(batch), policy._last_z)[0, :, 0]
+                    share = float((post(first)[:, -1] > 0).float().mean())
+                closing[bool(expert_action[-1] > 0)].append(share)
+                chains = f"  chains closing {share:.0%}"
             episode_gaps.append(np.clip(action, -1, 1) - expert_action)
             if args.trace and (len(episode_gaps) - 1) % args.trace == 0:
                 print(f"    step {len(episode_gaps) - 1:3d} {expert.phase:>8} {distances[-1]:.3f} m  policy "
-                      f"{_vector(np.clip(action, -1, 1))}  expert {_vector(expert_action)}")
+                      f"{_vector(np.clip(action, -1, 1))}  expert {_vector(expert_action)}{chains}")
             obs, _, terminated, truncated, info = env.step(action)
             done = terminated or truncated
         gap = np.asarray(episode_gaps)
@@ -77,6 +88,9 @@ def policy_gap(args) -> None:
         print(f"episode {ep} (seed {args.seed + ep}): success {bool(info.get('is_success'))}, {len(gap)} steps, "
               f"closest {min(distances):.3f} m, expert phases {steps}")
         print(f"    {_bias_rms(gap)}")
+        if args.chains:
+            print("    chains closing the gripper at the boundaries where the expert "
+                  + "; ".join(f"{'closes' if c else 'opens'}: {_share_summary(closing[c])}" for c in (True, False)))
     env.close()
     gap = np.concatenate(gaps)
     print(f"all {len(gap)} steps: {_bias_rms(gap)}")
@@ -121,6 +135,13 @@ def _vector(v: np.ndarray) -> str:
     return "[" + " ".join(f"{x:+.2f}" for x in v) + "]"
 
 
+def _share_summary(shares: list[float]) -> str:
+    """'mean (min-max) over n boundaries' of per-boundary shares."""
+    if not shares:
+        return "no boundaries"
+    return f"{np.mean(shares):.0%} ({min(shares):.0%}-{max(shares):.0%}) over {len(shares)} boundaries"
+
+
 def _bias_rms(gap: np.ndarray) -> str:
     """Per action dimension: mean (signed) and RMS of (steps, A) gaps."""
     rms = " ".join(f"{v: .2f}" for v in np.sqrt((gap ** 2).mean(0)))
@@ -142,6 +163,9 @@ def main() -> None:
     p.add_argument("--episode-length", type=int, help="steps before a time-out (default: the task's)")
     p.add_argument("--trace", type=int, default=0, metavar="K",
                    help="also print every K-th step: expert phase, gripper-object distance, both actions")
+    p.add_argument("--chains", action="store_true",
+                   help="at every chunk boundary, the share of the decode's chains whose first action closes "
+                        "the gripper")
     d = sub.add_parser("data", help="vertical actions near the object, by episode outcome")
     d.add_argument("--repo-id", required=True)
     d.add_argument("--root", required=True)

@@ -4,6 +4,7 @@ the real ``lerobot-eval`` with ``--env.type=robosuite`` writes eval_info.json an
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -46,8 +47,11 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     # scripts/expert_gap.py reads the same checkpoint and dataset
     gap = REPO_ROOT / "scripts" / "expert_gap.py"
     log = run([sys.executable, str(gap), "policy", str(ckpt), "--episodes", "1", "--episode-length", "12",
-               "--acting", '{"use_cem": false}'])
+               "--acting", '{"use_cem": false}', "--chains"])
     assert "episode 0 (seed 100000): success False, 12 steps" in log and "all 12 steps: bias [" in log
+    # the expert keeps the gripper open in Lift's first 12 steps: every boundary counts as one where it opens
+    assert re.search(r"where the expert closes: no boundaries; opens: \d+% \(\d+%-\d+%\) over [1-9]\d* boundaries",
+                     log), log[-2000:]
     frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
     log = run([sys.executable, str(gap), "data", "--repo-id", "local/lift", "--root", str(data)])
     assert f"{frames} frames, 2 episodes, 2 successful" in log

@@ -551,6 +551,7 @@ def test_decode_is_ddim_of_the_denoiser_given_s_and_z():
         for k in cdae.scheduler.timesteps:
             eps = cdae.denoiser(x, k.expand(9), s.repeat_interleave(3, 0), z.repeat_interleave(3, 0), torch.ones(9, 1))
             x = cdae.scheduler.step(eps, k, x, eta=0.0).prev_sample
+    torch.testing.assert_close(cdae.decode_chains(s, z), x.view(3, 3, *x.shape[1:]), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(cdae.decode(s, z), x.view(3, 3, *x.shape[1:]).mean(1), rtol=1e-5, atol=1e-6)
 
 
