@@ -21,8 +21,9 @@ action closes the gripper, per episode split by whether the expert closes it the
 ``data``: frames with the gripper within 3 cm of the object horizontally, binned by its height above the
 object; per bin and by whether the episode succeeded, the number of frames, the mean z and gripper
 actions, the share of frames that close the gripper (action > 0) and the share that hold the arm still
-with the gripper open (all six arm actions exactly 0: a noise-free ``--varied`` pause). The object position is the first
-3 entries of ``observation.environment_state`` (Lift's cube, PickPlaceCan's can, ``lerobot_gralp.data.layout``).
+with the gripper open (all six arm actions exactly 0: a noise-free ``--varied`` pause). The object position is read
+from ``observation.environment_state`` where ``lerobot_gralp.data.layout.ROBOSUITE_OBJECT_POS_DIMS`` puts it for
+the task its size belongs to (Lift's cube, PickPlaceCan's can).
 """
 
 from __future__ import annotations
@@ -99,6 +100,8 @@ def policy_gap(args) -> None:
 def data_profile(args) -> None:
     from lerobot.datasets import LeRobotDataset
 
+    from lerobot_gralp.data.layout import ROBOSUITE_OBJECT_DIMS, ROBOSUITE_OBJECT_POS_DIMS
+
     dataset = LeRobotDataset(args.repo_id, root=args.root)
     table = dataset.hf_dataset.with_format("numpy")[:]
     for key in ("observation.state", "observation.environment_state", "next.success"):
@@ -110,8 +113,13 @@ def data_profile(args) -> None:
     succeeded = np.zeros(int(episode.max()) + 1, dtype=bool)
     np.logical_or.at(succeeded, episode, success)
     frame_succeeded = succeeded[episode]
-    height = state[:, 2] - env_state[:, 2]
-    aligned = np.linalg.norm(state[:, :2] - env_state[:, :2], axis=1) < 0.03
+    tasks = [task for task, dims in ROBOSUITE_OBJECT_DIMS.items() if dims == env_state.shape[1]]
+    if len(tasks) != 1:
+        raise SystemExit(f"{args.root}: 'observation.environment_state' has {env_state.shape[1]} dims; the RoboSuite "
+                         f"layouts have {ROBOSUITE_OBJECT_DIMS}")
+    obj = env_state[:, ROBOSUITE_OBJECT_POS_DIMS[tasks[0]]]
+    height = state[:, 2] - obj[:, 2]
+    aligned = np.linalg.norm(state[:, :2] - obj[:, :2], axis=1) < 0.03
     print(f"{len(action)} frames, {len(succeeded)} episodes, {succeeded.sum()} successful; frames with the "
           f"gripper within 3 cm of the object horizontally:")
     still = np.all(action[:, :6] == 0, axis=1)  # a pause: the arm's action exactly zero

@@ -55,6 +55,14 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
     log = run([sys.executable, str(gap), "data", "--repo-id", "local/lift", "--root", str(data)])
     assert f"{frames} frames, 2 episodes, 2 successful" in log
+    # PickPlaceCan's can position sits behind its relative pose in the environment state: a successful scripted
+    # demo grasps with the gripper low on the can, so the lowest height bin has frames, most of them closing
+    can = tmp_path / "can"
+    run([str(BIN / "gralp-collect"), "robosuite", "--task", "PickPlaceCan", "--episodes", "1", "--seed", "0",
+         "--root", str(can), "--repo-id", "local/can"])
+    log = run([sys.executable, str(gap), "data", "--repo-id", "local/can", "--root", str(can)])
+    lowest = re.search(r"\[-1\.00, \+0\.02\) m \|   success \| +(\d+) \| [^|]+\|[^|]+\| +(\d+)%", log)
+    assert lowest and int(lowest.group(1)) > 0 and int(lowest.group(2)) > 50, log[-2000:]
 
 
 def test_gralp_eval_warns_when_kitchen_tasks_or_noise_differ_from_the_data(tmp_path):

@@ -86,6 +86,9 @@ ROBOSUITE_OBJECT_DIMS: dict[str, int] = {"Lift": 10, "PickPlaceCan": 14}
 #: whatever was cached before in robomimic's ``dataset_states_to_obs`` (it resets the env to a random state
 #: before setting the demo's first state)
 ROBOSUITE_CACHED_OBJECT_DIMS: dict[str, slice] = {"PickPlaceCan": slice(0, 7)}
+#: the object's world position inside ``object-state``: Lift's ``cube_pos`` leads it, PickPlaceCan's ``Can_pos``
+#: follows the relative pose
+ROBOSUITE_OBJECT_POS_DIMS: dict[str, slice] = {"Lift": slice(0, 3), "PickPlaceCan": slice(7, 10)}
 ROBOSUITE_ACTION_DIM = 7
 ROBOSUITE_TASK_TEXT: dict[str, str] = {
     "Lift": "lift the cube",
