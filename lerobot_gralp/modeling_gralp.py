@@ -278,7 +278,7 @@ class GralpPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One action per call (B, A); a new H-step chunk is planned when the queue is empty, and its first
-        ``n_action_steps`` actions (all H by default) are queued."""
+        ``GralpConfig.action_steps`` actions (half of H by default) are queued."""
         state = self.acting_state(batch)
         if self._executed and self._executed[-1][0].shape[0] != state.shape[0]:
             logger.warning("batch size changed from %d to %d without reset(): resetting the policy",

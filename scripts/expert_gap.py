@@ -15,7 +15,7 @@ in each phase, and per action dimension the mean (bias) and RMS of policy action
 env action units ([-1, 1]; OSC_POSE: 1 = a 5 cm / 0.5 rad step). ``--acting`` sets acting-time
 GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``) before the rollout; ``--trace K`` also
 prints every K-th step (phase, distance, policy and expert actions). ``--chains``: at every chunk boundary, the
-share of the decode's ``decode_starts`` DDIM chains (``GralpCDAE.decode_chains``, before their mean) whose first
+share of the decode's ``decode_starts`` DDIM chains (``CDAE.decode_chains``, before their mean) whose first
 action closes the gripper, per episode split by whether the expert closes it there (and on traced steps).
 
 ``data``: frames with the gripper within 3 cm of the object horizontally, binned by its height above the
@@ -67,11 +67,11 @@ def policy_gap(args) -> None:
             phases.append(expert.phase)
             distances.append(float(np.linalg.norm(raw[f"{_object_name(args.task)}_pos"] - raw["robot0_eef_pos"])))
             batch = pre(preprocess_observation(obs))  # env keys -> policy keys, as lerobot-eval maps them
-            last_z = policy._last_z
+            boundary = not policy._queue  # select_action plans when its action queue is empty
             with torch.no_grad():
                 action = post(policy.select_action(batch))[0].numpy()
             chains = ""
-            if args.chains and policy._last_z is not last_z:  # a chunk boundary: decode the chosen skill's chains
+            if args.chains and boundary:  # decode the chosen skill's chains: one env, the gripper last (RoboSuite)
                 with torch.no_grad():
                     first = policy.cdae.decode_chains(policy.acting_state(batch), policy._last_z)[0, :, 0]
                     share = float((post(first)[:, -1] > 0).float().mean())

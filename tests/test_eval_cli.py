@@ -47,10 +47,16 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     # scripts/expert_gap.py reads the same checkpoint and dataset
     gap = REPO_ROOT / "scripts" / "expert_gap.py"
     log = run([sys.executable, str(gap), "policy", str(ckpt), "--episodes", "1", "--episode-length", "12",
-               "--acting", '{"use_cem": false}', "--chains"])
+               "--acting", '{"use_cem": false, "decode_starts": 1}', "--chains", "--trace", "2"])
     assert "episode 0 (seed 100000): success False, 12 steps" in log and "all 12 steps: bias [" in log
-    # the expert keeps the gripper open in Lift's first 12 steps: every boundary counts as one where it opens
-    assert re.search(r"where the expert closes: no boundaries; opens: \d+% \(\d+%-\d+%\) over [1-9]\d* boundaries",
+    # a plan every 2 steps (horizon 4): the traced steps 0, 2, ..., 10 are the boundaries. With one decode chain its
+    # share is 0% or 100%, and the chunk's first action (the one executed there) closes the gripper exactly at 100%
+    traced = re.findall(r"step +(\d+) .*policy \[([^\]]+)\].*chains closing (\d+)%", log)
+    assert [int(step) for step, _, _ in traced] == [0, 2, 4, 6, 8, 10], log[-2000:]
+    for _, action, share in traced:
+        assert share in ("0", "100") and (float(action.split()[-1]) > 0) == (share == "100"), log[-2000:]
+    # the expert keeps the gripper open in Lift's first 12 steps: all six boundaries are ones where it opens
+    assert re.search(r"where the expert closes: no boundaries; opens: \d+% \((0|100)%-(0|100)%\) over 6 boundaries",
                      log), log[-2000:]
     frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
     log = run([sys.executable, str(gap), "data", "--repo-id", "local/lift", "--root", str(data)])
