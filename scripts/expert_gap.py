@@ -11,8 +11,12 @@
 scripted expert (``lerobot_gralp.data.scripted``) shadows the rollout: at every step it sees the state the
 policy reached and its phase machine advances as if it were acting, but the policy's action is the one
 executed. Printed per episode: success, length, closest gripper-object distance, the steps the expert spent
-in each phase, and per action dimension the mean (bias) and RMS of policy action - expert action, in
-env action units ([-1, 1]; OSC_POSE: 1 = a 5 cm / 0.5 rad step). ``--acting`` sets acting-time
+in each phase, per action dimension the mean (bias) and RMS of policy action - expert action, in
+env action units ([-1, 1]; OSC_POSE: 1 = a 5 cm / 0.5 rad step), and where the object ended (its highest lift;
+its distance from the gripper; PickPlaceCan: its distance from its quadrant's centre, its height above the bin
+and whether RoboSuite counts it in its quadrant), which tells a failed grasp from a failed set-down or release.
+Env and torch are seeded per episode (env seed ``--seed`` + i), so ``--episodes 1 --seed S`` replays episode S of
+a longer run. ``--acting`` sets acting-time
 GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``) before the rollout; ``--trace K`` also
 prints every K-th step (phase, distance, policy and expert actions). ``--chains``: at every chunk boundary, the
 share of the decode's ``decode_starts`` DDIM chains (``CDAE.decode_chains``, before their mean) whose first
@@ -54,18 +58,19 @@ def policy_gap(args) -> None:
     env = RobosuiteGymEnv(task=args.task, episode_length=args.episode_length)
     expert = make_expert(args.task)
     gaps = []
-    torch.manual_seed(args.seed)
     for ep in range(args.episodes):
+        torch.manual_seed(args.seed + ep)  # per episode, so that `--episodes 1 --seed S` replays episode S alone
         obs, _ = env.reset(seed=args.seed + ep)
         policy.reset()
         expert.reset()
-        done, info, episode_gaps, distances, phases = False, {}, [], [], []
+        done, info, episode_gaps, distances, phases, heights = False, {}, [], [], [], []
         closing = {True: [], False: []}  # expert closes at the boundary -> shares of the chains that close
         while not done:
             raw = env.raw_observation
             expert_action = expert.act(raw, env.robosuite_env)
             phases.append(expert.phase)
             distances.append(float(np.linalg.norm(raw[f"{_object_name(args.task)}_pos"] - raw["robot0_eef_pos"])))
+            heights.append(float(raw[f"{_object_name(args.task)}_pos"][2]))
             batch = pre(preprocess_observation(obs))  # env keys -> policy keys, as lerobot-eval maps them
             boundary = not policy._queue  # select_action plans when its action queue is empty
             with torch.no_grad():
@@ -89,6 +94,7 @@ def policy_gap(args) -> None:
         print(f"episode {ep} (seed {args.seed + ep}): success {bool(info.get('is_success'))}, {len(gap)} steps, "
               f"closest {min(distances):.3f} m, expert phases {steps}")
         print(f"    {_bias_rms(gap)}")
+        print(f"    {_object_end(args.task, env, heights)}")
         if args.chains:
             print("    chains closing the gripper at the boundaries where the expert "
                   + "; ".join(f"{'closes' if c else 'opens'}: {_share_summary(closing[c])}" for c in (True, False)))
@@ -133,6 +139,24 @@ def data_profile(args) -> None:
                 print(f"{f'[{lo:+.2f}, {hi:+.2f}) m':>22} | {'success' if outcome else 'failure':>9} | "
                       f"{mask.sum():>6} | {action[mask, 2].mean():>+8.3f} | {action[mask, 6].mean():>+12.2f} | "
                       f"{closing:>7.0%} | {still_open:>11.0%}")
+
+
+def _object_end(task: str, env, heights: list[float]) -> str:
+    """Where the object went: its highest lift above where it started and, at the episode's end, its distance
+    from the gripper and (PickPlaceCan) its place against the success test, which needs the can inside its
+    quadrant of bin 2 below 10 cm above the bin's base with the gripper more than about 4.2 cm away
+    (``1 - tanh(10 d) < 0.6``)."""
+    raw = env.raw_observation
+    pos = raw[f"{_object_name(task)}_pos"]
+    line = (f"object: lifted {100 * (max(heights) - heights[0]):.1f} cm at most; at the end "
+            f"{np.linalg.norm(pos - raw['robot0_eef_pos']):.3f} m from the gripper")
+    if task == "PickPlaceCan":
+        sim = env.robosuite_env
+        target = np.asarray(sim.target_bin_placements[sim.object_id][:2])
+        line += (f", {100 * np.linalg.norm(pos[:2] - target):.1f} cm from its quadrant's centre, "
+                 f"{100 * (pos[2] - sim.bin2_pos[2]):.1f} cm above bin 2's base, "
+                 f"in its quadrant {not sim.not_in_bin(pos, sim.object_id)}")
+    return line
 
 
 def _object_name(task: str) -> str:

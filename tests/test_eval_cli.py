@@ -58,6 +58,13 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     # the expert keeps the gripper open in Lift's first 12 steps: all six boundaries are ones where it opens
     assert re.search(r"where the expert closes: no boundaries; opens: \d+% \((0|100)%-(0|100)%\) over 6 boundaries",
                      log), log[-2000:]
+    # torch is seeded per episode: `--episodes 1 --seed S` replays episode S of a longer run, CEM's samples included
+    policy = [sys.executable, str(gap), "policy", str(ckpt), "--episode-length", "6", "--trace", "1"]
+    both, alone = run([*policy, "--episodes", "2"]), run([*policy, "--episodes", "1", "--seed", "100001"])
+    steps = re.findall(r"^ +step .*$", both, re.M)
+    assert len(steps) == 12 and steps[6:] == re.findall(r"^ +step .*$", alone, re.M), both[-2000:] + alone[-1000:]
+    end = r"^ +object: lifted \d+\.\d cm at most; at the end \d\.\d{3} m from the gripper$"
+    assert re.search(end, alone, re.M), alone
     frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
     log = run([sys.executable, str(gap), "data", "--repo-id", "local/lift", "--root", str(data)])
     assert f"{frames} frames, 2 episodes, 2 successful" in log

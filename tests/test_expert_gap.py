@@ -1,0 +1,57 @@
+"""scripts/expert_gap.py's end-of-episode line against positions worked out by hand (the rollouts: test_eval_cli)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+import expert_gap  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def can_sim():
+    env = RobosuiteGymEnv(task="PickPlaceCan", render_mode=None)
+    env.reset(seed=0)
+    yield env.robosuite_env
+    env.close()
+
+
+def _end(task, sim, can, gripper, heights):
+    raw = {f"{expert_gap._object_name(task)}_pos": np.asarray(can, float), "robot0_eef_pos": np.asarray(gripper, float)}
+    return expert_gap._object_end(task, SimpleNamespace(raw_observation=raw, robosuite_env=sim), heights)
+
+
+def test_a_can_set_down_in_its_quadrant_with_the_gripper_away(can_sim):
+    centre = np.asarray(can_sim.target_bin_placements[can_sim.object_id][:2], float)
+    base = float(can_sim.bin2_pos[2])
+    can = np.r_[centre + [0.03, 0.04], base + 0.06]  # a 3-4-5 triangle: 5 cm from the centre, 6 cm up
+    heights = [0.86, 0.85, 0.983, 0.95]  # pressed down 1 cm first: the lift counts from where it started
+    line = _end("PickPlaceCan", can_sim, can, can + [0.0, 0.0, 0.05], heights)
+    assert line == ("object: lifted 12.3 cm at most; at the end 0.050 m from the gripper, 5.0 cm from its quadrant's "
+                    "centre, 6.0 cm above bin 2's base, in its quadrant True")
+
+
+def test_a_can_held_too_high_or_set_outside_its_quadrant_is_not_in_it(can_sim):
+    centre = np.asarray(can_sim.target_bin_placements[can_sim.object_id][:2], float)
+    base = float(can_sim.bin2_pos[2])
+    hover = np.r_[centre, base + 0.137]  # over its centre, but above the 10 cm the success test allows
+    line = _end("PickPlaceCan", can_sim, hover, hover + [0.0, 0.009, 0.0], [0.86, 0.9])
+    assert line.endswith("0.009 m from the gripper, 0.0 cm from its quadrant's centre, 13.7 cm above bin 2's base, "
+                         "in its quadrant False"), line
+    # a quadrant is bin_size / 2 wide: 18 cm off its centre along x is past its edge (RoboSuite's bin is 39 cm)
+    assert can_sim.bin_size[0] / 4 < 0.18
+    outside = np.r_[centre + [0.18, 0.0], base + 0.06]
+    line = _end("PickPlaceCan", can_sim, outside, outside + [0.0, 0.0, 0.024], [0.86, 0.9])
+    assert line.endswith("18.0 cm from its quadrant's centre, 6.0 cm above bin 2's base, in its quadrant False"), line
+
+
+def test_lift_reports_only_the_lift_and_the_distance():
+    line = _end("Lift", None, [0.0, 0.0, 0.85], [0.0, 0.03, 0.89], [0.82, 0.85, 0.84])
+    assert line == "object: lifted 3.0 cm at most; at the end 0.050 m from the gripper"
