@@ -14,7 +14,9 @@ executed. Printed per episode: success, length, closest gripper-object distance,
 in each phase, per action dimension the mean (bias) and RMS of policy action - expert action, in
 env action units ([-1, 1]; OSC_POSE: 1 = a 5 cm / 0.5 rad step), and where the object ended (its highest lift;
 its distance from the gripper; PickPlaceCan: its distance from its quadrant's centre, its height above the bin
-and whether RoboSuite counts it in its quadrant), which tells a failed grasp from a failed set-down or release.
+and whether RoboSuite counts it in its quadrant), which tells a failed grasp from a failed set-down or release,
+and per phase of the expert the steps on which the policy's action closes the gripper (a policy that holds on
+through the expert's release and retreat, or opens during its carry).
 Env and torch are seeded per episode (env seed ``--seed`` + i), so ``--episodes 1 --seed S`` replays episode S of
 a longer run. ``--acting`` sets acting-time
 GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``) before the rollout; ``--trace K`` also
@@ -63,7 +65,7 @@ def policy_gap(args) -> None:
         obs, _ = env.reset(seed=args.seed + ep)
         policy.reset()
         expert.reset()
-        done, info, episode_gaps, distances, phases, heights = False, {}, [], [], [], []
+        done, info, episode_gaps, distances, phases, heights, closes = False, {}, [], [], [], [], []
         closing = {True: [], False: []}  # expert closes at the boundary -> shares of the chains that close
         while not done:
             raw = env.raw_observation
@@ -83,6 +85,7 @@ def policy_gap(args) -> None:
                 closing[bool(expert_action[-1] > 0)].append(share)
                 chains = f"  chains closing {share:.0%}"
             episode_gaps.append(np.clip(action, -1, 1) - expert_action)
+            closes.append(bool(action[-1] > 0))  # RoboSuite's gripper reads only the sign of its action
             if args.trace and (len(episode_gaps) - 1) % args.trace == 0:
                 print(f"    step {len(episode_gaps) - 1:3d} {expert.phase:>8} {distances[-1]:.3f} m  policy "
                       f"{_vector(np.clip(action, -1, 1))}  expert {_vector(expert_action)}{chains}")
@@ -95,6 +98,7 @@ def policy_gap(args) -> None:
               f"closest {min(distances):.3f} m, expert phases {steps}")
         print(f"    {_bias_rms(gap)}")
         print(f"    {_object_end(args.task, env, heights)}")
+        print(f"    {_closes_by_phase(expert.phases, phases, closes)}")
         if args.chains:
             print("    chains closing the gripper at the boundaries where the expert "
                   + "; ".join(f"{'closes' if c else 'opens'}: {_share_summary(closing[c])}" for c in (True, False)))
@@ -165,6 +169,14 @@ def _object_name(task: str) -> str:
 
 def _vector(v: np.ndarray) -> str:
     return "[" + " ".join(f"{x:+.2f}" for x in v) + "]"
+
+
+def _closes_by_phase(order: tuple[str, ...], phases: list[str], closes: list[bool]) -> str:
+    """'policy closes the gripper, per expert phase: above 0/40, ...': the steps on which the policy's action closes
+    the gripper out of the steps the shadowing expert spent in each phase (phases never reached left out)."""
+    counts = [f"{phase} {sum(c for p, c in zip(phases, closes) if p == phase)}/{phases.count(phase)}"
+              for phase in order if phase in phases]
+    return "policy closes the gripper, per expert phase: " + ", ".join(counts)
 
 
 def _share_summary(shares: list[float]) -> str:

@@ -65,6 +65,11 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     assert len(steps) == 12 and steps[6:] == re.findall(r"^ +step .*$", alone, re.M), both[-2000:] + alone[-1000:]
     end = r"^ +object: lifted \d+\.\d cm at most; at the end \d\.\d{3} m from the gripper$"
     assert re.search(end, alone, re.M), alone
+    # the per-phase count of closing steps is the traced gripper signs (as printed: "+0.00" is a small positive)
+    closed = sum(re.search(r"policy \[([^\]]+)\]", step).group(1).split()[-1].startswith("+") for step in steps[6:])
+    counts = re.search(r"policy closes the gripper, per expert phase: (.*)$", alone, re.M).group(1)
+    counts = [tuple(map(int, re.fullmatch(r"\w+ (\d+)/(\d+)", c).group(1, 2))) for c in counts.split(", ")]
+    assert (sum(n for n, _ in counts), sum(total for _, total in counts)) == (closed, 6), alone
     frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
     log = run([sys.executable, str(gap), "data", "--repo-id", "local/lift", "--root", str(data)])
     assert f"{frames} frames, 2 episodes, 2 successful" in log

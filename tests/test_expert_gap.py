@@ -55,3 +55,11 @@ def test_a_can_held_too_high_or_set_outside_its_quadrant_is_not_in_it(can_sim):
 def test_lift_reports_only_the_lift_and_the_distance():
     line = _end("Lift", None, [0.0, 0.0, 0.85], [0.0, 0.03, 0.89], [0.82, 0.85, 0.84])
     assert line == "object: lifted 3.0 cm at most; at the end 0.050 m from the gripper"
+
+
+def test_gripper_closes_are_counted_per_phase_in_the_experts_order():
+    order = ("above", "descend", "grasp", "lift", "release", "retreat")
+    phases = ["above", "above", "descend", "grasp", "grasp", "lift", "retreat", "retreat", "retreat"]
+    closes = [False, True, False, True, True, True, True, False, True]
+    assert expert_gap._closes_by_phase(order, phases, closes) == (
+        "policy closes the gripper, per expert phase: above 1/2, descend 0/1, grasp 2/2, lift 1/1, retreat 2/3")
