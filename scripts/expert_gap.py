@@ -15,8 +15,8 @@ in each phase, per action dimension the mean (bias) and RMS of policy action - e
 env action units ([-1, 1]; OSC_POSE: 1 = a 5 cm / 0.5 rad step), and where the object ended (its highest lift;
 its distance from the gripper; PickPlaceCan: its distance from its quadrant's centre, its height above the bin
 and whether RoboSuite counts it in its quadrant), which tells a failed grasp from a failed set-down or release,
-and per phase of the expert the steps on which the policy's action closes the gripper (a policy that holds on
-through the expert's release and retreat, or opens during its carry).
+and per phase of the expert the steps on which the policy's action closes the gripper beside those on which the
+expert's does (a policy that holds on through the expert's release and retreat, or opens during its carry).
 Env and torch are seeded per episode (env seed ``--seed`` + i), so ``--episodes 1 --seed S`` replays episode S of
 a longer run. ``--acting`` sets acting-time
 GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``) before the rollout; ``--trace K`` also
@@ -85,7 +85,7 @@ def policy_gap(args) -> None:
                 closing[bool(expert_action[-1] > 0)].append(share)
                 chains = f"  chains closing {share:.0%}"
             episode_gaps.append(np.clip(action, -1, 1) - expert_action)
-            closes.append(bool(action[-1] > 0))  # RoboSuite's gripper reads only the sign of its action
+            closes.append((bool(action[-1] > 0), bool(expert_action[-1] > 0)))  # the gripper reads only the sign
             if args.trace and (len(episode_gaps) - 1) % args.trace == 0:
                 print(f"    step {len(episode_gaps) - 1:3d} {expert.phase:>8} {distances[-1]:.3f} m  policy "
                       f"{_vector(np.clip(action, -1, 1))}  expert {_vector(expert_action)}{chains}")
@@ -97,6 +97,7 @@ def policy_gap(args) -> None:
         print(f"episode {ep} (seed {args.seed + ep}): success {bool(info.get('is_success'))}, {len(gap)} steps, "
               f"closest {min(distances):.3f} m, expert phases {steps}")
         print(f"    {_bias_rms(gap)}")
+        heights.append(float(env.raw_observation[f"{_object_name(args.task)}_pos"][2]))  # the final state too
         print(f"    {_object_end(args.task, env, heights)}")
         print(f"    {_closes_by_phase(expert.phases, phases, closes)}")
         if args.chains:
@@ -171,11 +172,16 @@ def _vector(v: np.ndarray) -> str:
     return "[" + " ".join(f"{x:+.2f}" for x in v) + "]"
 
 
-def _closes_by_phase(order: tuple[str, ...], phases: list[str], closes: list[bool]) -> str:
-    """'policy closes the gripper, per expert phase: above 0/40, ...': the steps on which the policy's action closes
-    the gripper out of the steps the shadowing expert spent in each phase (phases never reached left out)."""
-    counts = [f"{phase} {sum(c for p, c in zip(phases, closes) if p == phase)}/{phases.count(phase)}"
-              for phase in order if phase in phases]
+def _closes_by_phase(order: tuple[str, ...], phases: list[str], closes: list[tuple[bool, bool]]) -> str:
+    """'policy closes the gripper, per expert phase: above 0/40 (expert 0), ...': per phase the shadowing expert
+    was in after each step's ``act`` (phases never reached left out), the steps on which the policy's action closes
+    the gripper out of the steps in that phase, and in brackets on how many of them the expert's own action closes
+    it (the step on which it enters a phase still carries the previous phase's action: ``lower`` -> ``release``
+    closes, so a policy that copies the expert reads ``release 1/5 (expert 1)``)."""
+    counts = []
+    for phase in (phase for phase in order if phase in phases):
+        here = [c for p, c in zip(phases, closes) if p == phase]
+        counts.append(f"{phase} {sum(policy for policy, _ in here)}/{len(here)} (expert {sum(e for _, e in here)})")
     return "policy closes the gripper, per expert phase: " + ", ".join(counts)
 
 

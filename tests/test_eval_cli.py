@@ -68,8 +68,10 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     # the per-phase count of closing steps is the traced gripper signs (as printed: "+0.00" is a small positive)
     closed = sum(re.search(r"policy \[([^\]]+)\]", step).group(1).split()[-1].startswith("+") for step in steps[6:])
     counts = re.search(r"policy closes the gripper, per expert phase: (.*)$", alone, re.M).group(1)
-    counts = [tuple(map(int, re.fullmatch(r"\w+ (\d+)/(\d+)", c).group(1, 2))) for c in counts.split(", ")]
-    assert (sum(n for n, _ in counts), sum(total for _, total in counts)) == (closed, 6), alone
+    counts = [tuple(map(int, re.fullmatch(r"\w+ (\d+)/(\d+) \(expert (\d+)\)", c).groups()))
+              for c in counts.split(", ")]
+    # ... out of the 6 steps, and the expert, which keeps the gripper open here, closes it on none of them
+    assert [sum(column) for column in zip(*counts)] == [closed, 6, 0], alone
     frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
     log = run([sys.executable, str(gap), "data", "--repo-id", "local/lift", "--root", str(data)])
     assert f"{frames} frames, 2 episodes, 2 successful" in log

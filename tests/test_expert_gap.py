@@ -28,9 +28,19 @@ def _end(task, sim, can, gripper, heights):
     return expert_gap._object_end(task, SimpleNamespace(raw_observation=raw, robosuite_env=sim), heights)
 
 
+# RoboSuite 1.5.1's PickPlaceCan: the can is object 3 (Milk, Bread, Cereal, Can), bin 2's quadrant 3 is
+# x 0.10-0.295, y 0.28-0.525 (bin 2 at (0.1, 0.28, 0.8), 0.39 x 0.49 m): its centre is (0.1975, 0.4025)
+CENTRE, BASE = np.array([0.1975, 0.4025]), 0.8
+
+
+def test_the_cans_quadrant_is_the_one_worked_out_by_hand(can_sim):
+    assert can_sim.object_id == 3
+    np.testing.assert_allclose(can_sim.target_bin_placements[can_sim.object_id][:2], CENTRE)
+    assert can_sim.bin2_pos[2] == BASE
+
+
 def test_a_can_set_down_in_its_quadrant_with_the_gripper_away(can_sim):
-    centre = np.asarray(can_sim.target_bin_placements[can_sim.object_id][:2], float)
-    base = float(can_sim.bin2_pos[2])
+    centre, base = CENTRE, BASE
     can = np.r_[centre + [0.03, 0.04], base + 0.06]  # a 3-4-5 triangle: 5 cm from the centre, 6 cm up
     heights = [0.86, 0.85, 0.983, 0.95]  # pressed down 1 cm first: the lift counts from where it started
     line = _end("PickPlaceCan", can_sim, can, can + [0.0, 0.0, 0.05], heights)
@@ -39,14 +49,12 @@ def test_a_can_set_down_in_its_quadrant_with_the_gripper_away(can_sim):
 
 
 def test_a_can_held_too_high_or_set_outside_its_quadrant_is_not_in_it(can_sim):
-    centre = np.asarray(can_sim.target_bin_placements[can_sim.object_id][:2], float)
-    base = float(can_sim.bin2_pos[2])
+    centre, base = CENTRE, BASE
     hover = np.r_[centre, base + 0.137]  # over its centre, but above the 10 cm the success test allows
     line = _end("PickPlaceCan", can_sim, hover, hover + [0.0, 0.009, 0.0], [0.86, 0.9])
     assert line.endswith("0.009 m from the gripper, 0.0 cm from its quadrant's centre, 13.7 cm above bin 2's base, "
                          "in its quadrant False"), line
-    # a quadrant is bin_size / 2 wide: 18 cm off its centre along x is past its edge (RoboSuite's bin is 39 cm)
-    assert can_sim.bin_size[0] / 4 < 0.18
+    # the quadrant reaches 9.75 cm either side of its centre along x: 18 cm off it is past its edge
     outside = np.r_[centre + [0.18, 0.0], base + 0.06]
     line = _end("PickPlaceCan", can_sim, outside, outside + [0.0, 0.0, 0.024], [0.86, 0.9])
     assert line.endswith("18.0 cm from its quadrant's centre, 6.0 cm above bin 2's base, in its quadrant False"), line
@@ -60,6 +68,8 @@ def test_lift_reports_only_the_lift_and_the_distance():
 def test_gripper_closes_are_counted_per_phase_in_the_experts_order():
     order = ("above", "descend", "grasp", "lift", "release", "retreat")
     phases = ["above", "above", "descend", "grasp", "grasp", "lift", "retreat", "retreat", "retreat"]
-    closes = [False, True, False, True, True, True, True, False, True]
-    assert expert_gap._closes_by_phase(order, phases, closes) == (
-        "policy closes the gripper, per expert phase: above 1/2, descend 0/1, grasp 2/2, lift 1/1, retreat 2/3")
+    policy = [False, True, False, True, True, True, True, False, True]
+    expert = [False, False, False, False, True, True, False, False, False]  # entering grasp: still descend's open
+    assert expert_gap._closes_by_phase(order, phases, list(zip(policy, expert))) == (
+        "policy closes the gripper, per expert phase: above 1/2 (expert 0), descend 0/1 (expert 0), "
+        "grasp 2/2 (expert 1), lift 1/1 (expert 1), retreat 2/3 (expert 0)")
