@@ -18,9 +18,9 @@ and whether RoboSuite counts it in its quadrant), which tells a failed grasp fro
 and per phase of the expert the steps on which the policy's action closes the gripper beside those on which the
 expert's does (a policy that holds on through the expert's release and retreat, or opens during its carry).
 Env and torch are seeded per episode (env seed ``--seed`` + i), so ``--episodes 1 --seed S`` replays episode S of
-a longer run. ``--acting`` sets acting-time
-GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``) before the rollout; ``--trace K`` also
-prints every K-th step (phase, distance, policy and expert actions). ``--chains``: at every chunk boundary, the
+a longer run. ``--acting`` sets acting-time GralpConfig fields (CEM, ``decode_starts``; ``GralpPolicy.set_acting``)
+before the rollout; ``--trace K`` also prints every K-th step (phase, distance, policy and expert actions).
+``--chains``: at every chunk boundary, the
 share of the decode's ``decode_starts`` DDIM chains (``CDAE.decode_chains``, before their mean) whose first
 action closes the gripper, per episode split by whether the expert closes it there (and on traced steps).
 
@@ -40,6 +40,7 @@ import json
 import numpy as np
 import torch
 
+from lerobot_gralp.data.scripted import EXPERTS, make_expert
 from lerobot_gralp.protocol import VALIDATION_SEED
 
 HEIGHT_BINS = (-1.0, 0.02, 0.05, 0.10, 1.0)  # metres of gripper height above the object
@@ -49,7 +50,6 @@ def policy_gap(args) -> None:
     from lerobot.envs.utils import preprocess_observation
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_gralp.data.scripted import make_expert
     from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
     from lerobot_gralp.modeling_gralp import GralpPolicy
 
@@ -71,8 +71,8 @@ def policy_gap(args) -> None:
             raw = env.raw_observation
             expert_action = expert.act(raw, env.robosuite_env)
             phases.append(expert.phase)
-            distances.append(float(np.linalg.norm(raw[f"{_object_name(args.task)}_pos"] - raw["robot0_eef_pos"])))
-            heights.append(float(raw[f"{_object_name(args.task)}_pos"][2]))
+            distances.append(float(np.linalg.norm(raw[expert.OBJECT_KEY] - raw["robot0_eef_pos"])))
+            heights.append(float(raw[expert.OBJECT_KEY][2]))
             batch = pre(preprocess_observation(obs))  # env keys -> policy keys, as lerobot-eval maps them
             boundary = not policy._queue  # select_action plans when its action queue is empty
             with torch.no_grad():
@@ -97,7 +97,7 @@ def policy_gap(args) -> None:
         print(f"episode {ep} (seed {args.seed + ep}): success {bool(info.get('is_success'))}, {len(gap)} steps, "
               f"closest {min(distances):.3f} m, expert phases {steps}")
         print(f"    {_bias_rms(gap)}")
-        heights.append(float(env.raw_observation[f"{_object_name(args.task)}_pos"][2]))  # the final state too
+        heights.append(float(env.raw_observation[expert.OBJECT_KEY][2]))  # the final state too
         print(f"    {_object_end(args.task, env, heights)}")
         print(f"    {_closes_by_phase(expert.phases, phases, closes)}")
         if args.chains:
@@ -152,7 +152,7 @@ def _object_end(task: str, env, heights: list[float]) -> str:
     quadrant of bin 2 below 10 cm above the bin's base with the gripper more than about 4.2 cm away
     (``1 - tanh(10 d) < 0.6``)."""
     raw = env.raw_observation
-    pos = raw[f"{_object_name(task)}_pos"]
+    pos = raw[EXPERTS[task].OBJECT_KEY]
     line = (f"object: lifted {100 * (max(heights) - heights[0]):.1f} cm at most; at the end "
             f"{np.linalg.norm(pos - raw['robot0_eef_pos']):.3f} m from the gripper")
     if task == "PickPlaceCan":
@@ -162,10 +162,6 @@ def _object_end(task: str, env, heights: list[float]) -> str:
                  f"{100 * (pos[2] - sim.bin2_pos[2]):.1f} cm above bin 2's base, "
                  f"in its quadrant {not sim.not_in_bin(pos, sim.object_id)}")
     return line
-
-
-def _object_name(task: str) -> str:
-    return {"Lift": "cube", "PickPlaceCan": "Can"}[task]
 
 
 def _vector(v: np.ndarray) -> str:

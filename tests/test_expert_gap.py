@@ -9,6 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from lerobot_gralp.data.scripted import EXPERTS
 from lerobot_gralp.envs.robosuite_env import RobosuiteGymEnv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
@@ -24,7 +25,7 @@ def can_sim():
 
 
 def _end(task, sim, can, gripper, heights):
-    raw = {f"{expert_gap._object_name(task)}_pos": np.asarray(can, float), "robot0_eef_pos": np.asarray(gripper, float)}
+    raw = {EXPERTS[task].OBJECT_KEY: np.asarray(can, float), "robot0_eef_pos": np.asarray(gripper, float)}
     return expert_gap._object_end(task, SimpleNamespace(raw_observation=raw, robosuite_env=sim), heights)
 
 
@@ -40,8 +41,7 @@ def test_the_cans_quadrant_is_the_one_worked_out_by_hand(can_sim):
 
 
 def test_a_can_set_down_in_its_quadrant_with_the_gripper_away(can_sim):
-    centre, base = CENTRE, BASE
-    can = np.r_[centre + [0.03, 0.04], base + 0.06]  # a 3-4-5 triangle: 5 cm from the centre, 6 cm up
+    can = np.r_[CENTRE + [0.03, 0.04], BASE + 0.06]  # a 3-4-5 triangle: 5 cm from the centre, 6 cm up
     heights = [0.86, 0.85, 0.983, 0.95]  # pressed down 1 cm first: the lift counts from where it started
     line = _end("PickPlaceCan", can_sim, can, can + [0.0, 0.0, 0.05], heights)
     assert line == ("object: lifted 12.3 cm at most; at the end 0.050 m from the gripper, 5.0 cm from its quadrant's "
@@ -49,13 +49,12 @@ def test_a_can_set_down_in_its_quadrant_with_the_gripper_away(can_sim):
 
 
 def test_a_can_held_too_high_or_set_outside_its_quadrant_is_not_in_it(can_sim):
-    centre, base = CENTRE, BASE
-    hover = np.r_[centre, base + 0.137]  # over its centre, but above the 10 cm the success test allows
+    hover = np.r_[CENTRE, BASE + 0.137]  # over its centre, but above the 10 cm the success test allows
     line = _end("PickPlaceCan", can_sim, hover, hover + [0.0, 0.009, 0.0], [0.86, 0.9])
     assert line.endswith("0.009 m from the gripper, 0.0 cm from its quadrant's centre, 13.7 cm above bin 2's base, "
                          "in its quadrant False"), line
     # the quadrant reaches 9.75 cm either side of its centre along x: 18 cm off it is past its edge
-    outside = np.r_[centre + [0.18, 0.0], base + 0.06]
+    outside = np.r_[CENTRE + [0.18, 0.0], BASE + 0.06]
     line = _end("PickPlaceCan", can_sim, outside, outside + [0.0, 0.0, 0.024], [0.86, 0.9])
     assert line.endswith("18.0 cm from its quadrant's centre, 6.0 cm above bin 2's base, in its quadrant False"), line
 
