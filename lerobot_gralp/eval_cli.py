@@ -4,7 +4,11 @@ It takes exactly ``lerobot-eval``'s flags, parses them with LeRobot's own parser
 ``EvalPipelineConfig``, runs LeRobot's ``eval_main`` unchanged (so ``eval_info.json`` and the videos are
 LeRobot's), then writes ``d4rl_score.json`` beside ``eval_info.json``
 (:func:`lerobot_gralp.envs.scores.write_score_file`) and prints the normalized score. For other env
-types it is plain ``lerobot-eval``. With ``--env.type=kitchen`` it first compares the subtasks the
+types it is plain ``lerobot-eval``, with one check first: for ``--env.type=robosuite`` it compares the
+task, robot, arm controller and control rate the checkpoint's training data were recorded with
+(``meta/gralp.json``) with the eval env's and warns, naming both, where they differ (a dataset recorded at
+10 Hz or with other controller gains would otherwise be evaluated with actions that mean something else).
+With ``--env.type=kitchen`` it first compares the subtasks the
 checkpoint's training data was made for (``kitchen_tasks`` in ``meta/gralp.json`` of the dataset named in
 the ``train_config.json`` beside the checkpoint) with the subtasks of ``--env.task``, and the data's
 observation-noise ratios with the env's (taking the data's ratios when the command sets none), and warns,
@@ -90,14 +94,46 @@ def kitchen_data_mismatches(checkpoint, env_cfg) -> list[str]:
     return warnings
 
 
+def robosuite_data_mismatches(checkpoint, env_cfg) -> list[str]:
+    """Warnings for a RoboSuite checkpoint whose training data differs from the eval env ``env_cfg``: another
+    task or robot, or another arm controller or control rate (``arm_controller`` and ``control_freq`` in
+    ``meta/gralp.json``, which the converters and ``gralp-collect`` write; a dataset from ``gralp-collect``
+    before ``arm_controller`` was recorded is compared by its controller's name). Empty when they agree, and
+    when the checkpoint names no dataset or the dataset is not on this machine."""
+    from .data import robosuite_common as rc
+
+    meta, record, root = _data_meta(checkpoint)
+    if root is None:
+        return []
+    data = f"the checkpoint's training data ({record.get('repo_id')} at {root})"
+    warnings = [f"{data} is RoboSuite {key} {meta[key]!r}, --env.{key}={getattr(env_cfg, key)!r} evaluates another"
+                for key in ("task", "robot") if key in meta and meta[key] != getattr(env_cfg, key)]
+    arm = meta.get("arm_controller")
+    if arm is None and "controller" in meta:
+        arm = rc.arm_settings(rc.controller_configs(meta["controller"], meta.get("robot", rc.DEFAULT_ROBOT)))
+    diffs = rc.controller_differences(arm or {}, meta.get("control_freq"), controller=env_cfg.controller,
+                                      robot=env_cfg.robot, control_freq=env_cfg.fps)
+    warnings += [rc.mismatch_warning(data, key, got, want) for key, (got, want) in diffs.items()]
+    return warnings
+
+
+def data_mismatches(checkpoint, env_cfg) -> list[str]:
+    """The warnings of :func:`kitchen_data_mismatches` or :func:`robosuite_data_mismatches` for ``env_cfg``'s
+    type (after taking the data's kitchen noise where the command sets none); [] for other env types."""
+    if env_cfg.type == "kitchen":
+        adopt_data_noise(checkpoint, env_cfg)
+        return kitchen_data_mismatches(checkpoint, env_cfg)
+    if env_cfg.type == "robosuite":
+        return robosuite_data_mismatches(checkpoint, env_cfg)
+    return []
+
+
 @parser.wrap()
 def gralp_eval(cfg: EvalPipelineConfig):
     from lerobot.scripts.lerobot_eval import eval_main
 
-    if cfg.env is not None and cfg.env.type == "kitchen":
-        checkpoint = cfg.policy.pretrained_path if cfg.policy else None
-        adopt_data_noise(checkpoint, cfg.env)
-        for warning in kitchen_data_mismatches(checkpoint, cfg.env):
+    if cfg.env is not None:
+        for warning in data_mismatches(cfg.policy.pretrained_path if cfg.policy else None, cfg.env):
             logging.warning(warning)
     eval_main(cfg)
     if cfg.env is None or cfg.env.type not in D4RL_ENV_TYPES:

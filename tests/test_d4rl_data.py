@@ -202,6 +202,34 @@ def test_kitchen_demos_are_cut_at_the_horizon_as_d4rl_loads_them(fx, tmp_path):
     assert read_gralp_meta(tmp_path / "whole")["split_at_horizon"] is None
 
 
+def test_kitchen_goal_block_that_names_no_subtask_needs_kitchen_tasks(fx, tmp_path):
+    """A kitchen file whose goal block names no subtask (here zeroed in the second episode) is refused, naming
+    the episode, instead of being labelled with a guessed task set; ``--kitchen-tasks`` gives the set, which
+    then names the episode's task, sets its done rule (two subtasks: a final reward of 2 is a terminal) and is
+    recorded in meta/gralp.json, where gralp-eval compares it with --env.task."""
+    src = h5_arrays(fx / "d4rl" / "kitchen.hdf5")
+    ends = np.flatnonzero(src["terminals"])
+    obs, rewards = src["observations"].copy(), src["rewards"].copy()
+    second = slice(ends[0] + 1, ends[1] + 1)
+    obs[second, 30:] = 0.0
+    rewards[second.stop - 1] = 2.0
+    path = rewrite(fx / "d4rl" / "kitchen.hdf5", tmp_path / "nogoal.hdf5", observations=obs, rewards=rewards)
+    with pytest.raises(DataError, match="names no D4RL kitchen subtask; pass --kitchen-tasks") as info:
+        d4rl_conv.convert(path, "kitchen", repo_id="local/k", root=tmp_path / "k")
+    assert "key 'observations', episode 1" in str(info.value) and "nogoal.hdf5" in str(info.value)
+    assert not (tmp_path / "k").exists()
+    with pytest.raises(DataError, match="unknown kitchen subtasks") as info:
+        d4rl_conv.convert(path, "kitchen", repo_id="local/k", root=tmp_path / "k", kitchen_tasks=("dishwasher",))
+    assert "key '--kitchen-tasks'" in str(info.value)
+    d4rl_conv.convert(path, "kitchen", repo_id="local/k", root=tmp_path / "k", kitchen_tasks=("kettle", "microwave"))
+    meta = read_gralp_meta(tmp_path / "k")
+    four = ["microwave", "kettle", "light switch", "slide cabinet"]
+    assert sorted(map(tuple, meta["kitchen_tasks"])) == [("microwave", "kettle"), tuple(four)]
+    ds = load(tmp_path / "k", "local/k")
+    done = column(ds, "next.done").reshape(-1)
+    assert len(episode_lengths(ds)) == 2 and bool(done[ends[1]])  # 2 of its 2 subtasks: a terminal
+
+
 def test_gralp_training_batch_with_horizon_deltas(fx, manifest, tmp_path):
     """A GRALP-style batch: observation window -24..8, actions -24..7, rewards 0..7 (H = 8).
 
@@ -579,6 +607,39 @@ def test_minari_truncated_hdf5(fx, tmp_path):
     with pytest.raises(DataError, match="truncated or corrupt") as info:
         minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out")
     assert "data" in str(info.value)
+
+
+@pytest.mark.parametrize("where", ["open", "first episode", "later episode"])
+def test_minari_errors_the_reader_does_not_name_are_not_bad_input(fx, tmp_path, monkeypatch, where):
+    """Only the errors a truncated or unreadable file raises (h5py's OSError, a missing array's KeyError) read
+    as bad data; anything else from minari or from our code is a bug and propagates as itself."""
+    import minari
+
+    d = _copy_minari(fx, tmp_path, "pen")
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("a bug, not bad data")
+
+    if where == "open":
+        monkeypatch.setattr(minari, "MinariDataset", boom)
+    else:
+        real = minari.MinariDataset.iterate_episodes
+        calls = []
+
+        def failing():  # raises on the first next(), where the converter reads an episode
+            boom()
+            yield
+
+        def iterate(self, *args, **kwargs):
+            calls.append(args)
+            if where == "first episode" or len(calls) > 1:
+                return failing()
+            return real(self, *args, **kwargs)
+
+        monkeypatch.setattr(minari.MinariDataset, "iterate_episodes", iterate)
+    with pytest.raises(RuntimeError, match="a bug, not bad data"):
+        minari_conv.convert(d, repo_id="local/x", root=tmp_path / "out")
+    assert not (tmp_path / "out").exists()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from conftest import REPO_ROOT, subprocess_env
 from test_train_cli import SMALL_POLICY
 
@@ -115,3 +116,81 @@ def test_gralp_eval_warns_when_kitchen_tasks_or_noise_differ_from_the_data(tmp_p
     explicit = KitchenEnvConfig(task="mixed", robot_noise_ratio=0.1)  # an explicit ratio is kept, and warned about
     assert not adopt_data_noise(ckpt, explicit) and len(kitchen_data_mismatches(ckpt, explicit)) == 1
     assert kitchen_data_mismatches(tmp_path / "no-ckpt", KitchenEnvConfig()) == []  # nothing to compare with
+
+
+def _checkpoint_of(tmp_path, meta: dict):
+    """A checkpoint folder whose train_config.json names a dataset whose meta/gralp.json is ``meta``."""
+    data, ckpt = tmp_path / "data", tmp_path / "ckpt"
+    (data / "meta").mkdir(parents=True, exist_ok=True)
+    ckpt.mkdir(exist_ok=True)
+    (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": "local/d", "root": str(data)}}))
+    (data / "meta" / "gralp.json").write_text(json.dumps(meta))
+    return ckpt
+
+
+def test_gralp_eval_warns_when_robosuite_task_controller_or_rate_differ_from_the_data(tmp_path):
+    from lerobot_gralp.data import robosuite_common as rc
+    from lerobot_gralp.envs.robosuite import RobosuiteEnvConfig
+    from lerobot_gralp.eval_cli import robosuite_data_mismatches
+
+    arm = rc.arm_settings(rc.controller_configs())
+    assert arm["type"] == "OSC_POSE" and arm["kp"] == 150  # RoboSuite 1.5's default OSC_POSE gains
+    same = {"task": "Lift", "robot": "Panda", "control_freq": 20, "arm_controller": arm}
+    lift = RobosuiteEnvConfig(task="Lift")
+    assert robosuite_data_mismatches(_checkpoint_of(tmp_path, same), lift) == []
+    [warning] = robosuite_data_mismatches(_checkpoint_of(tmp_path, {**same, "control_freq": 10}), lift)
+    assert "local/d" in warning and "control_freq is 10" in warning and "is 20" in warning
+    assert "--env.fps=10" in warning
+    assert robosuite_data_mismatches(_checkpoint_of(tmp_path, {**same, "control_freq": 10}),
+                                     RobosuiteEnvConfig(task="Lift", fps=10)) == []
+    [warning] = robosuite_data_mismatches(_checkpoint_of(tmp_path, {**same, "arm_controller": {**arm, "kp": 100}}),
+                                          lift)
+    assert "controller.kp is 100" in warning and "is 150" in warning
+    [warning] = robosuite_data_mismatches(_checkpoint_of(tmp_path, {**same, "task": "PickPlaceCan"}), lift)
+    assert "task 'PickPlaceCan'" in warning and "--env.task='Lift'" in warning
+    # gralp-collect's meta before arm_controller: compared by the controller's name
+    old = {"task": "Lift", "robot": "Panda", "controller": "OSC_POSE", "control_freq": 20}
+    assert robosuite_data_mismatches(_checkpoint_of(tmp_path, old), lift) == []
+    warnings = robosuite_data_mismatches(_checkpoint_of(tmp_path, old),
+                                         RobosuiteEnvConfig(task="Lift", controller="OSC_POSITION"))
+    assert any("controller.type is 'OSC_POSE'" in w and "'OSC_POSITION'" in w and "--env.controller=OSC_POSE" in w
+               for w in warnings), warnings
+    assert robosuite_data_mismatches(tmp_path / "no-ckpt", lift) == []  # nothing to compare with
+
+
+@pytest.mark.parametrize("env", ["kitchen", "robosuite"])
+def test_gralp_eval_logs_the_data_warnings_before_it_evaluates(tmp_path, monkeypatch, caplog, env):
+    """``gralp-eval`` itself runs the checks above and logs their warnings before LeRobot's ``eval_main``
+    (stubbed here: the rollouts are not what is tested)."""
+    import logging
+
+    import lerobot.scripts.lerobot_eval as lerobot_eval
+    from lerobot.configs.eval import EvalPipelineConfig
+
+    from lerobot_gralp.configuration_gralp import GralpConfig
+    from lerobot_gralp.envs.kitchen import KitchenEnvConfig
+    from lerobot_gralp.envs.robosuite import RobosuiteEnvConfig
+    from lerobot_gralp.eval_cli import gralp_eval
+
+    if env == "kitchen":
+        meta = {"kitchen_tasks": ["microwave", "kettle", "bottom burner", "light switch"]}
+        env_cfg, expected = KitchenEnvConfig(task="complete"), ("bottom burner", "--env.task=complete")
+    else:
+        meta = {"task": "Lift", "control_freq": 10}
+        env_cfg, expected = RobosuiteEnvConfig(task="Lift"), ("control_freq is 10", "--env.fps=10")
+    ckpt = _checkpoint_of(tmp_path, meta)
+    seen = []
+
+    def eval_main(cfg):
+        seen.append([r.getMessage() for r in caplog.records if r.levelno == logging.WARNING])
+        raise SystemExit(0)  # stop before the score file: no rollouts ran
+
+    monkeypatch.setattr(lerobot_eval, "eval_main", eval_main)
+    monkeypatch.setattr(sys, "argv", ["gralp-eval"])
+    policy = GralpConfig()
+    policy.pretrained_path = ckpt
+    cfg = EvalPipelineConfig(env=env_cfg, policy=policy, output_dir=tmp_path / "out")
+    with caplog.at_level(logging.WARNING), pytest.raises(SystemExit):
+        gralp_eval(cfg)
+    [warnings] = seen
+    assert any(all(e in w for e in expected) for w in warnings), warnings

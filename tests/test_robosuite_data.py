@@ -107,6 +107,10 @@ def test_replay_converter_regenerates_the_collected_dataset_exactly(rs, tmp_path
     np.testing.assert_array_equal(a["next.reward"], a["next.success"].astype(np.float32))  # sparse
     meta = read_gralp_meta(root)
     assert meta["replay"]["max_deviation"] == 0.0 and meta["task"] == task
+    # what gralp-eval compares with the eval env: the recording's arm controller and rate (the collector's:
+    # RoboSuite 1.5's OSC_POSE at 20 Hz)
+    assert meta["eval_env_mismatch"] == {} and meta["control_freq"] == 20
+    assert meta["arm_controller"]["type"] == "OSC_POSE" and meta["arm_controller"]["kp"] == 150
     tasks = converted.meta.tasks
     assert list(tasks.index) == [ROBOSUITE_TASK_TEXT[task]]
 
@@ -342,8 +346,10 @@ def test_robomimic_controller_and_rate_are_compared_with_the_eval_env(rs, tmp_pa
     other = _edited(src, tmp_path / "other.hdf5", old_style)
     with caplog.at_level(logging.WARNING):
         robomimic.convert(other, repo_id="local/test", root=tmp_path / "other")
-    assert read_gralp_meta(tmp_path / "other")["eval_env_mismatch"] == {"control_freq": [10, 20],
-                                                                        "controller.kp": [100, 150]}
+    meta = read_gralp_meta(tmp_path / "other")
+    assert meta["eval_env_mismatch"] == {"control_freq": [10, 20], "controller.kp": [100, 150]}
+    assert meta["control_freq"] == 10 and meta["arm_controller"]["kp"] == 100  # for gralp-eval's check
+    assert meta["arm_controller"]["input_type"] == "delta"  # control_delta read as input_type
     text = caplog.text
     assert "other.hdf5" in text and "control_freq is 10" in text and "--env.fps=10" in text and "kp is 100" in text
 
@@ -536,13 +542,17 @@ def test_robomimic_kill_mid_overwrite_keeps_the_old_dataset(rs, tmp_path):
     assert not partial.exists() and entries(tmp_path) == ["big.hdf5", "out"]
 
 
-def test_cli_reports_bad_input_and_exits_2(rs, tmp_path):
-    src = _edited(rs["dir"] / rs["Lift"]["demo_hdf5"], tmp_path / "bad.hdf5",
-                  lambda f: f["data"].attrs.__setitem__("env", "Door"))
+@pytest.mark.parametrize("defect", ["ragged", "unknown env"])
+def test_cli_reports_bad_input_and_exits_2_naming_file_key_and_episode(rs, tmp_path, defect):
+    edit, key, episode, message = DEMO_DEFECTS[defect]
+    src = _edited(rs["dir"] / rs["Lift"]["demo_hdf5"], tmp_path / "bad.hdf5", edit)
     proc = subprocess.run([str(BIN / "gralp-convert"), "robosuite", str(src), "--repo-id", "local/t", "--root",
                            str(tmp_path / "out")], env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2, proc.stderr[-2000:]
-    assert "gralp-convert: error: file" in proc.stderr and "unknown env 'Door'" in proc.stderr
+    assert "gralp-convert: error: file" in proc.stderr and "bad.hdf5" in proc.stderr
+    assert last_line(proc).startswith("gralp-convert: error:")  # its own message, not a traceback
+    assert f"key '{key}'" in proc.stderr and message in proc.stderr
+    assert episode is None or f"episode {episode}" in proc.stderr
     assert nothing_at(tmp_path / "out")
 
 
@@ -576,6 +586,7 @@ def test_collector_keeps_failures_and_records_seeds(tmp_path, capsys):
     assert lengths(ds) == [30, 30, 30] and not a["next.done"].any() and not a["next.success"].any()
     meta = read_gralp_meta(root)
     assert meta["stats"]["seeds"] == [5, 6, 7] and meta["stats"]["success"] == [False] * 3
+    assert meta["control_freq"] == 20 and meta["arm_controller"]["kp"] == 150  # gralp-eval compares these
     # without --keep-failures the failures are retried and, here, never succeed
     code = collect_main(["robosuite", "--task", "Lift", "--episodes", "2", "--horizon", "30", "--max-attempts", "2",
                          "--repo-id", "local/test", "--root", str(tmp_path / "none")])

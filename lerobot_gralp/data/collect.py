@@ -342,6 +342,7 @@ def _run(args: argparse.Namespace) -> DatasetSummary:
         "task": task,
         "robot": env.robot,
         "controller": env.controller,
+        "arm_controller": rc.arm_settings(rc.controller_configs(env.controller, env.robot)),
         "control_freq": env.control_freq,
         "horizon": horizon,
         "noise": args.noise,

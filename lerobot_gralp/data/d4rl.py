@@ -33,7 +33,8 @@ Mapping (:mod:`lerobot_gralp.data.layout`):
   a dimension off, a different layout. Both map to ``observation.state`` = robot qpos (9) and
   ``observation.environment_state`` = object qpos (21) (``kitchen_from_d4rl`` here, ``kitchen_from_gymnasium``
   for Minari). The goal block is constant per dataset; it is not a feature, but the subtasks it encodes
-  (D4RL ``_get_task_goal``) name the task string and are recorded in ``meta/gralp.json``.
+  (D4RL ``_get_task_goal``) name the task string and are recorded in ``meta/gralp.json``; an episode whose
+  block names no subtask is an error unless ``--kitchen-tasks`` names them (no guessed default set).
 * ``next.reward``: the file's rewards, unchanged. D4RL's Adroit files already use D4RL's reward; D4RL's
   kitchen files hold the relabelled Markovian reward (number of subtasks in their goal state on the
   frame, ``generate_kitchen_datasets.py``).
@@ -55,7 +56,7 @@ normalized score), the horizon, the episode-end counts, the kitchen subtasks and
 Bad input raises :class:`~lerobot_gralp.data.writer.DataError` naming the file, the key and the episode:
 missing keys, ragged lengths, NaN / inf, a flag other than 0 / 1 (NaN included) in ``terminals``,
 ``timeouts`` or ``infos/goal_achieved``, an empty file, a wrong observation or action dimension, an
-unknown env name, a truncated or corrupt hdf5.
+unknown env name, a truncated or corrupt hdf5, a Kitchen goal block that names no subtask.
 """
 
 from __future__ import annotations
@@ -73,11 +74,12 @@ from ..envs.d4rl_specs import (
     D4RL_ENVS,
     D4RL_KITCHEN_NOISE_RATIO,
     KITCHEN,
-    KITCHEN_DEFAULT_TASKS,
+    KITCHEN_TASK_ORDER,
     adroit_task_text,
     d4rl_task,
     kitchen_task_text,
     kitchen_tasks_from_goal,
+    order_kitchen_tasks,
     reference_metadata,
 )
 from .layout import (
@@ -129,6 +131,7 @@ class EpisodeSpan:
     stop: int  # exclusive
     terminal: bool  # ended on a terminal (not a time-out, not the end of the file)
     unfinished: bool = False  # trailing frames with no end flag
+    tasks: tuple[str, ...] = ()  # Kitchen: the subtasks of its goal block (D4RL order)
 
 
 def expected_dims(env: str) -> tuple[int, int]:
@@ -323,9 +326,32 @@ def _check_finite(f: D4RLFile, spans: list[EpisodeSpan]) -> None:
             )
 
 
-def _kitchen_tasks(f: D4RLFile, span: EpisodeSpan) -> tuple[str, ...]:
-    tasks = kitchen_tasks_from_goal(f.observations[span.start, KITCHEN_GOAL_SLICE])
-    return tasks
+def kitchen_task_names(tasks, *, file, key: str) -> tuple[str, ...]:
+    """``tasks`` (names of kitchen subtasks) in D4RL's order; a :class:`DataError` naming ``key`` for an
+    unknown name (shared with the Minari converter's ``--kitchen-tasks``)."""
+    try:
+        return order_kitchen_tasks(tasks)
+    except ValueError as e:
+        raise DataError(str(e), file=file, key=key) from None
+
+
+def _with_kitchen_tasks(f: D4RLFile, spans: list[EpisodeSpan],
+                        requested: tuple[str, ...] | None = None) -> list[EpisodeSpan]:
+    """``spans`` with the subtasks each episode's goal block names (D4RL ``_get_task_goal``: every frame of a
+    file holds the same block). An episode whose block names none takes ``requested`` (``--kitchen-tasks``);
+    without it that is a :class:`DataError`: no guessed task set, which would score other subtasks than the
+    data's at evaluation."""
+    fallback = kitchen_task_names(requested, file=f.path, key="--kitchen-tasks") if requested else None
+    out = []
+    for i, span in enumerate(spans):
+        tasks = kitchen_tasks_from_goal(f.observations[span.start, KITCHEN_GOAL_SLICE]) or fallback
+        if not tasks:
+            raise DataError("the goal block (observation dims 30-59) names no D4RL kitchen subtask; pass "
+                            "--kitchen-tasks (e.g. --kitchen-tasks microwave kettle 'light switch' 'slide "
+                            f"cabinet'; known: {', '.join(KITCHEN_TASK_ORDER)})",
+                            file=f.path, key="observations", episode=i)
+        out.append(dataclasses.replace(span, tasks=tasks))
+    return out
 
 
 def kitchen_terminal(rewards: np.ndarray, n_tasks: int) -> bool:
@@ -337,9 +363,7 @@ def kitchen_terminal(rewards: np.ndarray, n_tasks: int) -> bool:
 
 
 def _apply_kitchen_done_rule(f: D4RLFile, spans: list[EpisodeSpan]) -> list[EpisodeSpan]:
-    return [dataclasses.replace(s, terminal=kitchen_terminal(f.rewards[s.start:s.stop],
-                                                             len(_kitchen_tasks(f, s) or KITCHEN_DEFAULT_TASKS)))
-            for s in spans]
+    return [dataclasses.replace(s, terminal=kitchen_terminal(f.rewards[s.start:s.stop], len(s.tasks))) for s in spans]
 
 
 def d4rl_layout(env: str, has_success: bool) -> Layout:
@@ -354,8 +378,7 @@ def iter_episodes(f: D4RLFile, spans: list[EpisodeSpan]) -> Iterator[Episode]:
         if f.env == KITCHEN:
             state, env_state = kitchen_from_d4rl(f.observations[sl])
             frames = {OBS_STATE: state, OBS_ENV_STATE: env_state}
-            tasks = _kitchen_tasks(f, span) or KITCHEN_DEFAULT_TASKS
-            task = kitchen_task_text(tasks)
+            task = kitchen_task_text(span.tasks)
         else:
             frames = {OBS_STATE: adroit_state(f.observations[sl], f.env)}
             task = adroit_task_text(f.env)
@@ -382,7 +405,7 @@ def gralp_metadata(f: D4RLFile, spans: list[EpisodeSpan], split_at_horizon: int 
         "source_metadata": f.metadata,
     }
     if f.env == KITCHEN:
-        sets = sorted({_kitchen_tasks(f, s) for s in spans})
+        sets = sorted({s.tasks for s in spans})
         meta["kitchen_tasks"] = list(sets[0]) if len(sets) == 1 else [list(s) for s in sets]
         meta["observation_noise"] = {"robot": D4RL_KITCHEN_NOISE_RATIO, "object": D4RL_KITCHEN_NOISE_RATIO,
                                      "from": "D4RL's kitchen env (robot_noise_ratio 0.1 on robot and object joints)"}
@@ -390,11 +413,12 @@ def gralp_metadata(f: D4RLFile, spans: list[EpisodeSpan], split_at_horizon: int 
 
 
 def convert(file: str | Path, env: str, *, repo_id: str, root: str | Path, overwrite: bool = False,
-            split_at_horizon: bool = True) -> DatasetSummary:
+            split_at_horizon: bool = True, kitchen_tasks: tuple[str, ...] | None = None) -> DatasetSummary:
     """Convert a D4RL hdf5 file to a LeRobotDataset at ``root`` (atomically).
 
     ``split_at_horizon``: for a file without ``timeouts``, cut episodes at the env's ``max_episode_steps``
     as D4RL's loaders do (the module docstring); ignored when the file has ``timeouts``.
+    ``kitchen_tasks``: the subtasks of Kitchen episodes whose goal block names none (else a DataError).
     """
     check_target(root, overwrite)
     f = read_d4rl_file(file, env)
@@ -404,7 +428,7 @@ def convert(file: str | Path, env: str, *, repo_id: str, root: str | Path, overw
     spans = split_episodes(f.terminals, timeouts)
     _check_finite(f, spans)
     if env == KITCHEN:
-        spans = _apply_kitchen_done_rule(f, spans)
+        spans = _apply_kitchen_done_rule(f, _with_kitchen_tasks(f, spans, kitchen_tasks))
     if spans[-1].unfinished:
         log.warning(
             "%s: the last %d frames have no terminal/timeout flag; kept as an episode ending in a time-out",
@@ -414,9 +438,6 @@ def convert(file: str | Path, env: str, *, repo_id: str, root: str | Path, overw
         log.warning("%s: no 'timeouts' key; episodes split on 'terminals'%s", f.path,
                     f" and every {horizon} steps (D4RL's max_episode_steps; --no-split-at-horizon keeps whole demos)"
                     if horizon else " only (--no-split-at-horizon)")
-    if env == KITCHEN and any(not _kitchen_tasks(f, s) for s in spans):
-        log.warning("%s: no D4RL subtask found in the goal block of some episodes; their task string names "
-                    "the default set %s", f.path, list(KITCHEN_DEFAULT_TASKS))
     summary = write_lerobot_dataset(
         iter_episodes(f, spans),
         repo_id=repo_id,
@@ -440,8 +461,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="for a file without 'timeouts' (D4RL Kitchen), end an episode every max_episode_steps "
                              "frames (Kitchen 280) as D4RL's qlearning_dataset does (default); "
                              "--no-split-at-horizon keeps whole demos")
+    parser.add_argument("--kitchen-tasks", nargs="+", default=None, metavar="TASK",
+                        help="Kitchen: the subtasks of episodes whose goal block names none (otherwise an error)")
 
 
 def run(args: argparse.Namespace) -> DatasetSummary:
     return convert(args.file, args.env, repo_id=args.repo_id, root=args.root, overwrite=args.overwrite,
-                   split_at_horizon=args.split_at_horizon)
+                   split_at_horizon=args.split_at_horizon, kitchen_tasks=args.kitchen_tasks)

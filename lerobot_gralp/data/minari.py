@@ -81,12 +81,11 @@ from ..envs.d4rl_specs import (
     adroit_task_text,
     d4rl_task,
     kitchen_task_text,
-    order_kitchen_tasks,
     reference_metadata,
 )
 from ..envs.maze import task_text
 from ..envs.pointmaze_env import FPS as POINTMAZE_FPS
-from .d4rl import kitchen_terminal
+from .d4rl import kitchen_task_names, kitchen_terminal
 from .layout import (
     ACTION,
     POINTMAZE_ACTION_DIM,
@@ -271,27 +270,20 @@ def to_d4rl_reward(env: str, rewards: np.ndarray, next_observations: np.ndarray,
     return rewards - 0.2 * hand_to_object_distance(env, next_observations)
 
 
-def _kitchen_task_names(tasks, *, file, key: str) -> tuple[str, ...]:
-    try:
-        return order_kitchen_tasks(tasks)
-    except ValueError as e:
-        raise DataError(str(e), file=file, key=key) from None
-
-
 def _kitchen_tasks(dataset, requested: tuple[str, ...] | None = None, *, file=None) -> tuple[str, ...]:
     """The subtasks of a kitchen dataset: ``requested`` (``--kitchen-tasks``), else the observation space's
     ``desired_goal`` keys, else the env spec's ``tasks_to_complete`` (FrankaKitchen-v1's default when the
     spec gives none: all seven); a :class:`DataError` when neither the space nor the spec says."""
     if requested:
-        return _kitchen_task_names(requested, file=file, key="--kitchen-tasks")
+        return kitchen_task_names(requested, file=file, key="--kitchen-tasks")
     space = dataset.observation_space
     spaces = getattr(space, "spaces", None)
     if spaces is not None and "desired_goal" in spaces and hasattr(spaces["desired_goal"], "spaces"):
-        return _kitchen_task_names(spaces["desired_goal"].spaces.keys(), file=file, key="observation_space")
+        return kitchen_task_names(spaces["desired_goal"].spaces.keys(), file=file, key="observation_space")
     spec = dataset.env_spec
     if spec is not None and _KITCHEN_ID.match(spec.id or ""):
         tasks = (spec.kwargs or {}).get("tasks_to_complete")
-        return _kitchen_task_names(tasks if tasks else KITCHEN_TASK_ORDER, file=file, key="env_spec")
+        return kitchen_task_names(tasks if tasks else KITCHEN_TASK_ORDER, file=file, key="env_spec")
     raise DataError("cannot read the kitchen task set: the observation space has no 'desired_goal' dict and there "
                     "is no FrankaKitchen env spec; pass --kitchen-tasks (e.g. --kitchen-tasks microwave kettle "
                     f"'light switch' 'slide cabinet'; known: {', '.join(KITCHEN_TASK_ORDER)})",

@@ -286,6 +286,8 @@ def convert(path: str | Path, *, repo_id: str, root: str | Path, filter_key: str
         "filter_key": filter_key,
         "demos": rf.demos,
         "env_args": rf.env_args,
+        "control_freq": rf.control_freq,
+        "arm_controller": rc.arm_settings((rf.env_args.get("env_kwargs") or {}).get("controller_configs")),
         "ends_at_first_success": not keep_after_success,
         "object_layout": ("as stored" if rf.task != "PickPlaceCan" or rf.env_version >= OBJECT_LAYOUT_SINCE
                           else f"converted to RoboSuite 1.5's from {'.'.join(map(str, rf.env_version))}'s"),

@@ -124,24 +124,44 @@ def arm_controller(config: dict) -> dict:
     return part
 
 
+def arm_settings(controller_config: dict | None) -> dict:
+    """The :data:`CONTROLLER_KEYS` of a controller config's arm part (what ``meta/gralp.json`` records as
+    ``arm_controller``); {} for no config."""
+    arm = arm_controller(controller_config) if controller_config else {}
+    return {key: arm[key] for key in CONTROLLER_KEYS if key in arm}
+
+
+def controller_differences(data_arm: dict, data_freq: int | None, *, controller: str = DEFAULT_CONTROLLER,
+                           robot: str = DEFAULT_ROBOT, control_freq: int = DEFAULT_CONTROL_FREQ) -> dict:
+    """Where a dataset's arm controller (:func:`arm_settings`) and control rate differ from an eval env's
+    (``--env.controller``, ``--env.robot``, ``--env.fps``; RoboSuite 1.5's gains for that controller):
+    ``{setting: [dataset's, eval env's]}``, {} when they agree. Settings the dataset does not record are not
+    compared."""
+    diffs: dict = {}
+    if data_freq is not None and data_freq != control_freq:
+        diffs["control_freq"] = [data_freq, control_freq]
+    env = arm_settings(controller_configs(controller, robot)) if data_arm else {}
+    for key in CONTROLLER_KEYS:
+        if key in data_arm and data_arm[key] != env.get(key):
+            diffs[f"controller.{key}"] = [data_arm[key], env.get(key)]
+    return diffs
+
+
+def mismatch_warning(where, key: str, got, want) -> str:
+    """The warning for one :func:`controller_differences` entry, with the flag that would fix it."""
+    hint = {"control_freq": f" (evaluate with --env.fps={got})",
+            "controller.type": f" (evaluate with --env.controller={got})"}.get(key, "")
+    return (f"{where}: the dataset's {key} is {got!r}, the robosuite eval env's is {want!r}{hint}: actions may "
+            "mean something else at evaluation")
+
+
 def eval_env_mismatch(controller_config: dict | None, control_freq: int, *, file) -> dict:
     """Where a dataset's controller and control rate differ from the eval env's defaults (``--env.type=robosuite``:
     ``OSC_POSE`` at 20 Hz, RoboSuite 1.5's default gains): ``{setting: [dataset's, eval env's]}``, each
     difference also logged as a warning naming both values ({} when they agree)."""
-    diffs: dict = {}
-    if control_freq != DEFAULT_CONTROL_FREQ:
-        diffs["control_freq"] = [control_freq, DEFAULT_CONTROL_FREQ]
-    if controller_config:
-        data, env = arm_controller(controller_config), arm_controller(controller_configs())
-        for key in CONTROLLER_KEYS:
-            if key in data and data[key] != env.get(key):
-                diffs[f"controller.{key}"] = [data[key], env.get(key)]
+    diffs = controller_differences(arm_settings(controller_config), control_freq)
     for key, (got, want) in diffs.items():
-        hint = {"control_freq": f" (evaluate with --env.fps={got})",
-                "controller.type": f" (evaluate with --env.controller={got})"}.get(key, "")
-        logging.getLogger(__name__).warning(
-            "%s: the dataset's %s is %r, the robosuite eval env's is %r%s: actions may mean something else at "
-            "evaluation", file, key, got, want, hint)
+        logging.getLogger(__name__).warning(mismatch_warning(file, key, got, want))
     return diffs
 
 

@@ -264,6 +264,7 @@ def convert(
         "task": demo_file.task,
         "robot": demo_file.robot,
         "control_freq": demo_file.control_freq,
+        "arm_controller": rc.arm_settings(demo_file.controller_config),
         "dense_reward": dense_reward,
         "ends_at_first_success": not keep_after_success,
         "replay": {},  # filled once every demo has been replayed
