@@ -97,9 +97,11 @@ def kitchen_data_mismatches(checkpoint, env_cfg) -> list[str]:
 def robosuite_data_mismatches(checkpoint, env_cfg) -> list[str]:
     """Warnings for a RoboSuite checkpoint whose training data differs from the eval env ``env_cfg``: another
     task or robot, or another arm controller or control rate (``arm_controller`` and ``control_freq`` in
-    ``meta/gralp.json``, which the converters and ``gralp-collect`` write; a dataset from ``gralp-collect``
-    before ``arm_controller`` was recorded is compared by its controller's name). Empty when they agree, and
-    when the checkpoint names no dataset or the dataset is not on this machine."""
+    ``meta/gralp.json``, which the converters and ``gralp-collect`` write). Datasets written before
+    ``arm_controller`` was recorded: ``gralp-collect``'s are compared by their controller's name, robomimic
+    conversions by the ``env_args`` they keep, ``gralp-convert robosuite`` ones by rate only (convert again
+    for the rest). Empty when they agree, and when the checkpoint names no dataset or the dataset is not on
+    this machine."""
     from .data import robosuite_common as rc
 
     meta, record, root = _data_meta(checkpoint)
@@ -108,10 +110,15 @@ def robosuite_data_mismatches(checkpoint, env_cfg) -> list[str]:
     data = f"the checkpoint's training data ({record.get('repo_id')} at {root})"
     warnings = [f"{data} is RoboSuite {key} {meta[key]!r}, --env.{key}={getattr(env_cfg, key)!r} evaluates another"
                 for key in ("task", "robot") if key in meta and meta[key] != getattr(env_cfg, key)]
-    arm = meta.get("arm_controller")
+    arm, freq = meta.get("arm_controller"), meta.get("control_freq")
+    env_kwargs = (meta.get("env_args") or {}).get("env_kwargs") or {}  # robomimic's
     if arm is None and "controller" in meta:
         arm = rc.arm_settings(rc.controller_configs(meta["controller"], meta.get("robot", rc.DEFAULT_ROBOT)))
-    diffs = rc.controller_differences(arm or {}, meta.get("control_freq"), controller=env_cfg.controller,
+    elif arm is None:
+        arm = rc.arm_settings(env_kwargs.get("controller_configs"))
+    if freq is None:
+        freq = env_kwargs.get("control_freq")
+    diffs = rc.controller_differences(arm, freq, controller=env_cfg.controller,
                                       robot=env_cfg.robot, control_freq=env_cfg.fps)
     warnings += [rc.mismatch_warning(data, key, got, want) for key, (got, want) in diffs.items()]
     return warnings

@@ -148,6 +148,13 @@ def test_gralp_eval_warns_when_robosuite_task_controller_or_rate_differ_from_the
     assert "controller.kp is 100" in warning and "is 150" in warning
     [warning] = robosuite_data_mismatches(_checkpoint_of(tmp_path, {**same, "task": "PickPlaceCan"}), lift)
     assert "task 'PickPlaceCan'" in warning and "--env.task='Lift'" in warning
+    [warning] = robosuite_data_mismatches(_checkpoint_of(tmp_path, {**same, "robot": "Sawyer"}), lift)
+    assert "robot 'Sawyer'" in warning and "--env.robot='Panda'" in warning
+    # a robomimic conversion made before arm_controller was recorded: read from the env_args it keeps
+    robomimic = {"task": "Lift", "env_args": {"env_kwargs": {"control_freq": 10, "controller_configs": {
+        "body_parts": {"right": {**arm, "kp": 100}}}}}}
+    warnings = robosuite_data_mismatches(_checkpoint_of(tmp_path, robomimic), lift)
+    assert len(warnings) == 2 and "control_freq is 10" in warnings[0] and "controller.kp is 100" in warnings[1]
     # gralp-collect's meta before arm_controller: compared by the controller's name
     old = {"task": "Lift", "robot": "Panda", "controller": "OSC_POSE", "control_freq": 20}
     assert robosuite_data_mismatches(_checkpoint_of(tmp_path, old), lift) == []

@@ -349,6 +349,7 @@ def test_robomimic_controller_and_rate_are_compared_with_the_eval_env(rs, tmp_pa
     meta = read_gralp_meta(tmp_path / "other")
     assert meta["eval_env_mismatch"] == {"control_freq": [10, 20], "controller.kp": [100, 150]}
     assert meta["control_freq"] == 10 and meta["arm_controller"]["kp"] == 100  # for gralp-eval's check
+    assert meta["robot"] == "Panda" and meta["task"] == "Lift"
     assert meta["arm_controller"]["input_type"] == "delta"  # control_delta read as input_type
     text = caplog.text
     assert "other.hdf5" in text and "control_freq is 10" in text and "--env.fps=10" in text and "kp is 100" in text

@@ -286,6 +286,7 @@ def convert(path: str | Path, *, repo_id: str, root: str | Path, filter_key: str
         "filter_key": filter_key,
         "demos": rf.demos,
         "env_args": rf.env_args,
+        "robot": rf.robot,
         "control_freq": rf.control_freq,
         "arm_controller": rc.arm_settings((rf.env_args.get("env_kwargs") or {}).get("controller_configs")),
         "ends_at_first_success": not keep_after_success,
