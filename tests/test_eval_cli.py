@@ -86,25 +86,31 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     assert lowest and int(lowest.group(1)) > 0 and int(lowest.group(2)) > 50, log[-2000:]
 
 
+def _checkpoint_of(tmp_path, meta: dict, repo_id: str = "local/d"):
+    """A checkpoint folder whose train_config.json names a dataset ``repo_id`` whose meta/gralp.json is ``meta``."""
+    data, ckpt = tmp_path / "data", tmp_path / "ckpt"
+    (data / "meta").mkdir(parents=True, exist_ok=True)
+    ckpt.mkdir(exist_ok=True)
+    (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": repo_id, "root": str(data)}}))
+    (data / "meta" / "gralp.json").write_text(json.dumps(meta))
+    return ckpt
+
+
 def test_gralp_eval_warns_when_kitchen_tasks_or_noise_differ_from_the_data(tmp_path):
     from lerobot_gralp.envs.kitchen import KitchenEnvConfig
     from lerobot_gralp.eval_cli import adopt_data_noise, kitchen_data_mismatches
 
-    data, ckpt = tmp_path / "data", tmp_path / "ckpt"
-    (data / "meta").mkdir(parents=True)
-    ckpt.mkdir()
-    (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": "local/km", "root": str(data)}}))
     mixed = ["microwave", "kettle", "bottom burner", "light switch"]  # D4RL kitchen-mixed
     d4rl_noise = {"robot": 0.1, "object": 0.1}
-    (data / "meta" / "gralp.json").write_text(json.dumps({"kitchen_tasks": mixed, "observation_noise": d4rl_noise}))
+    ckpt = _checkpoint_of(tmp_path, {"kitchen_tasks": mixed, "observation_noise": d4rl_noise}, "local/km")
     [warning] = kitchen_data_mismatches(ckpt, KitchenEnvConfig(task="complete"))
     assert "local/km" in warning and "bottom burner" in warning and "--env.task=complete" in warning
     assert "slide cabinet" in warning  # what 'complete' evaluates
     assert kitchen_data_mismatches(ckpt, KitchenEnvConfig(task="mixed")) == []
-    (data / "meta" / "gralp.json").write_text(json.dumps({"kitchen_tasks": [mixed, mixed[:2]]}))
+    _checkpoint_of(tmp_path, {"kitchen_tasks": [mixed, mixed[:2]]}, "local/km")
     assert len(kitchen_data_mismatches(ckpt, KitchenEnvConfig(task="mixed"))) == 1  # one of two task sets differs
     minari_noise = {"robot": 0.01, "object": 0.0005, "from": "FrankaKitchen-v1's defaults"}
-    (data / "meta" / "gralp.json").write_text(json.dumps({"kitchen_tasks": mixed, "observation_noise": minari_noise}))
+    _checkpoint_of(tmp_path, {"kitchen_tasks": mixed, "observation_noise": minari_noise}, "local/km")
     [warning] = kitchen_data_mismatches(ckpt, KitchenEnvConfig(task="mixed"))
     assert "robot 0.01 / object 0.0005" in warning and "robot 0.1 / object 0.1" in warning
     assert "--env.robot_noise_ratio=0.01 --env.object_noise_ratio=0.0005" in warning
@@ -116,16 +122,6 @@ def test_gralp_eval_warns_when_kitchen_tasks_or_noise_differ_from_the_data(tmp_p
     explicit = KitchenEnvConfig(task="mixed", robot_noise_ratio=0.1)  # an explicit ratio is kept, and warned about
     assert not adopt_data_noise(ckpt, explicit) and len(kitchen_data_mismatches(ckpt, explicit)) == 1
     assert kitchen_data_mismatches(tmp_path / "no-ckpt", KitchenEnvConfig()) == []  # nothing to compare with
-
-
-def _checkpoint_of(tmp_path, meta: dict):
-    """A checkpoint folder whose train_config.json names a dataset whose meta/gralp.json is ``meta``."""
-    data, ckpt = tmp_path / "data", tmp_path / "ckpt"
-    (data / "meta").mkdir(parents=True, exist_ok=True)
-    ckpt.mkdir(exist_ok=True)
-    (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": "local/d", "root": str(data)}}))
-    (data / "meta" / "gralp.json").write_text(json.dumps(meta))
-    return ckpt
 
 
 def test_gralp_eval_warns_when_robosuite_task_controller_or_rate_differ_from_the_data(tmp_path):

@@ -85,6 +85,8 @@ class RobomimicFile:
     env_args: dict
     #: the RoboSuite release that made the file (``env_args['env_version']``), e.g. (1, 4, 1); None if unrecorded
     env_version: tuple[int, ...] | None = None
+    #: ``env_args['env_kwargs']['controller_configs']`` (None if unrecorded)
+    controller_config: dict | None = None
 
 
 #: RoboSuite 1.5 reordered PickPlace's ``object-state``: relative pose first, computed from the cached object pose
@@ -145,6 +147,7 @@ def read_robomimic_file(path: str | Path, filter_key: str | None = None) -> Robo
         demos=demos,
         env_args=env_args,
         env_version=_version(env_args.get("env_version", "")),
+        controller_config=kwargs.get("controller_configs"),
     )
 
 
@@ -288,12 +291,11 @@ def convert(path: str | Path, *, repo_id: str, root: str | Path, filter_key: str
         "env_args": rf.env_args,
         "robot": rf.robot,
         "control_freq": rf.control_freq,
-        "arm_controller": rc.arm_settings((rf.env_args.get("env_kwargs") or {}).get("controller_configs")),
+        "arm_controller": rc.arm_settings(rf.controller_config),
         "ends_at_first_success": not keep_after_success,
         "object_layout": ("as stored" if rf.task != "PickPlaceCan" or rf.env_version >= OBJECT_LAYOUT_SINCE
                           else f"converted to RoboSuite 1.5's from {'.'.join(map(str, rf.env_version))}'s"),
-        "eval_env_mismatch": rc.eval_env_mismatch((rf.env_args.get("env_kwargs") or {}).get("controller_configs"),
-                                                  rf.control_freq, file=rf.path),
+        "eval_env_mismatch": rc.eval_env_mismatch(rf.controller_config, rf.control_freq, file=rf.path),
     }
     return write_lerobot_dataset(
         episodes(), repo_id=repo_id, root=root, fps=rf.control_freq, layout=robosuite_layout(rf.task),
