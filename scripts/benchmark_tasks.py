@@ -390,6 +390,7 @@ def main() -> None:
     p_run.add_argument("--videos", action="store_true", help="render the test run's first 10 episodes (slower)")
     sub.add_parser("list", help="datasets and methods")
     args = parser.parse_args()
+    git_commit()  # the code this run starts from, before anything can change it
     if args.cmd == "list":
         for name, spec in DATASETS.items():
             print(f"{name:20s} {spec.task:13s} {'built' if (data_root(args, name) / 'meta').exists() else '-'}")

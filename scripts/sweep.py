@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import json
 import shlex
 import subprocess
@@ -298,12 +299,21 @@ def evaluate(policy, pre, post, args) -> dict:
             "successes": [int(s) for s in successes]}
 
 
-def git_commit() -> str:
+@functools.cache
+def git_commit(repo: Path = Path(__file__).resolve().parent.parent) -> str:
+    """The commit the running code came from, with ``-dirty`` when the package, scripts or configs differ from it.
+
+    Read once, at the first call: each measuring script calls it as it starts, so that a commit made while a long
+    run goes on does not relabel that run's records with code it did not run.
+    """
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=repo,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "lerobot_gralp", "scripts", "configs"],
+                               cwd=repo).returncode != 0
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+    return head + ("-dirty" if dirty else "")
 
 
 COLUMNS = ("variant", "seed", "success", "mean_len", "q_data_mean", "q_data_max", "mc_return_max", "q_bias_mean",
@@ -387,6 +397,7 @@ def main() -> None:
                              "(measured already, e.g. by the run that saved them); give it a --results folder of "
                              "its own, as a later run without it would skip the seeds whose file exists")
     args = parser.parse_args()
+    git_commit()  # the code this run starts from, before anything can change it
     if args.acting_only and not (args.load and args.acting):
         parser.error("--acting-only needs --load and at least one --acting")
 

@@ -178,3 +178,31 @@ def test_results_figure_reads_bench_and_in_process_records_by_dataset_and_method
     assert results_figure.load([bench_dir, sweep_dir]) == {
         "can-clean": {"bc_raw": [92.0], "gralp in-process": [96.0, 90.0],
                       "gralp in-process (defaults+n8)": [50.0, 50.0]}}
+
+
+def test_records_name_the_commit_a_run_started_from_and_whether_its_code_was_edited(tmp_path):
+    import subprocess
+
+    from sweep import git_commit
+
+    def git(*args):
+        return subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=tmp_path, check=True,
+                              capture_output=True, text=True).stdout.strip()
+
+    git("init", "-q")
+    (tmp_path / "scripts").mkdir()
+    (tmp_path / "scripts" / "run.py").write_text("a = 1\n")
+    (tmp_path / "results.json").write_text("{}")
+    git("add", ".")
+    git("commit", "-qm", "first")
+    first = git("rev-parse", "--short", "HEAD")
+    git_commit.cache_clear()
+    assert git_commit(tmp_path) == first
+    (tmp_path / "results.json").write_text('{"rows": []}')  # a record written is not an edit of the code
+    (tmp_path / "scripts" / "run.py").write_text("a = 2\n")
+    git("commit", "-qam", "second")  # committed while the run goes on: its records keep the commit it started from
+    assert git_commit(tmp_path) == first
+    git_commit.cache_clear()
+    (tmp_path / "scripts" / "run.py").write_text("a = 3\n")
+    assert git_commit(tmp_path) == git("rev-parse", "--short", "HEAD") + "-dirty"
+    git_commit.cache_clear()
