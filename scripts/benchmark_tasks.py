@@ -19,8 +19,9 @@ is evaluated with ``lerobot-eval --env.type=robosuite`` on validation episodes (
 ``results/bench_<data>/<method>__seed<k>.json``, has the command lines, git commit, machine, training seconds,
 per-episode validation successes of every checkpoint, the step chosen and the per-episode test successes,
 in the row format ``scripts/results_table.py`` reads. A finished record is not run again; a run interrupted
-after training re-uses the trained checkpoints (delete ``--work/<data>/<method>/seed<k>`` to retrain;
-always after a change of the method's flags or defaults, as the folder does not record them).
+during training resumes from its last checkpoint, one interrupted after training re-uses the trained
+checkpoints (delete ``--work/<data>/<method>/seed<k>`` to retrain; always after a change of the method's flags
+or defaults, as the folder does not record them).
 """
 
 from __future__ import annotations
@@ -315,6 +316,39 @@ def choose(validation: dict[int, dict]) -> int:
     return max(validation, key=lambda step: (validation[step]["success"], step))
 
 
+def train(train_cmd: list[str], work: Path) -> float:
+    """Train with ``train_cmd`` into ``work/train`` unless done; the training's wall-clock seconds.
+
+    A run interrupted mid-training (a session's end kills it) resumes from its last checkpoint
+    (``lerobot-train --resume=true``, which restores the weights, optimizer, scheduler and step). Its seconds are
+    the sum of its pieces, each counted up to the last checkpoint it wrote: the steps redone after that are not
+    counted twice. ``work/train_seconds`` marks a finished training; ``work/train_pieces`` holds the seconds of
+    the interrupted pieces, ``work/train_started`` the start time of the piece under way.
+    """
+    done, pieces, started = work / "train_seconds", work / "train_pieces", work / "train_started"
+    if done.exists():
+        return float(done.read_text())
+    last = work / "train" / "checkpoints" / "last"
+    earlier = [float(x) for x in pieces.read_text().split()] if pieces.exists() else []
+    if last.exists() and started.exists():  # an interrupted piece: count it up to its last checkpoint
+        earlier.append(max(0.0, (last / "training_state").stat().st_mtime - float(started.read_text())))
+        cmd = [train_cmd[0], "--resume=true", f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
+               f"--output_dir={work / 'train'}"]
+        print(f"resuming {work / 'train'} from its last checkpoint ({last.resolve().name})", flush=True)
+    else:
+        earlier = []
+        if (work / "train").exists():
+            shutil.rmtree(work / "train")
+        cmd = train_cmd
+    work.mkdir(parents=True, exist_ok=True)
+    pieces.write_text(" ".join(f"{x:.1f}" for x in earlier))
+    started.write_text(f"{time.time():.1f}")
+    seconds = sum(earlier) + sh(cmd, log=work / f"train{'.resume' + str(len(earlier)) if earlier else ''}.log")
+    done.write_text(f"{seconds:.1f}")
+    started.unlink()
+    return seconds
+
+
 def run_one(args, data: str, method_name: str, seed: int) -> Path:
     from lerobot_gralp import protocol
 
@@ -332,15 +366,8 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
                  f"--steps={steps}", f"--save_freq={save_freq}", f"--batch_size={method.batch_size}",
                  "--num_workers=1", f"--seed={seed}", "--policy.device=cpu", "--policy.push_to_hub=false",
                  "--wandb.enable=false", "--log_freq=100", f"--output_dir={work / 'train'}"]
-    done_flag = work / "train_seconds"
-    if not done_flag.exists():
-        if (work / "train").exists():
-            shutil.rmtree(work / "train")
-        print(f"[{data} {method_name} seed {seed}] training {steps} steps -> {work / 'train'}", flush=True)
-        done_flag.parent.mkdir(parents=True, exist_ok=True)
-        seconds = sh(train_cmd, log=work / "train.log")
-        done_flag.write_text(f"{seconds:.1f}")
-    train_s = float(done_flag.read_text())
+    print(f"[{data} {method_name} seed {seed}] training {steps} steps -> {work / 'train'}", flush=True)
+    train_s = train(train_cmd, work)
     saved = {int(p.name): p / "pretrained_model" for p in (work / "train" / "checkpoints").iterdir()
              if p.name.isdigit()}
     ckpts = [(step, saved[step]) for step in candidates(list(saved), method, steps)]

@@ -206,3 +206,28 @@ def test_records_name_the_commit_a_run_started_from_and_whether_its_code_was_edi
     (tmp_path / "scripts" / "run.py").write_text("a = 3\n")
     assert git_commit(tmp_path) == git("rev-parse", "--short", "HEAD") + "-dirty"
     git_commit.cache_clear()
+
+
+def test_an_interrupted_training_resumes_from_its_last_checkpoint_and_counts_each_piece_once(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(bench, "sh", lambda cmd, log=None: calls.append((cmd, log.name)) or 30.0)
+    train_cmd = ["lerobot-train", "--steps=800", "--output_dir=x"]
+    work = tmp_path / "seed0"
+    (work / "train" / "stale").mkdir(parents=True)  # a first start clears what an earlier attempt left
+    assert bench.train(train_cmd, work) == 30.0
+    assert calls == [(train_cmd, "train.log")] and not (work / "train").exists()
+    assert (work / "train_seconds").read_text() == "30.0" and not (work / "train_started").exists()
+    assert bench.train(train_cmd, work) == 30.0 and len(calls) == 1  # finished: not trained again
+
+    # killed after its checkpoint at step 400 (written 100 s into its second piece; a first piece ran 50 s)
+    work = tmp_path / "seed1"
+    state = work / "train" / "checkpoints" / "000400" / "training_state"
+    state.mkdir(parents=True)
+    (work / "train" / "checkpoints" / "last").symlink_to("000400")
+    (work / "train_pieces").write_text("50.0")
+    (work / "train_started").write_text(f"{state.stat().st_mtime - 100:.1f}")
+    assert bench.train(train_cmd, work) == pytest.approx(50 + 100 + 30, abs=0.2)
+    config = work / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    assert calls[-1] == (["lerobot-train", "--resume=true", f"--config_path={config}",
+                          f"--output_dir={work / 'train'}"], "train.resume2.log")
+    assert state.exists()  # the checkpoints it resumes from are kept
