@@ -33,7 +33,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
-from benchmark_tasks import DATASETS, STATE_KEYS, build_data, choose, write_record  # noqa: E402
+from benchmark_tasks import DATASETS, git_commit, STATE_KEYS, build_data, choose, write_record  # noqa: E402
 from sweep import roll_out  # noqa: E402
 
 
@@ -155,6 +155,7 @@ def main() -> None:
     parser.add_argument("--data-dir", default=str(REPO / "runs" / "bench_data"))
     parser.add_argument("--results", default=str(REPO / "results"))
     args = parser.parse_args()
+    git_commit()  # the code this run starts from, before anything can change it
     torch.set_num_threads(1)
     for seed in args.seeds:
         for data in args.data:

@@ -323,21 +323,29 @@ def train(train_cmd: list[str], work: Path) -> float:
     (``lerobot-train --resume=true``, which restores the weights, optimizer, scheduler and step). Its seconds are
     the sum of its pieces, each counted up to the last checkpoint it wrote: the steps redone after that are not
     counted twice. ``work/train_seconds`` marks a finished training; ``work/train_pieces`` holds the seconds of
-    the interrupted pieces, ``work/train_started`` the start time of the piece under way.
+    the interrupted pieces, ``work/train_started`` the start time of the piece under way (a piece whose start
+    was not recorded counts as unknown, NaN, and so does the total). Checkpoints are never deleted here: only a
+    run that wrote none starts again from scratch.
     """
     done, pieces, started = work / "train_seconds", work / "train_pieces", work / "train_started"
     if done.exists():
         return float(done.read_text())
     last = work / "train" / "checkpoints" / "last"
     earlier = [float(x) for x in pieces.read_text().split()] if pieces.exists() else []
-    if last.exists() and started.exists():  # an interrupted piece: count it up to its last checkpoint
-        earlier.append(max(0.0, (last / "training_state").stat().st_mtime - float(started.read_text())))
+    if (last / "training_state" / "training_step.json").exists():  # interrupted: count it up to its last checkpoint
+        written = (last / "training_state" / "training_step.json").stat().st_mtime
+        if started.exists():
+            earlier.append(max(0.0, written - float(started.read_text())))
+        else:
+            print(f"warning: {work} has no record of when its interrupted training started: its seconds are unknown",
+                  flush=True)
+            earlier.append(float("nan"))
         cmd = [train_cmd[0], "--resume=true", f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
                f"--output_dir={work / 'train'}"]
         print(f"resuming {work / 'train'} from its last checkpoint ({last.resolve().name})", flush=True)
     else:
         earlier = []
-        if (work / "train").exists():
+        if (work / "train").exists():  # an attempt killed before its first checkpoint
             shutil.rmtree(work / "train")
         cmd = train_cmd
     work.mkdir(parents=True, exist_ok=True)
@@ -366,7 +374,8 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
                  f"--steps={steps}", f"--save_freq={save_freq}", f"--batch_size={method.batch_size}",
                  "--num_workers=1", f"--seed={seed}", "--policy.device=cpu", "--policy.push_to_hub=false",
                  "--wandb.enable=false", "--log_freq=100", f"--output_dir={work / 'train'}"]
-    print(f"[{data} {method_name} seed {seed}] training {steps} steps -> {work / 'train'}", flush=True)
+    if not (work / "train_seconds").exists():
+        print(f"[{data} {method_name} seed {seed}] training {steps} steps -> {work / 'train'}", flush=True)
     train_s = train(train_cmd, work)
     saved = {int(p.name): p / "pretrained_model" for p in (work / "train" / "checkpoints").iterdir()
              if p.name.isdigit()}

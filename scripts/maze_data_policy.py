@@ -28,7 +28,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
-from benchmark_tasks import DATASETS, build_data, write_record  # noqa: E402
+from benchmark_tasks import DATASETS, git_commit, build_data, write_record  # noqa: E402
 from sweep import roll_out  # noqa: E402
 
 from lerobot_gralp import protocol  # noqa: E402
@@ -95,6 +95,7 @@ def main() -> None:
     parser.add_argument("--data-dir", default=str(REPO / "runs" / "bench_data"))
     parser.add_argument("--results", default=str(REPO / "results"))
     args = parser.parse_args()
+    git_commit()  # the code this run starts from, before anything can change it
     for seed in args.seeds:
         run(args, args.data, "data_policy", seed)
     run(args, args.data, "goal_controller", 0)  # deterministic: one seed

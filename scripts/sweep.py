@@ -303,8 +303,11 @@ def evaluate(policy, pre, post, args) -> dict:
 def git_commit(repo: Path = Path(__file__).resolve().parent.parent) -> str:
     """The commit the running code came from, with ``-dirty`` when the package, scripts or configs differ from it.
 
-    Read once, at the first call: each measuring script calls it as it starts, so that a commit made while a long
-    run goes on does not relabel that run's records with code it did not run.
+    Read once, at the first call: the scripts that write records (sweep, benchmark_tasks, bc_baseline,
+    maze_data_policy) call it as they start, so that a commit made while a long run goes on does not relabel
+    that run's records with code it did not run. It names the code of the process that calls it:
+    ``benchmark_tasks.py``'s ``lerobot-train`` / ``lerobot-eval`` subprocesses import the package when each
+    starts, so leave ``lerobot_gralp/`` alone while such a run goes on.
     """
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=repo,

@@ -2,7 +2,10 @@
 stats are floored."""
 
 import json
+import math
+import os
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -203,6 +206,9 @@ def test_records_name_the_commit_a_run_started_from_and_whether_its_code_was_edi
     git("commit", "-qam", "second")  # committed while the run goes on: its records keep the commit it started from
     assert git_commit(tmp_path) == first
     git_commit.cache_clear()
+    (tmp_path / "results.json").write_text('{"rows": [1]}')
+    assert git_commit(tmp_path) == git("rev-parse", "--short", "HEAD")  # records written are not code edited
+    git_commit.cache_clear()
     (tmp_path / "scripts" / "run.py").write_text("a = 3\n")
     assert git_commit(tmp_path) == git("rev-parse", "--short", "HEAD") + "-dirty"
     git_commit.cache_clear()
@@ -213,21 +219,44 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint_and_counts_eac
     monkeypatch.setattr(bench, "sh", lambda cmd, log=None: calls.append((cmd, log.name)) or 30.0)
     train_cmd = ["lerobot-train", "--steps=800", "--output_dir=x"]
     work = tmp_path / "seed0"
-    (work / "train" / "stale").mkdir(parents=True)  # a first start clears what an earlier attempt left
+    (work / "train" / "stale").mkdir(parents=True)  # an attempt killed before its first checkpoint is cleared
     assert bench.train(train_cmd, work) == 30.0
     assert calls == [(train_cmd, "train.log")] and not (work / "train").exists()
     assert (work / "train_seconds").read_text() == "30.0" and not (work / "train_started").exists()
     assert bench.train(train_cmd, work) == 30.0 and len(calls) == 1  # finished: not trained again
 
-    # killed after its checkpoint at step 400 (written 100 s into its second piece; a first piece ran 50 s)
+    # killed after its checkpoint at step 400, written 100 s into its second piece and 1000 s ago (a first piece
+    # ran 50 s): the piece counts up to its checkpoint, not up to now
     work = tmp_path / "seed1"
     state = work / "train" / "checkpoints" / "000400" / "training_state"
     state.mkdir(parents=True)
+    (state / "training_step.json").write_text('{"step": 400}')
+    written = time.time() - 1000
+    os.utime(state / "training_step.json", (written, written))
     (work / "train" / "checkpoints" / "last").symlink_to("000400")
     (work / "train_pieces").write_text("50.0")
-    (work / "train_started").write_text(f"{state.stat().st_mtime - 100:.1f}")
+    (work / "train_started").write_text(f"{written - 100:.1f}")
+    seen = {}
+
+    def killed_again(cmd, log=None):  # what a second kill during this piece would leave for the next run
+        seen["pieces"] = (work / "train_pieces").read_text()
+        seen["started"] = float((work / "train_started").read_text())
+        calls.append((cmd, log.name))
+        return 30.0
+
+    monkeypatch.setattr(bench, "sh", killed_again)
     assert bench.train(train_cmd, work) == pytest.approx(50 + 100 + 30, abs=0.2)
+    assert seen["pieces"] == "50.0 100.0" and seen["started"] == pytest.approx(time.time(), abs=60)
     config = work / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     assert calls[-1] == (["lerobot-train", "--resume=true", f"--config_path={config}",
                           f"--output_dir={work / 'train'}"], "train.resume2.log")
     assert state.exists()  # the checkpoints it resumes from are kept
+
+    # a run whose start was not recorded (begun before the record existed) resumes too, its seconds unknown
+    work = tmp_path / "seed2"
+    state = work / "train" / "checkpoints" / "000400" / "training_state"
+    state.mkdir(parents=True)
+    (state / "training_step.json").write_text('{"step": 400}')
+    (work / "train" / "checkpoints" / "last").symlink_to("000400")
+    assert math.isnan(bench.train(train_cmd, work))
+    assert calls[-1][0][1] == "--resume=true" and state.exists()
