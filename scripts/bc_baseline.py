@@ -33,8 +33,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
-from benchmark_tasks import DATASETS, git_commit, STATE_KEYS, build_data, choose, write_record  # noqa: E402
-from sweep import roll_out  # noqa: E402
+from benchmark_tasks import DATASETS, STATE_KEYS, build_data, choose, write_record  # noqa: E402
+from sweep import git_commit, roll_out  # noqa: E402
 
 
 def load_frames(root: Path, episodes: list[int]) -> tuple[np.ndarray, np.ndarray]:

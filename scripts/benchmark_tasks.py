@@ -331,9 +331,11 @@ def train(train_cmd: list[str], work: Path) -> float:
     if done.exists():
         return float(done.read_text())
     last = work / "train" / "checkpoints" / "last"
-    earlier = [float(x) for x in pieces.read_text().split()] if pieces.exists() else []
-    if (last / "training_state" / "training_step.json").exists():  # interrupted: count it up to its last checkpoint
-        written = (last / "training_state" / "training_step.json").stat().st_mtime
+    last_step = last / "training_state" / "training_step.json"
+    earlier: list[float] = []
+    if last_step.exists():  # interrupted after a checkpoint: count the piece up to it, then resume from it
+        earlier = [float(x) for x in pieces.read_text().split()] if pieces.exists() else []
+        written = last_step.stat().st_mtime
         if started.exists():
             earlier.append(max(0.0, written - float(started.read_text())))
         else:
@@ -344,7 +346,6 @@ def train(train_cmd: list[str], work: Path) -> float:
                f"--output_dir={work / 'train'}"]
         print(f"resuming {work / 'train'} from its last checkpoint ({last.resolve().name})", flush=True)
     else:
-        earlier = []
         if (work / "train").exists():  # an attempt killed before its first checkpoint
             shutil.rmtree(work / "train")
         cmd = train_cmd

@@ -28,8 +28,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "scripts"))
 sys.path.insert(0, str(REPO))
 
-from benchmark_tasks import DATASETS, git_commit, build_data, write_record  # noqa: E402
-from sweep import roll_out  # noqa: E402
+from benchmark_tasks import DATASETS, build_data, write_record  # noqa: E402
+from sweep import git_commit, roll_out  # noqa: E402
 
 from lerobot_gralp import protocol  # noqa: E402
 from lerobot_gralp.data.pointmaze import next_goal_cell  # noqa: E402
