@@ -396,13 +396,15 @@ def main() -> None:
                                                        "DIR/NAME/seedK (saved by --save; the variant's JSON is "
                                                        "then ignored)")
     parser.add_argument("--acting-only", action="store_true",
-                        help="with --load: evaluate only the --acting settings, not the saved models' own "
-                             "(measured already, e.g. by the run that saved them); give it a --results folder of "
-                             "its own, as a later run without it would skip the seeds whose file exists")
+                        help="evaluate only the --acting settings, not the trained (or, with --load, saved) "
+                             "models' own: with --load when those were measured already, e.g. by the run that "
+                             "saved them; when training, to evaluate only a way of acting chosen on validation "
+                             "episodes (e.g. a test run). Give it a --results folder of its own, as a later run "
+                             "without it would skip the seeds whose file exists")
     args = parser.parse_args()
     git_commit()  # the code this run starts from, before anything can change it
-    if args.acting_only and not (args.load and args.acting):
-        parser.error("--acting-only needs --load and at least one --acting")
+    if args.acting_only and not args.acting:
+        parser.error("--acting-only needs at least one --acting")
 
     base = json.loads(args.base)
     variants = [v.split("=", 1) for v in args.variant] or [["base", "{}"]]
