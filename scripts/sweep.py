@@ -301,7 +301,8 @@ def evaluate(policy, pre, post, args) -> dict:
 
 @functools.cache
 def git_commit(repo: Path = Path(__file__).resolve().parent.parent) -> str:
-    """The commit the running code came from, with ``-dirty`` when the package, scripts or configs differ from it.
+    """The commit the running code came from, with ``-dirty`` when the package, scripts or configs differ from it
+    (a file edited, staged or not yet tracked; git-ignored files such as ``__pycache__`` do not count).
 
     Read once, at the first call: the scripts that write records (sweep, benchmark_tasks, bc_baseline,
     maze_data_policy) call it as they start, so that a commit made while a long run goes on does not relabel
@@ -312,8 +313,9 @@ def git_commit(repo: Path = Path(__file__).resolve().parent.parent) -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=repo,
                               check=True).stdout.strip()
-        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "lerobot_gralp", "scripts", "configs"],
-                               cwd=repo).returncode != 0
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=all", "--",
+                                     "lerobot_gralp", "scripts", "configs"],  # edited, staged or new (not ignored)
+                                    capture_output=True, text=True, cwd=repo, check=True).stdout.strip())
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("-dirty" if dirty else "")

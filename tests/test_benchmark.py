@@ -212,6 +212,16 @@ def test_records_name_the_commit_a_run_started_from_and_whether_its_code_was_edi
     (tmp_path / "scripts" / "run.py").write_text("a = 3\n")
     assert git_commit(tmp_path) == git("rev-parse", "--short", "HEAD") + "-dirty"
     git_commit.cache_clear()
+    git("checkout", "--", "scripts/run.py")
+    (tmp_path / "scripts" / "new_helper.py").write_text("b = 1\n")  # a module not yet committed is code too
+    assert git_commit(tmp_path) == git("rev-parse", "--short", "HEAD") + "-dirty"
+    git_commit.cache_clear()
+    (tmp_path / ".gitignore").write_text("__pycache__/\n")
+    (tmp_path / "scripts" / "new_helper.py").unlink()
+    (tmp_path / "scripts" / "__pycache__").mkdir()
+    (tmp_path / "scripts" / "__pycache__" / "run.pyc").write_bytes(b"\0")  # ignored files are not
+    assert git_commit(tmp_path) == git("rev-parse", "--short", "HEAD")
+    git_commit.cache_clear()
 
 
 def test_an_interrupted_training_resumes_from_its_last_checkpoint_and_counts_each_piece_once(tmp_path, monkeypatch):
