@@ -21,12 +21,15 @@ per-episode validation successes of every checkpoint, the step chosen and the pe
 in the row format ``scripts/results_table.py`` reads. A finished record is not run again; a run interrupted
 during training resumes from its last checkpoint, one interrupted after training re-uses the trained
 checkpoints (delete ``--work/<data>/<method>/seed<k>`` to retrain; always after a change of the method's flags
-or defaults, as the folder does not record them).
+or defaults, as the folder does not record them). A run holds its folder's ``lock`` while it works: a second
+``run`` of the same (dataset, method, seed) stops with an error naming the folder instead of sharing it.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import os
 import platform
@@ -358,6 +361,20 @@ def train(train_cmd: list[str], work: Path) -> float:
     return seconds
 
 
+@contextlib.contextmanager
+def work_lock(work: Path):
+    """Hold ``work/lock`` for one run: two ``run`` commands on one folder would resume, evaluate and delete each
+    other's checkpoints. An advisory ``flock``, so it goes with its process: a killed run leaves no stale lock."""
+    work.mkdir(parents=True, exist_ok=True)
+    with open(work / "lock", "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise SystemExit(f"error: {work} is in use by another `benchmark_tasks.py run` (it holds "
+                             f"{work / 'lock'}); wait for it to finish or stop it, then run this again") from None
+        yield
+
+
 def run_one(args, data: str, method_name: str, seed: int) -> Path:
     from lerobot_gralp import protocol
 
@@ -368,43 +385,47 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
         return record_path
     root = build_data(args, data)
     work = Path(args.work) / data / method_name / f"seed{seed}"
-    steps = method.steps[spec.task] if args.steps is None else args.steps
-    save_freq = steps // method.checkpoints
-    train_cmd = [str(BIN / "lerobot-train"), f"--dataset.repo_id={spec.repo_id(data)}", f"--dataset.root={root}",
-                 f"--dataset.eval_split={protocol.EVAL_SPLIT}", *method.train_flags(steps),
-                 f"--steps={steps}", f"--save_freq={save_freq}", f"--batch_size={method.batch_size}",
-                 "--num_workers=1", f"--seed={seed}", "--policy.device=cpu", "--policy.push_to_hub=false",
-                 "--wandb.enable=false", "--log_freq=100", f"--output_dir={work / 'train'}"]
-    if not (work / "train_seconds").exists():
-        print(f"[{data} {method_name} seed {seed}] training {steps} steps -> {work / 'train'}", flush=True)
-    train_s = train(train_cmd, work)
-    saved = {int(p.name): p / "pretrained_model" for p in (work / "train" / "checkpoints").iterdir()
-             if p.name.isdigit()}
-    ckpts = [(step, saved[step]) for step in candidates(list(saved), method, steps)]
-    validation = {}
-    for step, ckpt in ckpts:
-        validation[step] = evaluate(args, ckpt, spec.task, protocol.VALIDATION_SEED, args.val_episodes,
-                                    work / f"val_{step}")
-        print(f"[{data} {method_name} seed {seed}] step {step}: validation {validation[step]['success']:.2f}",
-              flush=True)
-    chosen = choose(validation)
-    test = evaluate(args, dict(ckpts)[chosen], spec.task, protocol.TEST_SEED, args.test_episodes, work / "test",
-                    videos=args.videos)
-    print(f"[{data} {method_name} seed {seed}] step {chosen} chosen: test {test['success']:.2f}", flush=True)
-    row = {"variant": method_name, "seed": seed, "steps": steps, "train_s": train_s, "chosen_step": float(chosen),
-           "validation": {str(s): v for s, v in validation.items()},
-           "validation_success": validation[chosen]["success"],
-           "success": test["success"], "successes": test["successes"], "eval_split": "test",
-           "eval_seeds": test["seeds"], "eval_s": test["eval_s"]}
-    if "steps_to_goal" in test:
-        row.update(steps_to_goal=test["steps_to_goal"], episode_lengths=test["episode_lengths"])
-    write_record(record_path, "benchmark_tasks.py", data, row, train_command=" ".join(train_cmd[1:]))
-    print(f"wrote {record_path}", flush=True)
-    if not args.keep_checkpoints:  # keep the chosen one only
-        for ckpt in (work / "train" / "checkpoints").iterdir():
-            if ckpt.name.isdigit() and int(ckpt.name) != chosen:
-                shutil.rmtree(ckpt, ignore_errors=True)
-    return record_path
+    with work_lock(work):  # held from the training to the record
+        if record_path.exists():  # written by a run that held the lock before this one
+            print(f"{record_path} exists: skipped")
+            return record_path
+        steps = method.steps[spec.task] if args.steps is None else args.steps
+        save_freq = steps // method.checkpoints
+        train_cmd = [str(BIN / "lerobot-train"), f"--dataset.repo_id={spec.repo_id(data)}", f"--dataset.root={root}",
+                     f"--dataset.eval_split={protocol.EVAL_SPLIT}", *method.train_flags(steps),
+                     f"--steps={steps}", f"--save_freq={save_freq}", f"--batch_size={method.batch_size}",
+                     "--num_workers=1", f"--seed={seed}", "--policy.device=cpu", "--policy.push_to_hub=false",
+                     "--wandb.enable=false", "--log_freq=100", f"--output_dir={work / 'train'}"]
+        if not (work / "train_seconds").exists():
+            print(f"[{data} {method_name} seed {seed}] training {steps} steps -> {work / 'train'}", flush=True)
+        train_s = train(train_cmd, work)
+        saved = {int(p.name): p / "pretrained_model" for p in (work / "train" / "checkpoints").iterdir()
+                 if p.name.isdigit()}
+        ckpts = [(step, saved[step]) for step in candidates(list(saved), method, steps)]
+        validation = {}
+        for step, ckpt in ckpts:
+            validation[step] = evaluate(args, ckpt, spec.task, protocol.VALIDATION_SEED, args.val_episodes,
+                                        work / f"val_{step}")
+            print(f"[{data} {method_name} seed {seed}] step {step}: validation {validation[step]['success']:.2f}",
+                  flush=True)
+        chosen = choose(validation)
+        test = evaluate(args, dict(ckpts)[chosen], spec.task, protocol.TEST_SEED, args.test_episodes, work / "test",
+                        videos=args.videos)
+        print(f"[{data} {method_name} seed {seed}] step {chosen} chosen: test {test['success']:.2f}", flush=True)
+        row = {"variant": method_name, "seed": seed, "steps": steps, "train_s": train_s, "chosen_step": float(chosen),
+               "validation": {str(s): v for s, v in validation.items()},
+               "validation_success": validation[chosen]["success"],
+               "success": test["success"], "successes": test["successes"], "eval_split": "test",
+               "eval_seeds": test["seeds"], "eval_s": test["eval_s"]}
+        if "steps_to_goal" in test:
+            row.update(steps_to_goal=test["steps_to_goal"], episode_lengths=test["episode_lengths"])
+        write_record(record_path, "benchmark_tasks.py", data, row, train_command=" ".join(train_cmd[1:]))
+        print(f"wrote {record_path}", flush=True)
+        if not args.keep_checkpoints:  # keep the chosen one only
+            for ckpt in (work / "train" / "checkpoints").iterdir():
+                if ckpt.name.isdigit() and int(ckpt.name) != chosen:
+                    shutil.rmtree(ckpt, ignore_errors=True)
+        return record_path
 
 
 def main() -> None:

@@ -270,3 +270,24 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint_and_counts_eac
     (work / "train" / "checkpoints" / "last").symlink_to("000400")
     assert math.isnan(bench.train(train_cmd, work))
     assert calls[-1][0][1] == "--resume=true" and state.exists()
+
+
+def test_a_second_run_on_a_work_folder_in_use_stops_with_its_name_and_the_lock_goes_with_its_holder(tmp_path):
+    work = tmp_path / "lift-clean" / "act" / "seed0"
+    with bench.work_lock(work):
+        with pytest.raises(SystemExit, match=f"{work} is in use by another"):
+            with bench.work_lock(work):  # a second open file description: what a second process would hold
+                pass
+    with bench.work_lock(work):  # released with its holder
+        pass
+
+
+def test_run_one_takes_the_lock_before_it_trains(tmp_path, monkeypatch):
+    import argparse
+
+    monkeypatch.setattr(bench, "build_data", lambda args, name: tmp_path / "data")
+    monkeypatch.setattr(bench, "train", lambda cmd, work: pytest.fail("trained in a folder another run holds"))
+    args = argparse.Namespace(results=str(tmp_path / "results"), work=str(tmp_path / "work"), steps=None)
+    with bench.work_lock(tmp_path / "work" / "lift-clean" / "act" / "seed0"):
+        with pytest.raises(SystemExit, match="is in use by another"):
+            bench.run_one(args, "lift-clean", "act", 0)
