@@ -20,9 +20,10 @@ is evaluated with ``lerobot-eval --env.type=robosuite`` on validation episodes (
 per-episode validation successes of every checkpoint, the step chosen and the per-episode test successes,
 in the row format ``scripts/results_table.py`` reads. A finished record is not run again; a run interrupted
 during training resumes from its last checkpoint, one interrupted after training re-uses the trained
-checkpoints (delete ``--work/<data>/<method>/seed<k>`` to retrain; always after a change of the method's flags
-or defaults, as the folder does not record them). A run holds its folder's ``lock`` while it works: a second
-``run`` of the same (dataset, method, seed) stops with an error naming the folder instead of sharing it.
+checkpoints (delete ``--work/<data>/<method>/seed<k>``, when no run holds it, to retrain; always after a change of
+the method's flags or defaults, as the folder does not record them). A run holds its folder's ``lock`` while it
+works: a second ``run`` of the same (dataset, method, seed) stops, with the rest of its command, with an error
+naming the folder instead of sharing it.
 """
 
 from __future__ import annotations
@@ -383,12 +384,12 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
     if record_path.exists():
         print(f"{record_path} exists: skipped")
         return record_path
-    root = build_data(args, data)
     work = Path(args.work) / data / method_name / f"seed{seed}"
-    with work_lock(work):  # held from the training to the record
+    with work_lock(work):  # held from building the data to the record
         if record_path.exists():  # written by a run that held the lock before this one
             print(f"{record_path} exists: skipped")
             return record_path
+        root = build_data(args, data)
         steps = method.steps[spec.task] if args.steps is None else args.steps
         save_freq = steps // method.checkpoints
         train_cmd = [str(BIN / "lerobot-train"), f"--dataset.repo_id={spec.repo_id(data)}", f"--dataset.root={root}",

@@ -1,9 +1,11 @@
 """scripts/benchmark_tasks.py: which checkpoints are candidates, which one is chosen, which episodes failed, how
-stats are floored."""
+stats are floored, how a run resumes and holds its work folder."""
 
+import argparse
 import json
 import math
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -272,22 +274,68 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint_and_counts_eac
     assert calls[-1][0][1] == "--resume=true" and state.exists()
 
 
-def test_a_second_run_on_a_work_folder_in_use_stops_with_its_name_and_the_lock_goes_with_its_holder(tmp_path):
+def test_a_second_run_on_a_work_folder_in_use_stops_with_its_name_and_the_lock_is_released_on_leaving(tmp_path):
     work = tmp_path / "lift-clean" / "act" / "seed0"
     with bench.work_lock(work):
-        with pytest.raises(SystemExit, match=f"{work} is in use by another"):
+        with pytest.raises(SystemExit, match=re.escape(f"{work} is in use by another")):
             with bench.work_lock(work):  # a second open file description: what a second process would hold
                 pass
-    with bench.work_lock(work):  # released with its holder
+    with bench.work_lock(work):  # released on leaving
         pass
 
 
-def test_run_one_takes_the_lock_before_it_trains(tmp_path, monkeypatch):
-    import argparse
+def test_run_one_holds_the_lock_from_the_data_to_the_record_and_then_releases_it(tmp_path, monkeypatch):
+    work = tmp_path / "work" / "lift-clean" / "act" / "seed0"
+    held = []
 
-    monkeypatch.setattr(bench, "build_data", lambda args, name: tmp_path / "data")
+    def in_use():  # what a second run would find at this point
+        try:
+            with bench.work_lock(work):
+                return False
+        except SystemExit:
+            return True
+
+    def train(cmd, folder):
+        held.append(("train", in_use()))
+        (folder / "train" / "checkpoints" / "002000").mkdir(parents=True)
+        return 1.0
+
+    def evaluate(args, ckpt, task, first_seed, episodes, out, videos=False):
+        held.append((out.name, in_use()))
+        return {"success": 0.5, "successes": [True, False], "seeds": [first_seed, first_seed + 1], "eval_s": 1.0}
+
+    def write_record(path, *a, **k):
+        held.append(("record", in_use()))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("{}")
+
+    monkeypatch.setattr(bench, "build_data", lambda args, name: held.append(("data", in_use())) or tmp_path)
+    for name, fn in (("train", train), ("evaluate", evaluate), ("write_record", write_record)):
+        monkeypatch.setattr(bench, name, fn)
+    args = argparse.Namespace(results=str(tmp_path / "results"), work=str(tmp_path / "work"), steps=None,
+                              val_episodes=2, test_episodes=2, videos=False, keep_checkpoints=False)
+    record = bench.run_one(args, "lift-clean", "act", 0)
+    assert held == [("data", True), ("train", True), ("val_2000", True), ("test", True), ("record", True)]
+    assert record.exists() and not in_use()
+
+
+def test_run_one_takes_the_lock_before_it_builds_or_trains_and_skips_a_record_written_meanwhile(tmp_path,
+                                                                                                  monkeypatch):
+    monkeypatch.setattr(bench, "build_data", lambda args, name: pytest.fail("built data under another run's lock"))
     monkeypatch.setattr(bench, "train", lambda cmd, work: pytest.fail("trained in a folder another run holds"))
     args = argparse.Namespace(results=str(tmp_path / "results"), work=str(tmp_path / "work"), steps=None)
-    with bench.work_lock(tmp_path / "work" / "lift-clean" / "act" / "seed0"):
+    work = tmp_path / "work" / "lift-clean" / "act" / "seed0"
+    with bench.work_lock(work):
         with pytest.raises(SystemExit, match="is in use by another"):
             bench.run_one(args, "lift-clean", "act", 0)
+
+    record = tmp_path / "results" / "bench_lift-clean" / "act__seed0.json"
+    real_lock = bench.work_lock
+
+    def lock_then_record(folder):  # the run holding the lock finishes its record while this one waits for it
+        record.parent.mkdir(parents=True, exist_ok=True)
+        record.write_text("{}")
+        return real_lock(folder)
+
+    monkeypatch.setattr(bench, "work_lock", lock_then_record)
+    assert bench.run_one(args, "lift-clean", "act", 0) == record
