@@ -21,7 +21,7 @@ per-episode validation successes of every checkpoint, the step chosen and the pe
 in the row format ``scripts/results_table.py`` reads. A finished record is not run again; a run interrupted
 during training resumes from its last checkpoint, one interrupted after training re-uses the trained
 checkpoints (delete ``--work/<data>/<method>/seed<k>``, when no run holds it, to retrain; always after a change of
-the method's flags or defaults, as the folder does not record them). A run holds its folder's ``lock`` while it
+the method's flags or defaults, as the folder does not record them). A run holds its folder's lock while it
 works: a second ``run`` of the same (dataset, method, seed) stops, with the rest of its command, with an error
 naming the folder instead of sharing it.
 """
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import fcntl
 import json
 import os
 import platform
@@ -364,15 +363,18 @@ def train(train_cmd: list[str], work: Path) -> float:
 
 @contextlib.contextmanager
 def work_lock(work: Path):
-    """Hold ``work/lock`` for one run: two ``run`` commands on one folder would resume, evaluate and delete each
-    other's checkpoints. An advisory ``flock``, so it goes with its process: a killed run leaves no stale lock."""
-    work.mkdir(parents=True, exist_ok=True)
-    with open(work / "lock", "w") as handle:
+    """Hold the lock of ``work`` for one run (``.seed<k>.lock`` beside it, the dataset writer's ``flock``): two
+    ``run`` commands on one folder would resume, evaluate and delete each other's checkpoints. The lock goes with
+    its process, so a killed run leaves no stale lock."""
+    from lerobot_gralp.data.writer import TargetExistsError, target_lock
+
+    with contextlib.ExitStack() as stack:
         try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+            stack.enter_context(target_lock(work))
+        except TargetExistsError:
             raise SystemExit(f"error: {work} is in use by another `benchmark_tasks.py run` (it holds "
-                             f"{work / 'lock'}); wait for it to finish or stop it, then run this again") from None
+                             f"{work.parent / f'.{work.name}.lock'}); wait for it to finish or stop it, then run "
+                             "this again") from None
         yield
 
 
