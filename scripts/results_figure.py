@@ -22,9 +22,11 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 METHOD_ORDER = ("gralp", "gralp in-process", "act", "diffusion", "bc")
-#: scripts/sweep.py test records of GRALP at the defaults on the datasets where it has no lerobot-train row yet
-#: (docs/RESULTS.md, "PickPlaceCan and the varied demos" and "Mixed PickPlaceCan")
-IN_PROCESS = ("test_can_frame0", "test_lift_varied", "test_can_varied", "test_can_varied_ctx4", "test_can_mixed")
+#: scripts/sweep.py test records of GRALP on the datasets where it has no lerobot-train row yet, at the defaults
+#: and at the setting chosen on the dataset's validation episodes (docs/RESULTS.md, "PickPlaceCan and the varied
+#: demos" and "Mixed PickPlaceCan")
+IN_PROCESS = ("test_can_frame0", "test_lift_varied", "test_can_varied", "test_can_varied_ctx4", "test_can_mixed",
+              "test_can_mixed_s1long")
 #: one colour per method: GRALP's rows in blues, the baselines in other hues (tab10, then tab20's light shades)
 COLORS = {"gralp": "C0", "gralp in-process": "#9ecae1", "act": "C1", "diffusion": "C2", "bc": "C3"}
 
