@@ -44,6 +44,7 @@ import argparse
 import copy
 import functools
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -168,18 +169,39 @@ class Stage1Cache:
 
 def save_run(out: Path, policy, pre, post, args, seed: int, train_episodes: list[int]) -> None:
     """The policy, its processors and a train_config.json, the folder layout lerobot-eval --policy.path and
-    gralp-diagnose read (the train_config.json records the dataset and the held-out split)."""
+    gralp-diagnose read (the train_config.json records the dataset and the held-out split).
+
+    The folder is written beside ``out`` (``.<name>.partial-<pid>``) and renamed onto it only when complete,
+    under the lock the dataset writer uses (``.<name>.lock``): a kill leaves no half-written model for a later
+    ``--load``, and two runs saving the same (variant, seed) at once are refused rather than interleaved. A
+    model already at ``out`` (an earlier run of the same command) is replaced."""
+    import shutil
+
     from lerobot.configs.default import DatasetConfig
     from lerobot.configs.train import TrainPipelineConfig
 
-    for part in (policy, pre, post):
-        part.save_pretrained(out)
-    record = TrainPipelineConfig(
-        dataset=DatasetConfig(repo_id=args.repo_id, root=str(Path(args.root).resolve()), eval_split=args.eval_split),
-        policy=policy.config, seed=seed, steps=policy.config.stage1_steps + policy.config.stage2_steps,
-        batch_size=args.batch_size, output_dir=out,
-    )
-    record._save_pretrained(out)
+    from lerobot_gralp.data.writer import target_lock
+
+    out = Path(out)
+    with target_lock(out):
+        for stale in out.parent.glob(f".{out.name}.partial-*"):  # left by a killed save: we hold the lock
+            shutil.rmtree(stale)
+        tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+        try:
+            for part in (policy, pre, post):
+                part.save_pretrained(tmp)
+            record = TrainPipelineConfig(
+                dataset=DatasetConfig(repo_id=args.repo_id, root=str(Path(args.root).resolve()),
+                                      eval_split=args.eval_split),
+                policy=policy.config, seed=seed, steps=policy.config.stage1_steps + policy.config.stage2_steps,
+                batch_size=args.batch_size, output_dir=out,
+            )
+            record._save_pretrained(tmp)
+            if out.exists():
+                shutil.rmtree(out)
+            tmp.rename(out)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     print(f"saved to {out} (trained on {len(train_episodes)} episodes)", flush=True)
 
 
