@@ -22,8 +22,8 @@ in the row format ``scripts/results_table.py`` reads. A finished record is not r
 during training resumes from its last checkpoint, one interrupted after training re-uses the trained
 checkpoints (delete ``--work/<data>/<method>/seed<k>``, when no run holds it, to retrain; always after a change of
 the method's flags or defaults, as the folder does not record them). A run holds its folder's lock while it
-works: a second ``run`` of the same (dataset, method, seed) stops, with the rest of its command, with an error
-naming the folder instead of sharing it.
+works: a second ``run`` of the same (dataset, method, seed) skips it instead of sharing the folder, goes on with
+the rest of its command, and then exits with an error naming the runs it skipped.
 """
 
 from __future__ import annotations
@@ -361,6 +361,10 @@ def train(train_cmd: list[str], work: Path) -> float:
     return seconds
 
 
+class WorkInUse(SystemExit):
+    """A (dataset, method, seed) work folder another ``run`` holds: ``main`` skips that run and goes on."""
+
+
 @contextlib.contextmanager
 def work_lock(work: Path):
     """Hold the lock of ``work`` for one run (``.seed<k>.lock`` beside it, the dataset writer's ``flock``): two
@@ -372,7 +376,7 @@ def work_lock(work: Path):
         try:
             stack.enter_context(target_lock(work))
         except TargetExistsError:
-            raise SystemExit(f"error: {work} is in use by another `benchmark_tasks.py run` (it holds "
+            raise WorkInUse(f"error: {work} is in use by another `benchmark_tasks.py run` (it holds "
                              f"{work.parent / f'.{work.name}.lock'}); wait for it to finish or stop it, then run "
                              "this again") from None
         yield
@@ -461,10 +465,18 @@ def main() -> None:
         for name in args.names:
             print(f"{name}: {build_data(args, name)}")
     else:
+        in_use = []
         for seed in args.seeds:
             for data in args.data:
                 for method in args.method:
-                    run_one(args, data, method, seed)
+                    try:
+                        run_one(args, data, method, seed)
+                    except WorkInUse as held:  # another command runs this one: go on with the rest
+                        print(f"{held}; skipped", flush=True)
+                        in_use.append(f"{data} {method} seed {seed}")
+        if in_use:
+            raise SystemExit(f"error: not run, their work folders are held by another `benchmark_tasks.py run`: "
+                             f"{', '.join(in_use)}; run this again once it has finished")
 
 
 if __name__ == "__main__":

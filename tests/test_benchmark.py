@@ -373,3 +373,20 @@ def test_sweep_saves_a_model_whole_or_not_at_all_and_one_writer_at_a_time(tmp_pa
 
     with target_lock(out), pytest.raises(TargetExistsError, match="seed0"):
         save_run(out, Part("model"), Part("pre"), Part("post"), args, 0, [0, 1])
+
+
+def test_a_run_whose_folder_is_held_is_skipped_the_rest_run_and_the_command_then_fails_naming_it(tmp_path, monkeypatch):
+    ran = []
+
+    def run_one(args, data, method, seed):
+        if seed == 1:
+            with bench.work_lock(tmp_path / "held"), bench.work_lock(tmp_path / "held"):  # as a second process finds it
+                pass
+        ran.append(seed)
+
+    monkeypatch.setattr(bench, "run_one", run_one)
+    monkeypatch.setattr(sys, "argv", ["benchmark_tasks.py", "--work", str(tmp_path), "run", "--data", "lift-clean",
+                                      "--method", "act", "--seeds", "0", "1", "2"])
+    with pytest.raises(SystemExit, match="held by another .*: lift-clean act seed 1; run this again") as stop:
+        bench.main()
+    assert ran == [0, 2] and stop.value.code != 0
