@@ -471,8 +471,9 @@ def main() -> None:
                 for method in args.method:
                     try:
                         run_one(args, data, method, seed)
-                    except WorkInUse as held:  # another command runs this one: go on with the rest
-                        print(f"{held}; skipped", flush=True)
+                    except WorkInUse:  # another command runs this one: go on with the rest
+                        print(f"[{data} {method} seed {seed}] skipped: its work folder is in use by another run",
+                              flush=True)
                         in_use.append(f"{data} {method} seed {seed}")
         if in_use:
             raise SystemExit(f"error: not run, their work folders are held by another `benchmark_tasks.py run`: "

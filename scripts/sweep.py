@@ -41,11 +41,13 @@ apart within a few hundred steps, which moves the success rate about as much as 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import functools
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -167,41 +169,44 @@ class Stage1Cache:
         return data_gen, last, seconds
 
 
+@contextlib.contextmanager
+def model_lock(out: Path):
+    """Hold ``out``'s lock (``.<name>.lock`` beside it, the dataset writer's ``flock``) for one run, from before
+    its training to its save, and first finish or clean up what a killed save left there. Another process
+    holding it is a :class:`~lerobot_gralp.data.writer.TargetExistsError`, raised before any training."""
+    from lerobot_gralp.data.writer import recover_interrupted_writes, target_lock
+
+    with target_lock(out, what="a model"):
+        recover_interrupted_writes(out)
+        yield
+
+
 def save_run(out: Path, policy, pre, post, args, seed: int, train_episodes: list[int]) -> None:
     """The policy, its processors and a train_config.json, the folder layout lerobot-eval --policy.path and
     gralp-diagnose read (the train_config.json records the dataset and the held-out split).
 
-    The folder is written beside ``out`` (``.<name>.partial-<pid>``) and renamed onto it only when complete,
-    under the lock the dataset writer uses (``.<name>.lock``): a kill leaves no half-written model for a later
-    ``--load``, and two runs saving the same (variant, seed) at once are refused rather than interleaved. A
-    model already at ``out`` (an earlier run of the same command) is replaced."""
-    import shutil
-
+    Call it holding :func:`model_lock`. The folder is written beside ``out`` (``.<name>.partial-<pid>``) and
+    swapped onto it only when complete, as the dataset writer swaps a dataset in: a model already at ``out``
+    (an earlier run of the same command) is renamed aside and deleted last, so a kill at any point leaves one
+    whole model at ``out`` or aside, never a half-written one for a later ``--load``."""
     from lerobot.configs.default import DatasetConfig
     from lerobot.configs.train import TrainPipelineConfig
 
-    from lerobot_gralp.data.writer import target_lock
+    from lerobot_gralp.data.writer import replace_folder
 
-    out = Path(out)
-    with target_lock(out):
-        for stale in out.parent.glob(f".{out.name}.partial-*"):  # left by a killed save: we hold the lock
-            shutil.rmtree(stale)
-        tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-        try:
-            for part in (policy, pre, post):
-                part.save_pretrained(tmp)
-            record = TrainPipelineConfig(
-                dataset=DatasetConfig(repo_id=args.repo_id, root=str(Path(args.root).resolve()),
-                                      eval_split=args.eval_split),
-                policy=policy.config, seed=seed, steps=policy.config.stage1_steps + policy.config.stage2_steps,
-                batch_size=args.batch_size, output_dir=out,
-            )
-            record._save_pretrained(tmp)
-            if out.exists():
-                shutil.rmtree(out)
-            tmp.rename(out)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    try:
+        for part in (policy, pre, post):
+            part.save_pretrained(tmp)
+        record = TrainPipelineConfig(
+            dataset=DatasetConfig(repo_id=args.repo_id, root=str(Path(args.root).resolve()), eval_split=args.eval_split),
+            policy=policy.config, seed=seed, steps=policy.config.stage1_steps + policy.config.stage2_steps,
+            batch_size=args.batch_size, output_dir=out,
+        )
+        record._save_pretrained(tmp)
+        replace_folder(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     print(f"saved to {out} (trained on {len(train_episodes)} episodes)", flush=True)
 
 
@@ -378,6 +383,7 @@ def main() -> None:
     import lerobot_policy_gralp  # noqa: F401  (registers --policy.type=gralp)
     from lerobot_gralp import protocol
     from lerobot_gralp.configuration_gralp import ACTING_FIELDS
+    from lerobot_gralp.data.writer import TargetExistsError
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repo-id", required=True)
@@ -448,7 +454,7 @@ def main() -> None:
         results.mkdir(parents=True, exist_ok=True)
     data_id = "|".join(str(x) for x in (args.repo_id, Path(args.root).resolve(), args.eval_split, args.batch_size,
                                          torch.get_num_threads()))
-    cache, rows = Stage1Cache(args.stage1_cache, data_id), []
+    cache, rows, in_use = Stage1Cache(args.stage1_cache, data_id), [], []
     for seed in args.seeds:
         for name, spec in variants:
             path = results / f"{name}__seed{seed}.json" if results else None
@@ -456,7 +462,17 @@ def main() -> None:
                 print(f"[{name}] seed {seed}: {path} exists, skipped", flush=True)
                 rows.extend(json.loads(path.read_text())["rows"])
                 continue
-            new = run_variant(name, {**base, **json.loads(spec)}, seed, args, meta, cache, split)
+            with contextlib.ExitStack() as held:
+                if args.save:  # held from before training to the save
+                    saved = Path(args.save) / name / f"seed{seed}"
+                    try:
+                        held.enter_context(model_lock(saved))
+                    except TargetExistsError:  # another sweep trains this (variant, seed) into the same folder
+                        print(f"[{name}] seed {seed}: skipped, another process holds {saved} (its "
+                              f".{saved.name}.lock)", flush=True)
+                        in_use.append(f"{name} seed {seed}")
+                        continue
+                new = run_variant(name, {**base, **json.loads(spec)}, seed, args, meta, cache, split)
             rows.extend(new)
             if path is not None:
                 record = {"command": "scripts/sweep.py " + shlex.join(sys.argv[1:]), "repo_id": args.repo_id,
@@ -470,6 +486,9 @@ def main() -> None:
     print_table(rows)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
+    if in_use:
+        raise SystemExit(f"error: not run, their --save folders are held by another process: {', '.join(in_use)}; "
+                         "run this again once it has finished")
 
 
 if __name__ == "__main__":

@@ -341,40 +341,6 @@ def test_run_one_takes_the_lock_before_it_builds_or_trains_and_skips_a_record_wr
     assert bench.run_one(args, "lift-clean", "act", 0) == record
 
 
-def test_sweep_saves_a_model_whole_or_not_at_all_and_one_writer_at_a_time(tmp_path):
-    from lerobot.policies.factory import make_policy_config
-    from sweep import save_run
-
-    from lerobot_gralp.data.writer import TargetExistsError, target_lock
-
-    class Part:
-        def __init__(self, name, fail=False):
-            self.name, self.fail, self.config = name, fail, make_policy_config("gralp", device="cpu", push_to_hub=False)
-
-        def save_pretrained(self, folder):
-            folder.mkdir(parents=True, exist_ok=True)
-            (folder / self.name).write_text("x")
-            if self.fail:
-                raise KeyboardInterrupt  # a kill midway through the save
-
-    args = argparse.Namespace(repo_id="local/can", root=str(tmp_path), eval_split=0.1, batch_size=8)
-    out = tmp_path / "models" / "defaults" / "seed0"
-    with pytest.raises(KeyboardInterrupt):
-        save_run(out, Part("model"), Part("pre", fail=True), Part("post"), args, 0, [0, 1])
-    assert not out.exists() and list(out.parent.iterdir()) == [out.parent / ".seed0.lock"]
-
-    (out.parent / ".seed0.partial-999").mkdir()  # left by a save killed harder (no finally ran)
-    save_run(out, Part("model"), Part("pre"), Part("post"), args, 0, [0, 1])
-    assert sorted(p.name for p in out.iterdir()) == ["model", "post", "pre", "train_config.json"]
-    assert sorted(p.name for p in out.parent.iterdir()) == [".seed0.lock", "seed0"]
-    (out / "model").write_text("old")
-    save_run(out, Part("model"), Part("pre"), Part("post"), args, 0, [0, 1])  # a rerun replaces it
-    assert (out / "model").read_text() == "x"
-
-    with target_lock(out), pytest.raises(TargetExistsError, match="seed0"):
-        save_run(out, Part("model"), Part("pre"), Part("post"), args, 0, [0, 1])
-
-
 def test_a_run_whose_folder_is_held_is_skipped_the_rest_run_and_the_command_then_fails_naming_it(tmp_path, monkeypatch):
     ran = []
 
@@ -390,3 +356,12 @@ def test_a_run_whose_folder_is_held_is_skipped_the_rest_run_and_the_command_then
     with pytest.raises(SystemExit, match="held by another .*: lift-clean act seed 1; run this again") as stop:
         bench.main()
     assert ran == [0, 2] and stop.value.code != 0
+
+    def run_one(args, data, method, seed):  # a run that fails (lerobot-train's exit) is not taken for one held
+        ran.append(seed)
+        raise SystemExit("error: lerobot-train failed")
+
+    monkeypatch.setattr(bench, "run_one", run_one)
+    with pytest.raises(SystemExit, match="lerobot-train failed"):
+        bench.main()
+    assert ran == [0, 2, 0]

@@ -136,12 +136,13 @@ def _target(root: str | os.PathLike) -> Path:
 
 
 @contextlib.contextmanager
-def target_lock(root: Path):
+def target_lock(root: Path, what: str = "a dataset"):
     """Hold an exclusive ``flock`` on ``.<name>.lock`` beside ``root`` for a whole write.
 
     Every writer to ``root`` holds it from its first check to its last rename, so whoever gets it knows that
     any temp folder or old copy of ``root`` it finds was left by a writer that died. Another process holding
-    it is a :class:`TargetExistsError` (two writes to one dataset at once). The lock file stays (empty).
+    it is a :class:`TargetExistsError` (two writes to one folder at once; ``what`` names what is written in
+    its message). The lock file stays (empty).
     """
     import fcntl
 
@@ -151,7 +152,7 @@ def target_lock(root: Path):
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise TargetExistsError(f"another process is writing a dataset to '{root}' (it holds "
+            raise TargetExistsError(f"another process is writing {what} to '{root}' (it holds "
                                     f".{root.name}.lock); wait for it to finish") from None
         yield
     finally:
@@ -223,6 +224,13 @@ def _swap_into_place(tmp: Path, root: Path, overwrite: bool) -> None:
     (it may have appeared during the write); an existing dataset is renamed aside first and deleted last, so
     a kill at any point leaves one whole dataset on disk (see :func:`recover_interrupted_writes`)."""
     _check_replaceable(root, overwrite)
+    replace_folder(tmp, root)
+
+
+def replace_folder(tmp: Path, root: Path) -> None:
+    """Rename the finished folder ``tmp`` onto ``root``; a folder already at ``root`` is renamed aside first
+    (``.<name>.old-<pid>``) and deleted last, so a kill at any point leaves one whole copy on disk, which
+    :func:`recover_interrupted_writes` puts back or cleans up. Call it holding :func:`target_lock`."""
     if not root.exists():
         os.replace(tmp, root)
         return
