@@ -30,7 +30,10 @@ With ``--results DIR`` each finished (variant, seed) run is written at once to `
 (its config overrides, the health report, the success rate, timings, thread count, git commit; the command
 line that wrote it, ``--root`` as given and the whole dataset's frame and episode counts, held-out episodes
 included), and a later run of the same command skips the runs whose file exists, so an interrupted sweep
-continues (its new files then carry the resuming command line). The table at
+continues (its new files then carry the resuming command line). With ``--save DIR`` a run holds the lock of
+its model folder (``DIR/<variant>/.seed<k>.lock``) from before its training to its record, so a second sweep
+on the same (variant, seed) skips it, goes on with its other runs and then exits with an error naming it;
+a model is swapped into its folder only once complete (``save_run``). The table at
 the end shows every run and, for variants with several seeds, mean +- std over seeds.
 
 Runs are bitwise reproducible for a given torch thread count (``OMP_NUM_THREADS``; each row records
@@ -199,7 +202,8 @@ def save_run(out: Path, policy, pre, post, args, seed: int, train_episodes: list
         for part in (policy, pre, post):
             part.save_pretrained(tmp)
         record = TrainPipelineConfig(
-            dataset=DatasetConfig(repo_id=args.repo_id, root=str(Path(args.root).resolve()), eval_split=args.eval_split),
+            dataset=DatasetConfig(repo_id=args.repo_id, root=str(Path(args.root).resolve()),
+                                  eval_split=args.eval_split),
             policy=policy.config, seed=seed, steps=policy.config.stage1_steps + policy.config.stage2_steps,
             batch_size=args.batch_size, output_dir=out,
         )
@@ -421,7 +425,9 @@ def main() -> None:
     parser.add_argument("--json", help="also write all rows to this file")
     parser.add_argument("--save", metavar="DIR", help="save each trained run (policy, processors, train_config.json) "
                                                        "to DIR/NAME/seedK, a folder lerobot-eval --policy.path and "
-                                                       "gralp-diagnose accept")
+                                                       "gralp-diagnose accept; a run whose folder another sweep "
+                                                       "holds is skipped, and the sweep then exits with an error "
+                                                       "naming it")
     parser.add_argument("--load", metavar="DIR", help="instead of training, load each --variant NAME from "
                                                        "DIR/NAME/seedK (saved by --save; the variant's JSON is "
                                                        "then ignored)")
@@ -463,7 +469,7 @@ def main() -> None:
                 rows.extend(json.loads(path.read_text())["rows"])
                 continue
             with contextlib.ExitStack() as held:
-                if args.save:  # held from before training to the save
+                if args.save:  # held from before training to the record
                     saved = Path(args.save) / name / f"seed{seed}"
                     try:
                         held.enter_context(model_lock(saved))
@@ -472,17 +478,21 @@ def main() -> None:
                               f".{saved.name}.lock)", flush=True)
                         in_use.append(f"{name} seed {seed}")
                         continue
+                    if path is not None and path.exists():  # written by the run that held the lock before
+                        print(f"[{name}] seed {seed}: {path} exists, skipped", flush=True)
+                        rows.extend(json.loads(path.read_text())["rows"])
+                        continue
                 new = run_variant(name, {**base, **json.loads(spec)}, seed, args, meta, cache, split)
-            rows.extend(new)
-            if path is not None:
-                record = {"command": "scripts/sweep.py " + shlex.join(sys.argv[1:]), "repo_id": args.repo_id,
-                          "root": args.root, "dataset_frames": meta.total_frames,
-                          "dataset_episodes": meta.total_episodes,
-                          "task": args.task, "base": base, "git": git_commit(), "rows": new}
-                tmp = path.with_suffix(".tmp")
-                tmp.write_text(json.dumps(record, indent=1))
-                tmp.rename(path)
-                print(f"[{name}] seed {seed}: wrote {path}", flush=True)
+                rows.extend(new)
+                if path is not None:
+                    record = {"command": "scripts/sweep.py " + shlex.join(sys.argv[1:]), "repo_id": args.repo_id,
+                              "root": args.root, "dataset_frames": meta.total_frames,
+                              "dataset_episodes": meta.total_episodes,
+                              "task": args.task, "base": base, "git": git_commit(), "rows": new}
+                    tmp = path.with_suffix(".tmp")
+                    tmp.write_text(json.dumps(record, indent=1))
+                    tmp.rename(path)
+                    print(f"[{name}] seed {seed}: wrote {path}", flush=True)
     print_table(rows)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))

@@ -102,6 +102,9 @@ def test_a_run_whose_save_folder_is_held_is_skipped_before_training_and_the_swee
     trained = []
 
     def run_variant(name, overrides, seed, args, meta, cache, split):
+        with pytest.raises(TargetExistsError):  # the run holds its model folder while it trains and saves
+            with sweep.model_lock(tmp_path / "models" / name / f"seed{seed}"):
+                pass
         trained.append(seed)
         return [{"variant": name, "seed": seed, "success": 1.0}]
 
@@ -116,3 +119,29 @@ def test_a_run_whose_save_folder_is_held_is_skipped_before_training_and_the_swee
             sweep.main()
     assert trained == [0, 2]
     assert listing(tmp_path / "results") == ["defaults__seed0.json", "defaults__seed2.json"]
+
+
+def test_a_record_written_while_a_run_waited_for_the_lock_is_not_trained_again(tmp_path, monkeypatch):
+    import lerobot.datasets
+
+    class Meta:
+        episodes, total_frames, total_episodes = {"tasks": [["lift"]] * 10}, 100, 10
+
+    record = tmp_path / "results" / "defaults__seed0.json"
+    real_lock = sweep.model_lock
+
+    def lock_then_record(folder):  # the run holding the lock finishes its record while this one waits for it
+        record.parent.mkdir(parents=True, exist_ok=True)
+        record.write_text(json.dumps({"rows": [{"variant": "defaults", "seed": 0, "success": 0.5}]}))
+        return real_lock(folder)
+
+    rows = []
+    monkeypatch.setattr(lerobot.datasets, "LeRobotDatasetMetadata", lambda repo_id, root: Meta())
+    monkeypatch.setattr(sweep, "model_lock", lock_then_record)
+    monkeypatch.setattr(sweep, "run_variant", lambda *a: pytest.fail("trained a run whose record exists"))
+    monkeypatch.setattr(sweep, "print_table", rows.extend)
+    monkeypatch.setattr(sys, "argv", ["sweep.py", "--repo-id", "local/lift", "--root", str(tmp_path), "--variant",
+                                      "defaults={}", "--seeds", "0", "--save", str(tmp_path / "models"),
+                                      "--results", str(tmp_path / "results")])
+    sweep.main()
+    assert rows == [{"variant": "defaults", "seed": 0, "success": 0.5}]
