@@ -29,7 +29,8 @@ object; per bin and by whether the episode succeeded, the number of frames, the 
 actions, the share of frames that close the gripper (action > 0) and the share that hold the arm still
 with the gripper open (all six arm actions exactly 0: a noise-free ``--varied`` pause). The object position is read
 from ``observation.environment_state`` where ``lerobot_gralp.data.layout.ROBOSUITE_OBJECT_POS_DIMS`` puts it for
-the task its size belongs to (Lift's cube, PickPlaceCan's can).
+the task its size belongs to (Lift's cube, PickPlaceCan's can). Then how many episodes pause in the 8 steps
+before their release, and on how many frames the arm is still while it holds the object (``release_pauses``).
 """
 
 from __future__ import annotations
@@ -108,6 +109,30 @@ def policy_gap(args) -> None:
     print(f"all {len(gap)} steps: {_bias_rms(gap)}")
 
 
+def release_pauses(action: np.ndarray, episode: np.ndarray, window: int = 8) -> tuple[int, int, int, int]:
+    """(episodes with a release, those with a pause in the ``window`` steps before it, arm-still frames while
+    holding, frames holding). An episode's release is its first opening action (gripper < 0) after its first
+    closing one (> 0); it holds from that close up to the release; a pause is a frame whose six arm actions are
+    exactly 0 (a noise-free ``--varied`` pause)."""
+    still = np.all(action[:, :6] == 0, axis=1)
+    releases = paused = still_holding = holding = 0
+    for e in np.unique(episode):
+        frames = np.nonzero(episode == e)[0]
+        gripper = action[frames, 6]
+        closes = np.nonzero(gripper > 0)[0]
+        if not len(closes):
+            continue
+        opens = np.nonzero(gripper[closes[0]:] < 0)[0]
+        if not len(opens):
+            continue
+        release = closes[0] + opens[0]
+        releases += 1
+        paused += bool(still[frames[max(closes[0], release - window):release]].any())
+        still_holding += int(still[frames[closes[0]:release]].sum())
+        holding += release - closes[0]
+    return releases, paused, still_holding, holding
+
+
 def data_profile(args) -> None:
     from lerobot.datasets import LeRobotDataset
 
@@ -144,6 +169,10 @@ def data_profile(args) -> None:
                 print(f"{f'[{lo:+.2f}, {hi:+.2f}) m':>22} | {'success' if outcome else 'failure':>9} | "
                       f"{mask.sum():>6} | {action[mask, 2].mean():>+8.3f} | {action[mask, 6].mean():>+12.2f} | "
                       f"{closing:>7.0%} | {still_open:>11.0%}")
+    releases, paused, still_holding, holding = release_pauses(action, episode)
+    print(f"releases: {releases} episodes open the gripper after closing it, {paused} of them after a pause in the "
+          f"8 steps before (the arm's action exactly 0); the arm is still on {still_holding} of the {holding} frames "
+          f"between an episode's first close and its release")
 
 
 def _object_end(task: str, env, heights: list[float]) -> str:

@@ -72,3 +72,20 @@ def test_gripper_closes_are_counted_per_phase_in_the_experts_order():
     assert expert_gap._closes_by_phase(order, phases, list(zip(policy, expert))) == (
         "policy closes the gripper, per expert phase: above 1/2 (expert 0), descend 0/1 (expert 0), "
         "grasp 2/2 (expert 1), lift 1/1 (expert 1), retreat 2/3 (expert 0)")
+
+
+def test_release_pauses_counts_the_pauses_before_each_release_worked_out_by_hand():
+    from expert_gap import release_pauses
+
+    def frame(arm, gripper):
+        return [arm] * 6 + [gripper]
+
+    # episode 0: open, close at frame 1, still at 2 and 3, moving at 4, opens at 5 (a pause before its release)
+    # episode 1: closes at 0, moves for 10 steps, still at 11 (more than 8 before the release at 20), opens at 20
+    # episode 2: never opens again after closing (no release)
+    ep0 = [frame(0.1, -1), frame(0.1, 1), frame(0, 1), frame(0, 1), frame(0.2, 1), frame(0.1, -1)]
+    ep1 = [frame(0.3, 1)] * 11 + [frame(0, 1)] + [frame(0.3, 1)] * 8 + [frame(0.3, -1)]
+    ep2 = [frame(0.1, 1), frame(0, 1)]
+    action = np.array(ep0 + ep1 + ep2, dtype=float)
+    episode = np.array([0] * len(ep0) + [1] * len(ep1) + [2] * len(ep2))
+    assert release_pauses(action, episode) == (2, 1, 3, 4 + 20)
