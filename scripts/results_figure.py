@@ -26,7 +26,7 @@ METHOD_ORDER = ("gralp", "gralp in-process", "act", "diffusion", "bc")
 #: and at the setting chosen on the dataset's validation episodes (docs/RESULTS.md, "PickPlaceCan and the varied
 #: demos" and "Mixed PickPlaceCan")
 IN_PROCESS = ("test_can_frame0", "test_lift_varied", "test_can_varied", "test_can_varied_ctx4", "test_can_mixed",
-              "test_can_mixed_s1long", "test_can_varied_s1long")
+              "test_can_mixed_s1long", "test_can_varied_s1long", "test_can_varied_s1long_n8")
 #: one colour per method: GRALP's rows in blues, the baselines in other hues (tab10, then tab20's light shades)
 COLORS = {"gralp": "C0", "gralp in-process": "#9ecae1", "act": "C1", "diffusion": "C2", "bc": "C3"}
 
