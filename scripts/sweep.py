@@ -381,6 +381,14 @@ def print_table(rows: list[dict]) -> None:
             print(f"{variant} (seeds {[r['seed'] for r in rs]}): " + ", ".join(parts))
 
 
+def recorded_rows(path: Path | None, name: str, seed: int) -> list[dict] | None:
+    """The rows of the record at ``path`` when a finished run wrote it (the run is then skipped), else None."""
+    if path is None or not path.exists():
+        return None
+    print(f"[{name}] seed {seed}: {path} exists, skipped", flush=True)
+    return json.loads(path.read_text())["rows"]
+
+
 def main() -> None:
     from lerobot.datasets import LeRobotDatasetMetadata
 
@@ -464,9 +472,8 @@ def main() -> None:
     for seed in args.seeds:
         for name, spec in variants:
             path = results / f"{name}__seed{seed}.json" if results else None
-            if path is not None and path.exists():
-                print(f"[{name}] seed {seed}: {path} exists, skipped", flush=True)
-                rows.extend(json.loads(path.read_text())["rows"])
+            if (recorded := recorded_rows(path, name, seed)) is not None:
+                rows.extend(recorded)
                 continue
             with contextlib.ExitStack() as held:
                 if args.save:  # held from before training to the record
@@ -478,9 +485,8 @@ def main() -> None:
                               f".{saved.name}.lock)", flush=True)
                         in_use.append(f"{name} seed {seed}")
                         continue
-                    if path is not None and path.exists():  # written by the run that held the lock before
-                        print(f"[{name}] seed {seed}: {path} exists, skipped", flush=True)
-                        rows.extend(json.loads(path.read_text())["rows"])
+                    if (recorded := recorded_rows(path, name, seed)) is not None:  # by the run that held it
+                        rows.extend(recorded)
                         continue
                 new = run_variant(name, {**base, **json.loads(spec)}, seed, args, meta, cache, split)
                 rows.extend(new)
