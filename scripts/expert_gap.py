@@ -109,7 +109,11 @@ def policy_gap(args) -> None:
     print(f"all {len(gap)} steps: {_bias_rms(gap)}")
 
 
-def release_pauses(action: np.ndarray, episode: np.ndarray, window: int = 8) -> tuple[int, int, int, int]:
+RELEASE_WINDOW = 8  # steps before a release in which a pause counts (``release_pauses``)
+
+
+def release_pauses(action: np.ndarray, episode: np.ndarray,
+                   window: int = RELEASE_WINDOW) -> tuple[int, int, int, int]:
     """(episodes with a release, those with a pause in the ``window`` steps before it, arm-still frames while
     holding, frames holding). An episode's release is its first opening action (gripper < 0) after its first
     closing one (> 0); it holds from that close up to the release; a pause is a frame whose six arm actions are
@@ -171,8 +175,8 @@ def data_profile(args) -> None:
                       f"{closing:>7.0%} | {still_open:>11.0%}")
     releases, paused, still_holding, holding = release_pauses(action, episode)
     print(f"releases: {releases} episodes open the gripper after closing it, {paused} of them after a pause in the "
-          f"8 steps before (the arm's action exactly 0); the arm is still on {still_holding} of the {holding} frames "
-          f"between an episode's first close and its release")
+          f"{RELEASE_WINDOW} steps before (the arm's action exactly 0); the arm is still on {still_holding} of the "
+          f"{holding} frames between an episode's first close and its release")
 
 
 def _object_end(task: str, env, heights: list[float]) -> str:
