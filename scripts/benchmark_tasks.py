@@ -84,6 +84,9 @@ DATASETS: dict[str, Data] = {
     "can-mixed-success-floor": Data("PickPlaceCan", stats_floor_of=("can-mixed-success", 0.01)),
     "lift-varied": Data("Lift", ("--task", "Lift", "--episodes", "50", "--varied", "--seed", "0")),
     "can-varied": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--varied", "--seed", "0")),
+    # the varied demos' styles without their pauses (docs/RESULTS.md "PickPlaceCan and the varied demos")
+    "can-varied-nopause": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--varied",
+                                                "--pause-prob", "0", "--seed", "0")),
     # the stitching test (docs/RESULTS.md "Stitching"): random goal cells at most 4 moves apart, 100 x 1000 steps
     "maze-medium": Data("PointMazeMedium", ("--maze", "medium", "--episodes", "100", "--steps-per-episode", "1000",
                                             "--seed", "0"), collector="pointmaze"),

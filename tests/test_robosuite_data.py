@@ -664,6 +664,21 @@ def test_collector_varied_records_each_episode_style(tmp_path):
     _, a = load(tmp_path / "a")
     _, b = load(tmp_path / "b")
     np.testing.assert_array_equal(a["action"], b["action"])
+    assert meta["pause_prob"] == 0.03
+    # --pause-prob 0: the same styles without their pauses, recorded as such
+    assert collect_main([*base, "--pause-prob", "0", "--root", str(tmp_path / "still")]) == 0
+    meta = read_gralp_meta(tmp_path / "still")
+    assert meta["pause_prob"] == 0.0
+    assert meta["stats"]["styles"] == [{**style, "pause_prob": 0.0} for style in json.loads(json.dumps(expected))]
+
+
+def test_collector_pause_prob_needs_varied(tmp_path, capsys):
+    base = ["robosuite", "--task", "Lift", "--episodes", "1", "--repo-id", "local/test", "--root", str(tmp_path / "d")]
+    assert collect_main([*base, "--pause-prob", "0"]) == 2
+    assert "--pause-prob needs --varied" in capsys.readouterr().err
+    assert collect_main([*base, "--varied", "--pause-prob", "1.5"]) == 2
+    assert "--pause-prob must be in [0, 1], got 1.5" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
 
 
 def test_images_collected_and_replayed_as_video(tmp_path):

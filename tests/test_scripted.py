@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lerobot_gralp.data.scripted import POS_GAIN, LiftExpert, PickPlaceCanExpert, Style, draw_style
+from lerobot_gralp.data.scripted import PAUSE_PROB, POS_GAIN, LiftExpert, PickPlaceCanExpert, Style, draw_style
 
 DOWN_QUAT = np.array([1.0, 0.0, 0.0, 0.0])  # xyzw: gripper pointing down, heading 0
 
@@ -82,3 +82,21 @@ def test_varied_reset_draws_a_style_per_episode():
         assert expert.style == style
         seen.add(expert.style.strategy)
     assert seen == {"top", "side"}
+
+
+def test_pause_prob_changes_the_pauses_only():
+    """--pause-prob 0: the same stream draws the same strategy, speed and hover, and the arm never pauses."""
+    for seed in range(12):
+        default = draw_style(np.random.default_rng(seed), LiftExpert.HOVER_RANGE)
+        still = draw_style(np.random.default_rng(seed), LiftExpert.HOVER_RANGE, pause_prob=0.0)
+        assert default.pause_prob == PAUSE_PROB == 0.03 and still.pause_prob == 0.0
+        assert still == Style(**{**default.to_dict(), "pause_prob": 0.0})
+    o = obs([0.0, 0.0, 1.0], [0.1, 0.0, 0.8])
+    for pause_prob, pauses in ((0.0, False), (1.0, True)):
+        rng = np.random.default_rng(0)
+        expert = LiftExpert(rng=rng, varied=True, pause_prob=pause_prob)
+        assert expert.style.pause_prob == pause_prob
+        state = rng.bit_generator.state
+        held = [not expert.act(o, env=None)[:6].any() for _ in range(50)]
+        assert any(held) is pauses  # far from the cube, only a pause commands a zero arm action
+        assert (rng.bit_generator.state == state) is not pauses  # no pause: nothing drawn while acting

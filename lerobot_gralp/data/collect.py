@@ -1,14 +1,15 @@
 """``gralp-collect robosuite``: scripted RoboSuite demonstrations straight into a LeRobotDataset.
 
     gralp-collect robosuite --task Lift --episodes 50 --repo-id local/lift-scripted --root OUT \\
-        [--seed 0] [--noise STD] [--keep-failures] [--varied] [--images] [--raw-hdf5 DEMO.hdf5] [--horizon H]
-        [--dense-reward]
+        [--seed 0] [--noise STD] [--keep-failures] [--varied [--pause-prob P]] [--images] [--raw-hdf5 DEMO.hdf5]
+        [--horizon H] [--dense-reward]
 
 The experts (:mod:`lerobot_gralp.data.scripted`) act through the same gym env that ``lerobot-eval`` uses
 (:class:`lerobot_gralp.envs.robosuite_env.RobosuiteGymEnv`), so observation layout, action scaling, reward and
 success detection are shared with evaluation. ``--varied`` draws a style per episode (two strategies, speed,
 hover height, pauses: :mod:`lerobot_gralp.data.scripted`), recorded per episode in ``meta/gralp.json``
-(``stats.styles``). Attempt ``i`` is seeded with ``seed + i``. ``--episodes N``
+(``stats.styles``); ``--pause-prob`` sets the pauses' chance per step (0 for none; the same seed then gives the
+same strategies, speeds and heights). Attempt ``i`` is seeded with ``seed + i``. ``--episodes N``
 is the number of episodes written: failed attempts are dropped and retried with the next seed (at most
 ``--max-attempts`` attempts, default 10 N), unless ``--keep-failures`` keeps every attempt (then exactly N
 attempts are made); when fewer than N succeed within the attempts, the command fails (exit status 2,
@@ -50,6 +51,7 @@ import numpy as np
 
 from . import robosuite_common as rc
 from .layout import robosuite_layout
+from .scripted import PAUSE_PROB
 from .writer import (
     DataError,
     DatasetSummary,
@@ -71,6 +73,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="demos that look like several operators: per episode one of two strategies (from above, "
                              "or via a waypoint beside the object with the gripper turned), a random speed and hover "
                              "height, and short pauses")
+    parser.add_argument("--pause-prob", type=float, default=None, metavar="P",
+                        help="with --varied: chance per step of starting a 3-8 step pause "
+                             f"(default {PAUSE_PROB}; 0: no pauses)")
     add_attempt_arguments(parser)
     parser.add_argument("--images", action="store_true",
                         help="also record 84x84 agentview frames (stored as video; ~10x slower)")
@@ -297,6 +302,13 @@ def _run(args: argparse.Namespace) -> DatasetSummary:
         raise DataError(f"--episodes must be >= 1, got {args.episodes}")
     if args.noise < 0:
         raise DataError(f"--noise must be >= 0, got {args.noise}")
+    varied = bool(getattr(args, "varied", False))
+    pause_prob = getattr(args, "pause_prob", None)
+    if pause_prob is not None and not varied:
+        raise DataError("--pause-prob needs --varied (the clean script never pauses)")
+    if pause_prob is not None and not 0.0 <= pause_prob <= 1.0:
+        raise DataError(f"--pause-prob must be in [0, 1], got {pause_prob}")
+    pause_prob = PAUSE_PROB if pause_prob is None else pause_prob
     horizon = args.horizon if args.horizon is not None else rc.default_horizon(task)
     max_attempts = attempt_budget(args)
     text = args.task_text or rc.task_text(task)
@@ -320,7 +332,7 @@ def _run(args: argparse.Namespace) -> DatasetSummary:
         raw_env_wrapper=recorder.wrap if recorder else None,
     )
     _ = env.robosuite_env  # build the simulator now, so the speed reported is the collection speed
-    expert = make_expert(task, noise=args.noise, varied=getattr(args, "varied", False))
+    expert = make_expert(task, noise=args.noise, varied=varied, pause_prob=pause_prob)
     stats = CollectionStats(task=task)
     raw_tmp = raw_path.parent / f".{raw_path.name}.partial-{os.getpid()}" if raw_path else None
 
@@ -346,7 +358,8 @@ def _run(args: argparse.Namespace) -> DatasetSummary:
         "control_freq": env.control_freq,
         "horizon": horizon,
         "noise": args.noise,
-        "varied": bool(getattr(args, "varied", False)),
+        "varied": varied,
+        "pause_prob": pause_prob if varied else None,
         "dense_reward": bool(args.dense_reward),
         "keep_failures": bool(args.keep_failures),
         "raw_hdf5": str(raw_path) if raw_path else None,

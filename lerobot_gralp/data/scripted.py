@@ -23,7 +23,8 @@ policies they teach. ``noise`` adds Gaussian noise to the 6 arm dimensions (the 
   ``side`` (first to a waypoint 8-10 cm beside the object, to its left or right, then above it, and grasp with
   the gripper turned a quarter turn), so at the same state the data hold distinct, multi-modal actions;
 * a speed (the position gain scaled by 0.5-1.0) and a hover height;
-* short pauses: with probability 3% per step the arm holds still for 3-8 steps (gripper unchanged).
+* short pauses: with probability 3% per step (``pause_prob``; ``gralp-collect --pause-prob``) the arm holds
+  still for 3-8 steps (gripper unchanged).
 """
 
 from __future__ import annotations
@@ -88,15 +89,20 @@ class Style:
         return asdict(self)
 
 
-def draw_style(rng: np.random.Generator, hover_range: tuple[float, float]) -> Style:
-    """A varied demonstration's style (see the module docstring), from ``rng`` only."""
+#: a varied style's chance per step of starting a pause
+PAUSE_PROB = 0.03
+
+
+def draw_style(rng: np.random.Generator, hover_range: tuple[float, float], pause_prob: float = PAUSE_PROB) -> Style:
+    """A varied demonstration's style (see the module docstring), from ``rng`` only. ``pause_prob`` draws
+    nothing from ``rng`` here, so the same stream gives the same strategy, speed and hover at any value."""
     strategy = "side" if rng.random() < 0.5 else "top"
     speed = float(rng.uniform(0.5, 1.0))
     hover = float(rng.uniform(*hover_range))
     if strategy == "top":
-        return Style("top", speed, hover, pause_prob=0.03)
+        return Style("top", speed, hover, pause_prob=pause_prob)
     via_y = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.10))
-    return Style("side", speed, hover, via_y=via_y, yaw_offset=np.pi / 2, pause_prob=0.03)
+    return Style("side", speed, hover, via_y=via_y, yaw_offset=np.pi / 2, pause_prob=pause_prob)
 
 
 class ScriptedExpert(abc.ABC):
@@ -110,9 +116,11 @@ class ScriptedExpert(abc.ABC):
     #: the object position key in the raw RoboSuite observation
     OBJECT_KEY: str = ""
 
-    def __init__(self, noise: float = 0.0, rng: np.random.Generator | None = None, varied: bool = False):
+    def __init__(self, noise: float = 0.0, rng: np.random.Generator | None = None, varied: bool = False,
+                 pause_prob: float = PAUSE_PROB):
         self.noise = float(noise)
         self.varied = bool(varied)
+        self.pause_prob = float(pause_prob)
         self.reset(rng if rng is not None else np.random.default_rng())
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
@@ -120,7 +128,7 @@ class ScriptedExpert(abc.ABC):
         one it keeps the style it has (``run_episode`` resets an expert the collector has just reset)."""
         if rng is not None:
             self.rng = rng
-            self.style = draw_style(self.rng, self.HOVER_RANGE) if self.varied else Style()
+            self.style = draw_style(self.rng, self.HOVER_RANGE, self.pause_prob) if self.varied else Style()
         self.hover = self.HOVER if self.style.hover is None else self.style.hover
         self.phase = "via" if self.style.strategy == "side" else self.phases[0]
         self._phase_steps = 0
@@ -282,10 +290,10 @@ EXPERTS: dict[str, type[ScriptedExpert]] = {"Lift": LiftExpert, "PickPlaceCan": 
 
 
 def make_expert(task: str, noise: float = 0.0, rng: np.random.Generator | None = None,
-                varied: bool = False) -> ScriptedExpert:
+                varied: bool = False, pause_prob: float = PAUSE_PROB) -> ScriptedExpert:
     if task not in EXPERTS:
         raise ValueError(f"no scripted expert for RoboSuite task '{task}'; available: {sorted(EXPERTS)}")
-    return EXPERTS[task](noise=noise, rng=rng, varied=varied)
+    return EXPERTS[task](noise=noise, rng=rng, varied=varied, pause_prob=pause_prob)
 
 
 def run_episode(
