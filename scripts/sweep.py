@@ -478,6 +478,9 @@ def main() -> None:
             with contextlib.ExitStack() as held:
                 if args.save:  # held from before training to the record
                     saved = Path(args.save) / name / f"seed{seed}"
+                    if saved.is_symlink():  # found before training, not at the save
+                        raise SystemExit(f"sweep.py: --save {args.save}: {saved} is a symbolic link; pass a --save "
+                                         "folder whose models are folders (e.g. the link's target)")
                     try:
                         held.enter_context(model_lock(saved))
                     except TargetExistsError:  # another sweep trains this (variant, seed) into the same folder

@@ -83,6 +83,18 @@ def test_a_failed_swap_puts_the_old_model_back_and_a_kill_between_the_renames_is
     assert (out / "model").read_text() == "old" and listing(out.parent) == [".seed0.lock", "seed0"]
 
 
+def test_a_link_at_the_model_path_is_refused_and_left_as_it_was(tmp_path):
+    target = tmp_path / "elsewhere"
+    save(target, "old")
+    out = tmp_path / "defaults" / "seed0"
+    out.parent.mkdir()
+    out.symlink_to(target)
+    with pytest.raises(TargetExistsError, match="seed0' is a symbolic link"):
+        save(out, "new")
+    assert out.is_symlink() and (target / "model").read_text() == "old"
+    assert listing(out.parent) == [".seed0.lock", "seed0"]  # no temp folder, no old copy aside
+
+
 def test_a_model_folder_has_one_writer_at_a_time(tmp_path):
     out = tmp_path / "defaults" / "seed0"
     with sweep.model_lock(out), pytest.raises(TargetExistsError, match="writing a model to .*seed0"):

@@ -230,7 +230,11 @@ def _swap_into_place(tmp: Path, root: Path, overwrite: bool) -> None:
 def replace_folder(tmp: Path, root: Path) -> None:
     """Rename the finished folder ``tmp`` onto ``root``; a folder already at ``root`` is renamed aside first
     (``.<name>.old-<pid>``) and deleted last, so a kill at any point leaves one whole copy on disk, which
-    :func:`recover_interrupted_writes` puts back or cleans up. Call it holding :func:`target_lock`."""
+    :func:`recover_interrupted_writes` puts back or cleans up. Call it holding :func:`target_lock`. A link at
+    ``root`` is refused (:class:`TargetExistsError`): replacing it would leave its target as it was."""
+    if root.is_symlink():
+        raise TargetExistsError(f"'{root}' is a symbolic link; a folder is written only where none is or a real "
+                                "folder is: pass the link's target instead", file=root)
     if not root.exists():
         os.replace(tmp, root)
         return
