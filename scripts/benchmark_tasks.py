@@ -113,8 +113,10 @@ class Method:
     candidates_from: float = 0.0
 
     def train_flags(self, steps: int) -> list[str]:
-        """The flags for a run of ``steps`` steps ({half} / {rest}: GRALP's stage-1 / stage-2 steps)."""
-        return [f.format(half=steps // 2, rest=steps - steps // 2) for f in self.flags]
+        """The flags for a run of ``steps`` steps ({half} / {rest}, {two_thirds} / {third}: GRALP's stage-1 /
+        stage-2 steps)."""
+        return [f.format(half=steps // 2, rest=steps - steps // 2, two_thirds=2 * steps // 3,
+                         third=steps - 2 * steps // 3) for f in self.flags]
 
 
 #: GRALP with its defaults (the quickstart preset), half the steps per stage; stage-2 checkpoints are the candidates
@@ -124,6 +126,13 @@ GRALP = Method(("--config_path=configs/policy/gralp_quickstart.yaml", "--policy.
 #: GRALP before the defaults of 2026-12-18 (docs/RESULTS.md "The defaults since 2026-12-18")
 GRALP_UNCAPPED = replace(GRALP, flags=(*GRALP.flags, "--policy.zforce_max_norm=null", "--policy.decode_starts=1",
                                        "--policy.n_action_steps=8"))
+
+#: GRALP's defaults with twice the stage-1 steps and whole chunks, the setting chosen on the validation episodes of
+#: varied and mixed PickPlaceCan in-process (docs/RESULTS.md "PickPlaceCan and the varied demos", "Mixed
+#: PickPlaceCan"): 5000 + 2500 steps, the 4 checkpoints after stage 1 the candidates
+GRALP_S1LONG_N8 = Method(("--policy.type=gralp", "--policy.stage1_steps={two_thirds}",
+                          "--policy.stage2_steps={third}", "--policy.n_action_steps=8"),
+                         {"PickPlaceCan": 7500}, checkpoints=12, candidates_from=2 / 3)
 
 #: CPU-sized LeRobot baselines (their defaults are sized for a GPU: ACT 100-step chunks; diffusion 249M parameters
 #: and 100 DDPM steps). Step budgets give each at least the training wall-clock of GRALP's lerobot-train run on
@@ -141,6 +150,7 @@ METHODS: dict[str, Method] = {
     "gralp_h1": replace(GRALP, flags=(*GRALP.flags, "--policy.horizon=1")),
     # V's expectile at 0.9, as configs/policy/gralp_pointmaze.yaml (stitching data; docs/method.md "Expectile")
     "gralp_e09": replace(GRALP, flags=(*GRALP.flags, "--policy.expectile=0.9")),
+    "gralp_s1long_n8": GRALP_S1LONG_N8,
     "act": Method(("--policy.type=act", "--policy.chunk_size=20", "--policy.n_action_steps=10",
                    "--policy.dim_model=256", "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2",
                    "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4"),
@@ -389,6 +399,9 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
     from lerobot_gralp import protocol
 
     spec, method = DATASETS[data], METHODS[method_name]
+    if spec.task not in method.steps and args.steps is None:
+        raise SystemExit(f"error: method {method_name} has no step budget for {spec.task} (dataset {data}); it is "
+                         f"defined for {', '.join(sorted(method.steps))} (or give --steps)")
     record_path = Path(args.results) / f"bench_{data}" / f"{method_name}__seed{seed}.json"
     if record_path.exists():
         print(f"{record_path} exists: skipped")

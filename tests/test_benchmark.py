@@ -41,8 +41,22 @@ def test_failed_episodes_are_those_never_successful(tmp_path):
 def test_every_method_has_a_budget_for_every_task_and_datasets_resolve():
     tasks = {d.task for d in bench.DATASETS.values()}
     for name, method in bench.METHODS.items():
-        assert set(method.steps) >= tasks, name
-        assert method.steps["Lift"] % method.checkpoints == 0, name
+        # a preset for one task (gralp_s1long_n8: PickPlaceCan) names it; every other method covers every task
+        assert set(method.steps) >= tasks or name == "gralp_s1long_n8", name
+        assert set(method.steps) <= tasks, name
+        assert all(steps % method.checkpoints == 0 for steps in method.steps.values()), name
+
+
+def test_the_pickplacecan_preset_trains_5000_plus_2500_steps_and_chooses_among_its_stage2_checkpoints():
+    method = bench.METHODS["gralp_s1long_n8"]
+    flags = method.train_flags(method.steps["PickPlaceCan"])
+    assert flags == ["--policy.type=gralp", "--policy.stage1_steps=5000", "--policy.stage2_steps=2500",
+                     "--policy.n_action_steps=8"]
+    saved = [625 * k for k in range(1, 13)]
+    assert bench.candidates(saved, method, 7500) == [5625, 6250, 6875, 7500]
+    args = argparse.Namespace(steps=None, results="unused", work="unused")
+    with pytest.raises(SystemExit, match="gralp_s1long_n8 has no step budget for Lift"):
+        bench.run_one(args, "lift-clean", "gralp_s1long_n8", 0)
     for name, data in bench.DATASETS.items():
         parts = [*data.merge, *([data.successes_of] if data.successes_of else []),
                  *([data.stats_floor_of[0]] if data.stats_floor_of else [])]
