@@ -127,8 +127,9 @@ GRALP = Method(("--config_path=configs/policy/gralp_quickstart.yaml", "--policy.
 GRALP_UNCAPPED = replace(GRALP, flags=(*GRALP.flags, "--policy.zforce_max_norm=null", "--policy.decode_starts=1",
                                        "--policy.n_action_steps=8"))
 
-#: GRALP's defaults with twice the stage-1 steps and whole chunks, the setting chosen on the validation episodes of
-#: varied and mixed PickPlaceCan in-process (docs/RESULTS.md "PickPlaceCan and the varied demos", "Mixed
+#: GRALP's defaults (``--policy.type=gralp``: ``planner_context=4``, not the quickstart preset's 2) with twice the
+#: stage-1 steps and whole chunks, the setting chosen on the validation episodes of varied and mixed PickPlaceCan
+#: in-process (docs/RESULTS.md "PickPlaceCan and the varied demos", "Mixed
 #: PickPlaceCan"): 5000 + 2500 steps, the 4 checkpoints after stage 1 the candidates
 GRALP_S1LONG_N8 = Method(("--policy.type=gralp", "--policy.stage1_steps={two_thirds}",
                           "--policy.stage2_steps={third}", "--policy.n_action_steps=8"),
@@ -395,13 +396,19 @@ def work_lock(work: Path):
         yield
 
 
+def check_budget(data: str, method_name: str, steps: int | None) -> None:
+    """A method defined for some tasks only (``gralp_s1long_n8``) is refused on the others, unless ``--steps``."""
+    task, budgets = DATASETS[data].task, METHODS[method_name].steps
+    if task not in budgets and steps is None:
+        raise SystemExit(f"error: method {method_name} has no step budget for {task} (dataset {data}); it is "
+                         f"defined for {', '.join(sorted(budgets))} (or give --steps)")
+
+
 def run_one(args, data: str, method_name: str, seed: int) -> Path:
     from lerobot_gralp import protocol
 
+    check_budget(data, method_name, args.steps)
     spec, method = DATASETS[data], METHODS[method_name]
-    if spec.task not in method.steps and args.steps is None:
-        raise SystemExit(f"error: method {method_name} has no step budget for {spec.task} (dataset {data}); it is "
-                         f"defined for {', '.join(sorted(method.steps))} (or give --steps)")
     record_path = Path(args.results) / f"bench_{data}" / f"{method_name}__seed{seed}.json"
     if record_path.exists():
         print(f"{record_path} exists: skipped")
@@ -481,6 +488,9 @@ def main() -> None:
         for name in args.names:
             print(f"{name}: {build_data(args, name)}")
     else:
+        for data in args.data:  # every pair before the first run, not hours into the command
+            for method in args.method:
+                check_budget(data, method, args.steps)
         in_use = []
         for seed in args.seeds:
             for data in args.data:

@@ -172,6 +172,13 @@ class Stage1Cache:
         return data_gen, last, seconds
 
 
+def linked_models(save: Path, variants: list[str], seeds: list[int]) -> list[Path]:
+    """The model folders ``save/<variant>/seed<k>`` of a run that are symbolic links: refused before any training
+    (the save swaps a folder into place, which would move a link aside and leave its target as it was)."""
+    return [save / name / f"seed{seed}" for seed in seeds for name in variants
+            if (save / name / f"seed{seed}").is_symlink()]
+
+
 @contextlib.contextmanager
 def model_lock(out: Path):
     """Hold ``out``'s lock (``.<name>.lock`` beside it, the dataset writer's ``flock``) for one run, from before
@@ -452,6 +459,9 @@ def main() -> None:
 
     base = json.loads(args.base)
     variants = [v.split("=", 1) for v in args.variant] or [["base", "{}"]]
+    if args.save and (linked := linked_models(Path(args.save), [name for name, _ in variants], args.seeds)):
+        parser.error(f"--save {args.save}: {', '.join(map(str, linked))} is a symbolic link, where a model folder "
+                     "is written; pass a --save folder whose models are folders (e.g. the link's target)")
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
     split = protocol.split_episodes(list(meta.episodes["tasks"]), args.eval_split)
     if not split[1]:
@@ -478,9 +488,6 @@ def main() -> None:
             with contextlib.ExitStack() as held:
                 if args.save:  # held from before training to the record
                     saved = Path(args.save) / name / f"seed{seed}"
-                    if saved.is_symlink():  # found before training, not at the save
-                        raise SystemExit(f"sweep.py: --save {args.save}: {saved} is a symbolic link; pass a --save "
-                                         "folder whose models are folders (e.g. the link's target)")
                     try:
                         held.enter_context(model_lock(saved))
                     except TargetExistsError:  # another sweep trains this (variant, seed) into the same folder

@@ -42,9 +42,14 @@ def test_every_method_has_a_budget_for_every_task_and_datasets_resolve():
     tasks = {d.task for d in bench.DATASETS.values()}
     for name, method in bench.METHODS.items():
         # a preset for one task (gralp_s1long_n8: PickPlaceCan) names it; every other method covers every task
-        assert set(method.steps) >= tasks or name == "gralp_s1long_n8", name
+        assert set(method.steps) >= tasks or len(method.steps) == 1, name
         assert set(method.steps) <= tasks, name
         assert all(steps % method.checkpoints == 0 for steps in method.steps.values()), name
+    for name, data in bench.DATASETS.items():
+        parts = [*data.merge, *([data.successes_of] if data.successes_of else []),
+                 *([data.stats_floor_of[0]] if data.stats_floor_of else [])]
+        assert bool(data.collect) + bool(data.merge) + bool(data.successes_of) + bool(data.stats_floor_of) == 1, name
+        assert all(bench.DATASETS[p].task == data.task for p in parts), name
 
 
 def test_the_pickplacecan_preset_trains_5000_plus_2500_steps_and_chooses_among_its_stage2_checkpoints():
@@ -54,14 +59,20 @@ def test_the_pickplacecan_preset_trains_5000_plus_2500_steps_and_chooses_among_i
                      "--policy.n_action_steps=8"]
     saved = [625 * k for k in range(1, 13)]
     assert bench.candidates(saved, method, 7500) == [5625, 6250, 6875, 7500]
-    args = argparse.Namespace(steps=None, results="unused", work="unused")
-    with pytest.raises(SystemExit, match="gralp_s1long_n8 has no step budget for Lift"):
-        bench.run_one(args, "lift-clean", "gralp_s1long_n8", 0)
-    for name, data in bench.DATASETS.items():
-        parts = [*data.merge, *([data.successes_of] if data.successes_of else []),
-                 *([data.stats_floor_of[0]] if data.stats_floor_of else [])]
-        assert bool(data.collect) + bool(data.merge) + bool(data.successes_of) + bool(data.stats_floor_of) == 1, name
-        assert all(bench.DATASETS[p].task == data.task for p in parts), name
+
+
+def test_a_method_without_a_budget_for_a_task_is_refused_before_any_run(tmp_path, monkeypatch):
+    ran = []
+    monkeypatch.setattr(bench, "run_one", lambda args, data, method, seed: ran.append((data, method, seed)))
+    argv = ["benchmark_tasks.py", "--results", str(tmp_path / "results"), "--work", str(tmp_path / "w"), "run",
+            "--data", "can-mixed-success-floor", "lift-clean", "--method", "gralp_s1long_n8", "--seeds", "0"]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit, match="gralp_s1long_n8 has no step budget for Lift .dataset lift-clean."):
+        bench.main()
+    assert ran == []  # the PickPlaceCan run before it did not start either
+    monkeypatch.setattr(sys, "argv", [*argv, "--steps", "300"])  # an explicit budget is the user's choice
+    bench.main()
+    assert ran == [("can-mixed-success-floor", "gralp_s1long_n8", 0), ("lift-clean", "gralp_s1long_n8", 0)]
 
 
 def test_floor_stats_copies_the_dataset_with_state_std_and_range_floored(tmp_path):

@@ -676,8 +676,8 @@ def test_collector_pause_prob_needs_varied(tmp_path, capsys):
     base = ["robosuite", "--task", "Lift", "--episodes", "1", "--repo-id", "local/test", "--root", str(tmp_path / "d")]
     assert collect_main([*base, "--pause-prob", "0"]) == 2
     assert "--pause-prob needs --varied" in capsys.readouterr().err
-    assert collect_main([*base, "--varied", "--pause-prob", "1.5"]) == 2
-    assert "--pause-prob must be in [0, 1], got 1.5" in capsys.readouterr().err
+    assert collect_main([*base, "--varied", "--pause-prob", "1"]) == 2
+    assert "--pause-prob must be in [0, 1), got 1.0" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
 
 

@@ -93,6 +93,7 @@ def test_a_link_at_the_model_path_is_refused_and_left_as_it_was(tmp_path):
         save(out, "new")
     assert out.is_symlink() and (target / "model").read_text() == "old"
     assert listing(out.parent) == [".seed0.lock", "seed0"]  # no temp folder, no old copy aside
+    assert sweep.linked_models(tmp_path, ["defaults", "other"], [1, 0]) == [out]  # what main refuses up front
 
 
 def test_a_model_folder_has_one_writer_at_a_time(tmp_path):

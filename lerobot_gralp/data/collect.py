@@ -8,8 +8,8 @@ The experts (:mod:`lerobot_gralp.data.scripted`) act through the same gym env th
 (:class:`lerobot_gralp.envs.robosuite_env.RobosuiteGymEnv`), so observation layout, action scaling, reward and
 success detection are shared with evaluation. ``--varied`` draws a style per episode (two strategies, speed,
 hover height, pauses: :mod:`lerobot_gralp.data.scripted`), recorded per episode in ``meta/gralp.json``
-(``stats.styles``); ``--pause-prob`` sets the pauses' chance per step (0 for none; the same seed then gives the
-same strategies, speeds and heights). Attempt ``i`` is seeded with ``seed + i``. ``--episodes N``
+(``stats.styles``); ``--pause-prob`` sets the pauses' chance per step (below 1; 0 for none: the same attempt seed
+then draws the same strategy, speed and height). Attempt ``i`` is seeded with ``seed + i``. ``--episodes N``
 is the number of episodes written: failed attempts are dropped and retried with the next seed (at most
 ``--max-attempts`` attempts, default 10 N), unless ``--keep-failures`` keeps every attempt (then exactly N
 attempts are made); when fewer than N succeed within the attempts, the command fails (exit status 2,
@@ -306,8 +306,8 @@ def _run(args: argparse.Namespace) -> DatasetSummary:
     pause_prob = getattr(args, "pause_prob", None)
     if pause_prob is not None and not varied:
         raise DataError("--pause-prob needs --varied (the clean script never pauses)")
-    if pause_prob is not None and not 0.0 <= pause_prob <= 1.0:
-        raise DataError(f"--pause-prob must be in [0, 1], got {pause_prob}")
+    if pause_prob is not None and not 0.0 <= pause_prob < 1.0:  # at 1 the arm would never move
+        raise DataError(f"--pause-prob must be in [0, 1), got {pause_prob}")
     pause_prob = PAUSE_PROB if pause_prob is None else pause_prob
     horizon = args.horizon if args.horizon is not None else rc.default_horizon(task)
     max_attempts = attempt_budget(args)

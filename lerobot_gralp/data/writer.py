@@ -234,7 +234,7 @@ def replace_folder(tmp: Path, root: Path) -> None:
     ``root`` is refused (:class:`TargetExistsError`): replacing it would leave its target as it was."""
     if root.is_symlink():
         raise TargetExistsError(f"'{root}' is a symbolic link; a folder is written only where none is or a real "
-                                "folder is: pass the link's target instead", file=root)
+                                "folder is: pass the link's target instead")
     if not root.exists():
         os.replace(tmp, root)
         return
