@@ -397,7 +397,8 @@ def work_lock(work: Path):
 
 
 def check_budget(data: str, method_name: str, steps: int | None) -> None:
-    """A method defined for some tasks only (``gralp_s1long_n8``) is refused on the others, unless ``--steps``."""
+    """A method defined for some tasks only (``gralp_s1long_n8``) is refused on the others, unless ``--steps``.
+    ``main`` checks every (data, method) pair of a ``run`` command before its first run."""
     task, budgets = DATASETS[data].task, METHODS[method_name].steps
     if task not in budgets and steps is None:
         raise SystemExit(f"error: method {method_name} has no step budget for {task} (dataset {data}); it is "
@@ -407,7 +408,6 @@ def check_budget(data: str, method_name: str, steps: int | None) -> None:
 def run_one(args, data: str, method_name: str, seed: int) -> Path:
     from lerobot_gralp import protocol
 
-    check_budget(data, method_name, args.steps)
     spec, method = DATASETS[data], METHODS[method_name]
     record_path = Path(args.results) / f"bench_{data}" / f"{method_name}__seed{seed}.json"
     if record_path.exists():

@@ -175,8 +175,8 @@ class Stage1Cache:
 def linked_models(save: Path, variants: list[str], seeds: list[int]) -> list[Path]:
     """The model folders ``save/<variant>/seed<k>`` of a run that are symbolic links: refused before any training
     (the save swaps a folder into place, which would move a link aside and leave its target as it was)."""
-    return [save / name / f"seed{seed}" for seed in seeds for name in variants
-            if (save / name / f"seed{seed}").is_symlink()]
+    folders = (save / name / f"seed{seed}" for seed in seeds for name in variants)
+    return [folder for folder in folders if folder.is_symlink()]
 
 
 @contextlib.contextmanager
