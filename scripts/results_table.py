@@ -6,6 +6,7 @@
     python scripts/results_table.py results/critic2_lift_scripted --keys success q_bias_mean
     python scripts/results_table.py results/test_lift_clean --variants std_floor_0.01         # some variants only
     python scripts/results_table.py results/critic_lift_clean results/critic2_lift_scripted --settings  # + "run"
+    python scripts/results_table.py --summary docs/results_summary.json   # the README's one table: data x method
 
 Per variant (the default), each column is the mean +- std over the variant's training seeds followed by the
 per-seed values in brackets; success is in percent of the evaluated episodes, with their split (validation or
@@ -91,6 +92,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--check", metavar="DOC",
                    help="compare every marked table of DOC with results/; exit 1 on a difference")
     p.add_argument("--write", metavar="DOC", help="regenerate every marked table of DOC in place")
+    p.add_argument("--summary", metavar="SPEC",
+                   help="one row per dataset and one column per method, as the JSON file SPEC picks the runs")
     return p
 
 
@@ -114,16 +117,53 @@ def table(args: argparse.Namespace) -> list[str]:
     for key, group in groups.items():
         cells = [*([key[0]] if by_folder else []), key[1], key[2], *([key[3]] if args.settings else []),
                  ",".join(str(r["seed"]) for r in group), episodes_cell(group)]
-        for k in keys:
-            vals = [r[k] for r in group if isinstance(r.get(k), float) and r[k] == r[k]]
-            if not vals:
-                cells.append("-")
-            elif len(vals) == 1:
-                cells.append(fmt(k, vals[0]))
-            else:
-                per_seed = ", ".join(fmt(k, v) for v in vals)
-                cells.append(f"{fmt(k, float(np.mean(vals)))} +- {fmt(k, float(np.std(vals)))} ({per_seed})")
+        cells += [seeds_cell(k, group) for k in keys]
         lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def seeds_cell(key: str, group: list[dict]) -> str:
+    """``key`` over a group of runs: mean +- std over the seeds with the per-seed values, one value, or "-"."""
+    vals = [r[key] for r in group if isinstance(r.get(key), float) and r[key] == r[key]]
+    if not vals:
+        return "-"
+    if len(vals) == 1:
+        return fmt(key, vals[0])
+    per_seed = ", ".join(fmt(key, v) for v in vals)
+    return f"{fmt(key, float(np.mean(vals)))} +- {fmt(key, float(np.std(vals)))} ({per_seed})"
+
+
+def summary(spec_path: str) -> list[str]:
+    """The one-table summary a spec file describes: one row per dataset, one column per method.
+
+    The spec (JSON) holds ``columns`` (the method names), ``rows`` (each a ``data`` label, an optional ``goal``
+    and ``cells``: per column the ``runs`` folder, the ``variant`` in it and an optional ``mark``, a footnote
+    sign set after the value) and an optional ``key`` (default ``success``). A cell whose runs the folder does
+    not hold is an error: the summary never shows a value it cannot regenerate. A column a row leaves out
+    reads "not run".
+    """
+    spec = json.loads(Path(spec_path).read_text())
+    key, columns = spec.get("key", "success"), spec["columns"]
+    goals = any("goal" in row for row in spec["rows"])
+    head = ["data", *columns, *(["goal"] if goals else [])]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in spec["rows"]:
+        unknown = set(row["cells"]) - set(columns)
+        if unknown:
+            raise SystemExit(f"{spec_path}: row {row['data']!r} names columns {sorted(unknown)} not in {columns}")
+        cells = [row["data"]]
+        for column in columns:
+            cell = row["cells"].get(column)
+            if cell is None:
+                cells.append("not run")
+                continue
+            group = [r for r in load_rows([cell["runs"]]) if r["variant"] == cell["variant"]]
+            if not group:
+                raise SystemExit(f"{spec_path}: row {row['data']!r}, column {column!r}: no runs of variant "
+                                 f"{cell['variant']!r} in {cell['runs']}")
+            one_seed = " (1 seed)" if len({r["seed"] for r in group}) == 1 else ""
+            cells.append(seeds_cell(key, group) + one_seed + cell.get("mark", ""))
+        lines.append("| " + " | ".join(cells + ([row.get("goal", "")] if goals else [])) + " |")
     return lines
 
 
@@ -137,7 +177,8 @@ def regenerate(doc: Path) -> tuple[list[str], list[str]]:
             i += 1
             while i < len(old) and old[i].startswith("|"):  # the table below the marker
                 i += 1
-            new.extend(table(parser().parse_args(shlex.split(match.group(1)))))
+            args = parser().parse_args(shlex.split(match.group(1)))
+            new.extend(summary(args.summary) if args.summary else table(args))
             continue
         i += 1
     return old, new
@@ -159,8 +200,11 @@ def main() -> None:
             sys.exit(f"{doc}: tables disagree with results/ (regenerate: scripts/results_table.py --write {doc})")
         print(f"{doc}: {markers} tables agree with results/")
         return
+    if args.summary:
+        print("\n".join(summary(args.summary)))
+        return
     if not args.folders:
-        parser().error("give result folders, --check DOC or --write DOC")
+        parser().error("give result folders, --summary SPEC, --check DOC or --write DOC")
     print("\n".join(table(args)))
 
 

@@ -1,6 +1,7 @@
 """The tables of docs/RESULTS.md and the README are what results/ holds (scripts/results_table.py --check), and
 the check can fail."""
 
+import json
 import re
 import subprocess
 import sys
@@ -42,3 +43,49 @@ def test_variants_keeps_only_the_named_variants():
                           "success"], capture_output=True, text=True, cwd=REPO, check=True).stdout
     assert "| gralp | 0,1,2 | test x 50 | 75% +- 17% (80%, 94%, 52%) |" in out
     assert "std_floor" not in out and len(out.strip().splitlines()) == 3
+
+
+def write_runs(folder: Path, variant: str, successes_per_seed: dict[int, list[int]]) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = [{"variant": variant, "seed": seed, "eval_split": "test", "successes": s, "success": sum(s) / len(s)}
+            for seed, s in successes_per_seed.items()]
+    (folder / f"{variant}.json").write_text(json.dumps({"repo_id": "local/x", "rows": rows}))
+
+
+def summary(spec: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SCRIPT), "--summary", str(spec)], capture_output=True, text=True,
+                          cwd=REPO)
+
+
+def test_summary_is_one_row_per_dataset_with_the_named_runs(tmp_path):
+    # GRALP: seeds at 1/2, 1, 1/2 -> mean 2/3, std sqrt(((1/6)^2 * 2 + (1/3)^2) / 3) = 0.2357 -> 67% +- 24%
+    write_runs(tmp_path / "a", "gralp", {0: [1, 0], 1: [1, 1], 2: [0, 1]})
+    write_runs(tmp_path / "a", "other", {0: [0, 0]})  # another variant in the same folder is not picked
+    write_runs(tmp_path / "b", "act", {0: [1, 0, 0, 0]})
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps({"columns": ["GRALP", "ACT", "BC"], "rows": [
+        {"data": "Lift", "goal": ">= 90%", "cells": {
+            "GRALP": {"runs": str(tmp_path / "a"), "variant": "gralp", "mark": " (a)"},
+            "ACT": {"runs": str(tmp_path / "b"), "variant": "act"}}}]}))
+    out = summary(spec)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [
+        "| data | GRALP | ACT | BC | goal |", "|---|---|---|---|---|",
+        "| Lift | 67% +- 24% (50%, 100%, 50%) (a) | 25% (1 seed) | not run | >= 90% |"]
+
+
+def test_summary_refuses_a_cell_it_cannot_regenerate(tmp_path):
+    write_runs(tmp_path / "a", "gralp", {0: [1]})
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps({"columns": ["GRALP"], "rows": [
+        {"data": "Lift", "cells": {"GRALP": {"runs": str(tmp_path / "a"), "variant": "gralp_typo"}}}]}))
+    out = summary(spec)
+    assert out.returncode != 0 and "'gralp_typo'" in out.stderr and "column 'GRALP'" in out.stderr
+    spec.write_text(json.dumps({"columns": ["GRALP"], "rows": [
+        {"data": "Lift", "cells": {"ACT": {"runs": str(tmp_path / "a"), "variant": "gralp"}}}]}))
+    out = summary(spec)
+    assert out.returncode != 0 and "['ACT']" in out.stderr
+
+
+def test_readme_has_the_summary_table():
+    assert "<!-- results_table: --summary docs/results_summary.json -->" in (REPO / "README.md").read_text()
