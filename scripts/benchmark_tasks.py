@@ -130,9 +130,14 @@ GRALP_UNCAPPED = replace(GRALP, flags=(*GRALP.flags, "--policy.zforce_max_norm=n
 #: GRALP's defaults (``--policy.type=gralp``: ``planner_context=4``, not the quickstart preset's 2) with twice the
 #: stage-1 steps and whole chunks, the setting chosen on the validation episodes of varied and mixed PickPlaceCan
 #: in-process (docs/RESULTS.md "PickPlaceCan and the varied demos", "Mixed
-#: PickPlaceCan"): 5000 + 2500 steps, the 4 checkpoints after stage 1 the candidates
+#: PickPlaceCan").
+#: PickPlaceCan: 5000 + 2500 steps, the 4 checkpoints after stage 1 the candidates. ``reward_from=success`` derives
+#: the same rewards from the episodes' success flags and ends (every benchmark dataset stores exactly those,
+#: which ``check_rewards_derivable`` verifies before training) and so loads no ``next.reward`` window: a quarter
+#: less loading per sample (docs/RESULTS.md "Where LeRobotDataset's loading time goes"), the same model.
 GRALP_S1LONG_N8 = Method(("--policy.type=gralp", "--policy.stage1_steps={two_thirds}",
-                          "--policy.stage2_steps={third}", "--policy.n_action_steps=8"),
+                          "--policy.stage2_steps={third}", "--policy.n_action_steps=8",
+                          "--policy.reward_from=success"),
                          {"PickPlaceCan": 7500}, checkpoints=12, candidates_from=2 / 3)
 
 #: CPU-sized LeRobot baselines (their defaults are sized for a GPU: ACT 100-step chunks; diffusion 249M parameters
@@ -405,6 +410,42 @@ def check_budget(data: str, method_name: str, steps: int | None) -> None:
                          f"defined for {', '.join(sorted(budgets))} (or give --steps)")
 
 
+def check_rewards_derivable(root: Path) -> None:
+    """Refuse a dataset whose stored rewards ``--policy.reward_from=success`` would not reproduce.
+
+    That mode gives reward 1 (and a terminal) on the last frame of each episode whose last frame has
+    ``next.success`` and 0 everywhere else. A method using it must train on what the dataset stores, so every
+    episode must have ``next.reward`` exactly so, ``next.success`` on no earlier frame and ``next.done`` on its
+    last frame exactly when it succeeded.
+    """
+    import numpy as np
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    columns = ["episode_index", "frame_index", "next.reward", "next.done", "next.success"]
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        raise SystemExit(f"error: {root / 'data'} holds no parquet files")
+    frames = pd.concat([pq.read_table(f, columns=columns).to_pandas() for f in files])
+    for episode, frame in frames.sort_values(["episode_index", "frame_index"]).groupby("episode_index"):
+        reward, done, success = (frame[k].to_numpy() for k in ("next.reward", "next.done", "next.success"))
+        expected = np.zeros(len(reward))
+        expected[-1] = float(success[-1])
+        problems = []
+        if not np.array_equal(reward, expected):
+            problems.append(f"next.reward is nonzero on frames {np.flatnonzero(reward).tolist()}, expected "
+                            f"{[len(reward) - 1] if success[-1] else []}")
+        if success[:-1].any():
+            problems.append(f"next.success on frame {int(np.argmax(success[:-1]))} before the last")
+        if done[:-1].any():
+            problems.append(f"next.done on frame {int(np.argmax(done[:-1]))} before the last")
+        if bool(done[-1]) != bool(success[-1]):
+            problems.append(f"the last frame has next.done {bool(done[-1])} but next.success {bool(success[-1])}")
+        if problems:
+            raise SystemExit(f"error: {root}: episode {episode}: --policy.reward_from=success would not reproduce "
+                             f"the stored rewards: {'; '.join(problems)}")
+
+
 def run_one(args, data: str, method_name: str, seed: int) -> Path:
     from lerobot_gralp import protocol
 
@@ -419,6 +460,8 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
             print(f"{record_path} exists: skipped")
             return record_path
         root = build_data(args, data)
+        if "--policy.reward_from=success" in method.flags:
+            check_rewards_derivable(root)
         steps = method.steps[spec.task] if args.steps is None else args.steps
         save_freq = steps // method.checkpoints
         train_cmd = [str(BIN / "lerobot-train"), f"--dataset.repo_id={spec.repo_id(data)}", f"--dataset.root={root}",

@@ -9,6 +9,7 @@ import re
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pandas as pd
 import pytest
@@ -56,7 +57,7 @@ def test_the_pickplacecan_preset_trains_5000_plus_2500_steps_and_chooses_among_i
     method = bench.METHODS["gralp_s1long_n8"]
     flags = method.train_flags(method.steps["PickPlaceCan"])
     assert flags == ["--policy.type=gralp", "--policy.stage1_steps=5000", "--policy.stage2_steps=2500",
-                     "--policy.n_action_steps=8"]
+                     "--policy.n_action_steps=8", "--policy.reward_from=success"]
     saved = [625 * k for k in range(1, 13)]
     assert bench.candidates(saved, method, 7500) == [5625, 6250, 6875, 7500]
 
@@ -390,3 +391,41 @@ def test_a_run_whose_folder_is_held_is_skipped_the_rest_run_and_the_command_then
     with pytest.raises(SystemExit, match="lerobot-train failed"):
         bench.main()
     assert ran == [0, 2, 0]
+
+
+def write_frames(root: Path, episodes: list[dict]) -> None:
+    rows = []
+    for e, ep in enumerate(episodes):
+        for f, (r, d, s) in enumerate(zip(ep["reward"], ep["done"], ep["success"])):
+            rows.append({"episode_index": e, "frame_index": f, "next.reward": float(r), "next.done": bool(d),
+                         "next.success": bool(s), "observation.state": [0.0]})
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    pd.DataFrame(rows).to_parquet(root / "data" / "chunk-000" / "file-000.parquet")
+
+
+def test_rewards_derived_from_success_must_equal_the_stored_ones(tmp_path):
+    ok = [{"reward": [0, 0, 1], "done": [0, 0, 1], "success": [0, 0, 1]},   # ends in its success
+          {"reward": [0, 0], "done": [0, 0], "success": [0, 0]}]           # a time-out
+    write_frames(tmp_path / "ok", ok)
+    bench.check_rewards_derivable(tmp_path / "ok")
+    for name, bad, message in [
+        ("dense", {"reward": [0.5, 0, 1], "done": [0, 0, 1], "success": [0, 0, 1]},
+         "episode 1: .* nonzero on frames \\[0, 2\\], expected \\[2\\]"),
+        ("late", {"reward": [0, 1, 0], "done": [0, 1, 0], "success": [0, 1, 0]},
+         "episode 1: .* nonzero on frames \\[1\\], expected \\[\\].*next.success on frame 1 before the last"),
+        ("undone", {"reward": [0, 0, 1], "done": [0, 0, 0], "success": [0, 0, 1]},
+         "episode 1: .*next.done False but next.success True")]:
+        write_frames(tmp_path / name, [ok[0], bad])
+        with pytest.raises(SystemExit, match=message):
+            bench.check_rewards_derivable(tmp_path / name)
+
+
+def test_the_pickplacecan_preset_checks_its_dataset_before_training(tmp_path, monkeypatch):
+    checked, trained = [], []
+    monkeypatch.setattr(bench, "build_data", lambda args, data: tmp_path / data)
+    monkeypatch.setattr(bench, "check_rewards_derivable", lambda root: checked.append(root) or sys.exit("bad data"))
+    monkeypatch.setattr(bench, "train", lambda cmd, work: trained.append(cmd))
+    args = SimpleNamespace(results=str(tmp_path / "results"), work=str(tmp_path / "w"), steps=None)
+    with pytest.raises(SystemExit, match="bad data"):
+        bench.run_one(args, "can-mixed", "gralp_s1long_n8", 0)
+    assert checked == [tmp_path / "can-mixed"] and trained == []
