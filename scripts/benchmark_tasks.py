@@ -4,6 +4,7 @@
     python scripts/benchmark_tasks.py data lift-clean can-clean lift-mixed lift-mixed-success   # build datasets
     python scripts/benchmark_tasks.py run --data lift-clean --method act --seeds 0 1 2         # train + evaluate
     python scripts/benchmark_tasks.py list                                                      # what exists
+    python scripts/benchmark_tasks.py check-rewards can-mixed     # do success flags give the stored rewards?
     python scripts/results_table.py results/bench_lift-clean --keys success chosen_step train_s
 
 Datasets (``DATASETS``) are made by ``gralp-collect`` with fixed seeds; ``*-mixed`` merges 25 clean and 100
@@ -413,10 +414,11 @@ def check_budget(data: str, method_name: str, steps: int | None) -> None:
 def check_rewards_derivable(root: Path) -> None:
     """Refuse a dataset whose stored rewards ``--policy.reward_from=success`` would not reproduce.
 
-    That mode gives reward 1 (and a terminal) on the last frame of each episode whose last frame has
-    ``next.success`` and 0 everywhere else. A method using it must train on what the dataset stores, so every
-    episode must have ``next.reward`` exactly so, ``next.success`` on no earlier frame and ``next.done`` on its
-    last frame exactly when it succeeded.
+    That mode gives reward 1 (and a terminal) on the last frame of each episode with a ``next.success`` frame
+    and 0 everywhere else. A method using it must train on what the dataset stores, so every episode must have
+    ``next.success`` on no frame but its last (then "an episode with a success frame" and "one whose last frame
+    succeeds" are the same), ``next.reward`` exactly 1 there and 0 elsewhere, and ``next.done`` on its last frame
+    exactly when it succeeded and on no earlier one.
     """
     import numpy as np
     import pandas as pd
@@ -433,8 +435,9 @@ def check_rewards_derivable(root: Path) -> None:
         expected[-1] = float(success[-1])
         problems = []
         if not np.array_equal(reward, expected):
-            problems.append(f"next.reward is nonzero on frames {np.flatnonzero(reward).tolist()}, expected "
-                            f"{[len(reward) - 1] if success[-1] else []}")
+            wrong = np.flatnonzero(reward != expected)
+            problems.append("next.reward " + ", ".join(f"{reward[i]:g} on frame {i} (expected {expected[i]:g})"
+                                                       for i in wrong[:5]) + (" ..." if len(wrong) > 5 else ""))
         if success[:-1].any():
             problems.append(f"next.success on frame {int(np.argmax(success[:-1]))} before the last")
         if done[:-1].any():
@@ -520,6 +523,9 @@ def main() -> None:
     p_run.add_argument("--keep-checkpoints", action="store_true")
     p_run.add_argument("--videos", action="store_true", help="render the test run's first 10 episodes (slower)")
     sub.add_parser("list", help="datasets and methods")
+    p_check = sub.add_parser("check-rewards", help="check that --policy.reward_from=success reproduces the stored "
+                                                   "rewards of built datasets (run does it before such a method)")
+    p_check.add_argument("names", nargs="+", choices=sorted(DATASETS))
     args = parser.parse_args()
     git_commit()  # the code this run starts from, before anything can change it
     if args.cmd == "list":
@@ -527,6 +533,10 @@ def main() -> None:
             print(f"{name:20s} {spec.task:13s} {'built' if (data_root(args, name) / 'meta').exists() else '-'}")
         for name, method in METHODS.items():
             print(f"{name:20s} {method.steps} {' '.join(method.flags)}")
+    elif args.cmd == "check-rewards":
+        for name in args.names:
+            check_rewards_derivable(data_root(args, name))
+            print(f"{name}: --policy.reward_from=success gives the stored rewards of every episode")
     elif args.cmd == "data":
         for name in args.names:
             print(f"{name}: {build_data(args, name)}")

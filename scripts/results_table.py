@@ -134,34 +134,42 @@ def seeds_cell(key: str, group: list[dict]) -> str:
 
 
 def summary(spec_path: str) -> list[str]:
-    """The one-table summary a spec file describes: one row per dataset, one column per method.
+    """The one-table summary a spec file describes: one row per dataset, one column per method, test runs only.
 
-    The spec (JSON) holds ``columns`` (the method names), ``rows`` (each a ``data`` label, an optional ``goal``
-    and ``cells``: per column the ``runs`` folder, the ``variant`` in it and an optional ``mark``, a footnote
-    sign set after the value) and an optional ``key`` (default ``success``). A cell whose runs the folder does
-    not hold is an error: the summary never shows a value it cannot regenerate. A column a row leaves out
-    reads "not run".
+    The spec (JSON) holds ``columns`` (the method names), ``rows`` (each a ``data`` label, an optional
+    ``setting`` and ``goal`` and ``cells``: per column the ``runs`` folder, the ``variant`` in it and an optional
+    ``mark``, a footnote sign set after the value), an optional ``setting_column`` (the heading of the rows'
+    ``setting`` texts, shown after ``data``) and an optional ``key`` (default ``success``). A cell counts the
+    variant's test runs (``eval_split`` test), one per training seed; a cell without such runs, or with two
+    runs of one seed, is an error: the summary never shows a value it cannot regenerate or one it would have
+    to pick. A column a row leaves out reads "not run".
     """
     spec = json.loads(Path(spec_path).read_text())
-    key, columns = spec.get("key", "success"), spec["columns"]
+    key, columns, setting = spec.get("key", "success"), spec["columns"], spec.get("setting_column")
     goals = any("goal" in row for row in spec["rows"])
-    head = ["data", *columns, *(["goal"] if goals else [])]
+    head = ["data", *([setting] if setting else []), *columns, *(["goal"] if goals else [])]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in spec["rows"]:
+        where = f"{spec_path}: row {row['data']!r}"
         unknown = set(row["cells"]) - set(columns)
         if unknown:
-            raise SystemExit(f"{spec_path}: row {row['data']!r} names columns {sorted(unknown)} not in {columns}")
-        cells = [row["data"]]
+            raise SystemExit(f"{where} names columns {sorted(unknown)} not in {columns}")
+        cells = [row["data"], *([row.get("setting", "")] if setting else [])]
         for column in columns:
             cell = row["cells"].get(column)
             if cell is None:
                 cells.append("not run")
                 continue
-            group = [r for r in load_rows([cell["runs"]]) if r["variant"] == cell["variant"]]
+            group = [r for r in load_rows([cell["runs"]])
+                     if r["variant"] == cell["variant"] and r.get("eval_split") == "test"]
             if not group:
-                raise SystemExit(f"{spec_path}: row {row['data']!r}, column {column!r}: no runs of variant "
-                                 f"{cell['variant']!r} in {cell['runs']}")
-            one_seed = " (1 seed)" if len({r["seed"] for r in group}) == 1 else ""
+                raise SystemExit(f"{where}, column {column!r}: no test runs of variant {cell['variant']!r} in "
+                                 f"{cell['runs']}")
+            seeds = [r["seed"] for r in group]
+            if len(set(seeds)) != len(seeds):
+                raise SystemExit(f"{where}, column {column!r}: {cell['runs']} holds several test runs of variant "
+                                 f"{cell['variant']!r} for one seed (seeds {sorted(seeds)}): which one to show?")
+            one_seed = " (1 seed)" if len(seeds) == 1 else ""
             cells.append(seeds_cell(key, group) + one_seed + cell.get("mark", ""))
         lines.append("| " + " | ".join(cells + ([row.get("goal", "")] if goals else [])) + " |")
     return lines

@@ -410,11 +410,15 @@ def test_rewards_derived_from_success_must_equal_the_stored_ones(tmp_path):
     bench.check_rewards_derivable(tmp_path / "ok")
     for name, bad, message in [
         ("dense", {"reward": [0.5, 0, 1], "done": [0, 0, 1], "success": [0, 0, 1]},
-         "episode 1: .* nonzero on frames \\[0, 2\\], expected \\[2\\]"),
-        ("late", {"reward": [0, 1, 0], "done": [0, 1, 0], "success": [0, 1, 0]},
-         "episode 1: .* nonzero on frames \\[1\\], expected \\[\\].*next.success on frame 1 before the last"),
+         "episode 1: .*: next.reward 0.5 on frame 0 .expected 0.$"),
+        ("scaled", {"reward": [0, 0, 2], "done": [0, 0, 1], "success": [0, 0, 1]},
+         "episode 1: .*: next.reward 2 on frame 2 .expected 1.$"),
+        ("late", {"reward": [0, 1, 0], "done": [0, 0, 0], "success": [0, 1, 0]},
+         "episode 1: .*: next.reward 1 on frame 1 .expected 0.; next.success on frame 1 before the last$"),
+        ("early_done", {"reward": [0, 0, 0], "done": [1, 0, 0], "success": [0, 0, 0]},
+         "episode 1: .*: next.done on frame 0 before the last$"),
         ("undone", {"reward": [0, 0, 1], "done": [0, 0, 0], "success": [0, 0, 1]},
-         "episode 1: .*next.done False but next.success True")]:
+         "episode 1: .*: the last frame has next.done False but next.success True$")]:
         write_frames(tmp_path / name, [ok[0], bad])
         with pytest.raises(SystemExit, match=message):
             bench.check_rewards_derivable(tmp_path / name)

@@ -45,11 +45,12 @@ def test_variants_keeps_only_the_named_variants():
     assert "std_floor" not in out and len(out.strip().splitlines()) == 3
 
 
-def write_runs(folder: Path, variant: str, successes_per_seed: dict[int, list[int]]) -> None:
+def write_runs(folder: Path, variant: str, successes_per_seed: dict[int, list[int]], split: str = "test",
+               name: str | None = None) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    rows = [{"variant": variant, "seed": seed, "eval_split": "test", "successes": s, "success": sum(s) / len(s)}
+    rows = [{"variant": variant, "seed": seed, "eval_split": split, "successes": s, "success": sum(s) / len(s)}
             for seed, s in successes_per_seed.items()]
-    (folder / f"{variant}.json").write_text(json.dumps({"repo_id": "local/x", "rows": rows}))
+    (folder / f"{name or variant}.json").write_text(json.dumps({"repo_id": "local/x", "rows": rows}))
 
 
 def summary(spec: Path) -> subprocess.CompletedProcess:
@@ -61,17 +62,20 @@ def test_summary_is_one_row_per_dataset_with_the_named_runs(tmp_path):
     # GRALP: seeds at 1/2, 1, 1/2 -> mean 2/3, std sqrt(((1/6)^2 * 2 + (1/3)^2) / 3) = 0.2357 -> 67% +- 24%
     write_runs(tmp_path / "a", "gralp", {0: [1, 0], 1: [1, 1], 2: [0, 1]})
     write_runs(tmp_path / "a", "other", {0: [0, 0]})  # another variant in the same folder is not picked
+    write_runs(tmp_path / "a", "gralp", {0: [0, 0], 1: [0, 0]}, split="validation", name="val")  # nor validation
     write_runs(tmp_path / "b", "act", {0: [1, 0, 0, 0]})
     spec = tmp_path / "spec.json"
-    spec.write_text(json.dumps({"columns": ["GRALP", "ACT", "BC"], "rows": [
-        {"data": "Lift", "goal": ">= 90%", "cells": {
+    spec.write_text(json.dumps({"setting_column": "setting", "columns": ["GRALP", "ACT", "BC"], "rows": [
+        {"data": "Lift", "setting": "preset", "goal": ">= 90%", "cells": {
             "GRALP": {"runs": str(tmp_path / "a"), "variant": "gralp", "mark": " (a)"},
-            "ACT": {"runs": str(tmp_path / "b"), "variant": "act"}}}]}))
+            "ACT": {"runs": str(tmp_path / "b"), "variant": "act"}}},
+        {"data": "Can", "cells": {"ACT": {"runs": str(tmp_path / "b"), "variant": "act"}}}]}))
     out = summary(spec)
     assert out.returncode == 0, out.stderr
     assert out.stdout.splitlines() == [
-        "| data | GRALP | ACT | BC | goal |", "|---|---|---|---|---|",
-        "| Lift | 67% +- 24% (50%, 100%, 50%) (a) | 25% (1 seed) | not run | >= 90% |"]
+        "| data | setting | GRALP | ACT | BC | goal |", "|---|---|---|---|---|---|",
+        "| Lift | preset | 67% +- 24% (50%, 100%, 50%) (a) | 25% (1 seed) | not run | >= 90% |",
+        "| Can |  | not run | 25% (1 seed) | not run |  |"]
 
 
 def test_summary_refuses_a_cell_it_cannot_regenerate(tmp_path):
@@ -85,6 +89,16 @@ def test_summary_refuses_a_cell_it_cannot_regenerate(tmp_path):
         {"data": "Lift", "cells": {"ACT": {"runs": str(tmp_path / "a"), "variant": "gralp"}}}]}))
     out = summary(spec)
     assert out.returncode != 0 and "['ACT']" in out.stderr
+    write_runs(tmp_path / "a", "gralp", {0: [0]}, name="again")  # a second test run of seed 0: which one?
+    spec.write_text(json.dumps({"columns": ["GRALP"], "rows": [
+        {"data": "Lift", "cells": {"GRALP": {"runs": str(tmp_path / "a"), "variant": "gralp"}}}]}))
+    out = summary(spec)
+    assert out.returncode != 0 and "several test runs" in out.stderr and "seeds [0, 0]" in out.stderr
+    write_runs(tmp_path / "v", "gralp", {0: [1]}, split="validation")  # validation runs only: nothing to show
+    spec.write_text(json.dumps({"columns": ["GRALP"], "rows": [
+        {"data": "Lift", "cells": {"GRALP": {"runs": str(tmp_path / "v"), "variant": "gralp"}}}]}))
+    out = summary(spec)
+    assert out.returncode != 0 and "no test runs of variant 'gralp'" in out.stderr
 
 
 def test_readme_has_the_summary_table():
