@@ -139,7 +139,8 @@ def summary(spec_path: str) -> list[str]:
     The spec (JSON) holds ``columns`` (the method names), ``rows`` (each a ``data`` label, an optional
     ``setting`` and ``goal`` and ``cells``: per column the ``runs`` folder, the ``variant`` in it and an optional
     ``mark``, a footnote sign set after the value), an optional ``setting_column`` (the heading of the rows'
-    ``setting`` texts, shown after ``data``) and an optional ``key`` (default ``success``). A cell counts the
+    ``setting`` texts, shown after ``data``), an optional ``episodes`` (the test episodes every run must have
+    evaluated) and an optional ``key`` (default ``success``). A cell counts the
     variant's test runs (``eval_split`` test), one per training seed; a cell without such runs, or with two
     runs of one seed, is an error: the summary never shows a value it cannot regenerate or one it would have
     to pick. A column a row leaves out reads "not run".
@@ -165,6 +166,10 @@ def summary(spec_path: str) -> list[str]:
             if not group:
                 raise SystemExit(f"{where}, column {column!r}: no test runs of variant {cell['variant']!r} in "
                                  f"{cell['runs']}")
+            counts = sorted({len(r.get("successes", [])) for r in group})
+            if "episodes" in spec and counts != [spec["episodes"]]:
+                raise SystemExit(f"{where}, column {column!r}: the runs of {cell['runs']} evaluated {counts} test "
+                                 f"episodes, the summary says {spec['episodes']}")
             seeds = [r["seed"] for r in group]
             if len(set(seeds)) != len(seeds):
                 raise SystemExit(f"{where}, column {column!r}: {cell['runs']} holds several test runs of variant "

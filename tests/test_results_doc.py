@@ -99,6 +99,11 @@ def test_summary_refuses_a_cell_it_cannot_regenerate(tmp_path):
         {"data": "Lift", "cells": {"GRALP": {"runs": str(tmp_path / "v"), "variant": "gralp"}}}]}))
     out = summary(spec)
     assert out.returncode != 0 and "no test runs of variant 'gralp'" in out.stderr
+    spec.write_text(json.dumps({"episodes": 50, "columns": ["GRALP"], "rows": [  # 1 test episode, not 50
+        {"data": "Lift", "cells": {"GRALP": {"runs": str(tmp_path / "b"), "variant": "act"}}}]}))
+    write_runs(tmp_path / "b", "act", {0: [1]})
+    out = summary(spec)
+    assert out.returncode != 0 and "evaluated [1] test episodes, the summary says 50" in out.stderr
 
 
 def test_readme_has_the_summary_table():
