@@ -130,9 +130,8 @@ GRALP_UNCAPPED = replace(GRALP, flags=(*GRALP.flags, "--policy.zforce_max_norm=n
 
 #: GRALP's defaults (``--policy.type=gralp``: ``planner_context=4``, not the quickstart preset's 2) with twice the
 #: stage-1 steps and whole chunks, the setting chosen on the validation episodes of varied and mixed PickPlaceCan
-#: in-process (docs/RESULTS.md "PickPlaceCan and the varied demos", "Mixed
-#: PickPlaceCan").
-#: PickPlaceCan: 5000 + 2500 steps, the 4 checkpoints after stage 1 the candidates. ``reward_from=success`` derives
+#: in-process (docs/RESULTS.md "PickPlaceCan and the varied demos", "Mixed PickPlaceCan"): 5000 + 2500 steps on
+#: PickPlaceCan, the 4 checkpoints after stage 1 the candidates. ``reward_from=success`` derives
 #: the same rewards from the episodes' success flags and ends (every benchmark dataset stores exactly those,
 #: which ``check_rewards_derivable`` verifies before training) and so loads no ``next.reward`` window: a quarter
 #: less loading per sample (docs/RESULTS.md "Where LeRobotDataset's loading time goes"), the same model.
@@ -245,12 +244,19 @@ def floor_stats(source: Path, root: Path, floor: float) -> None:
     tmp.rename(root)
 
 
-def failed_episodes(root: Path) -> list[int]:
-    """Episodes of the dataset at ``root`` in which ``next.success`` is never true."""
+def read_frames(root: Path, columns: list[str]):
+    """The ``columns`` of every frame of the LeRobotDataset at ``root`` (its ``data/`` parquet files), a DataFrame."""
     import pandas as pd
 
-    frames = pd.concat([pd.read_parquet(p, columns=["episode_index", "next.success"])
-                        for p in sorted((root / "data").rglob("*.parquet"))])
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        raise SystemExit(f"error: {root / 'data'} holds no parquet files")
+    return pd.concat([pd.read_parquet(f, columns=columns) for f in files])
+
+
+def failed_episodes(root: Path) -> list[int]:
+    """Episodes of the dataset at ``root`` in which ``next.success`` is never true."""
+    frames = read_frames(root, ["episode_index", "next.success"])
     succeeded = frames.groupby("episode_index")["next.success"].any()
     return [int(ep) for ep, ok in succeeded.items() if not ok]
 
@@ -421,14 +427,8 @@ def check_rewards_derivable(root: Path) -> None:
     exactly when it succeeded and on no earlier one.
     """
     import numpy as np
-    import pandas as pd
-    import pyarrow.parquet as pq
 
-    columns = ["episode_index", "frame_index", "next.reward", "next.done", "next.success"]
-    files = sorted((root / "data").rglob("*.parquet"))
-    if not files:
-        raise SystemExit(f"error: {root / 'data'} holds no parquet files")
-    frames = pd.concat([pq.read_table(f, columns=columns).to_pandas() for f in files])
+    frames = read_frames(root, ["episode_index", "frame_index", "next.reward", "next.done", "next.success"])
     for episode, frame in frames.sort_values(["episode_index", "frame_index"]).groupby("episode_index"):
         reward, done, success = (frame[k].to_numpy() for k in ("next.reward", "next.done", "next.success"))
         expected = np.zeros(len(reward))
