@@ -22,7 +22,10 @@ per-episode validation successes of every checkpoint, the step chosen and the pe
 in the row format ``scripts/results_table.py`` reads. A finished record is not run again; a run interrupted
 during training resumes from its last checkpoint, one interrupted after training re-uses the trained
 checkpoints (delete ``--work/<data>/<method>/seed<k>``, when no run holds it, to retrain; always after a change of
-the method's flags or defaults, as the folder does not record them). A run holds its folder's lock while it
+the method's flags or defaults, as the folder does not record them). A method that ``continues`` a shorter one
+(``act_long``: ``act`` with twice the steps) starts from that method's finished run of the same (dataset, seed)
+where it kept its last checkpoint, trains only the new steps and evaluates only the new checkpoints
+(``continue_from``). A run holds its folder's lock while it
 works: a second ``run`` of the same (dataset, method, seed) skips it instead of sharing the folder, goes on with
 the rest of its command, and then exits with an error naming the runs it skipped.
 """
@@ -112,6 +115,10 @@ class Method:
     #: share of the run before which checkpoints are not candidates (GRALP: its first half is stage 1, where the
     #: critic and planner are untrained)
     candidates_from: float = 0.0
+    #: the method (same flags and checkpoint spacing, fewer steps) whose finished run of the same (dataset, seed)
+    #: a run of this one continues instead of training those steps again (``continue_from``). Exact only for
+    #: methods whose training does not depend on the step budget (no learning-rate schedule over ``--steps``: ACT)
+    continues: str = ""
 
     def train_flags(self, steps: int) -> list[str]:
         """The flags for a run of ``steps`` steps ({half} / {rest}, {two_thirds} / {third}: GRALP's stage-1 /
@@ -140,6 +147,12 @@ GRALP_S1LONG_N8 = Method(("--policy.type=gralp", "--policy.stage1_steps={two_thi
                           "--policy.reward_from=success"),
                          {"PickPlaceCan": 7500}, checkpoints=12, candidates_from=2 / 3)
 
+#: LeRobot's ACT, CPU-sized (below)
+ACT = Method(("--policy.type=act", "--policy.chunk_size=20", "--policy.n_action_steps=10",
+              "--policy.dim_model=256", "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2",
+              "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4"),
+             {"Lift": 2000, "PickPlaceCan": 3200, "PointMazeMedium": 2700})
+
 #: CPU-sized LeRobot baselines (their defaults are sized for a GPU: ACT 100-step chunks; diffusion 249M parameters
 #: and 100 DDPM steps). Step budgets give each at least the training wall-clock of GRALP's lerobot-train run on
 #: the same task on this machine (measured: docs/RESULTS.md "Benchmark").
@@ -157,10 +170,10 @@ METHODS: dict[str, Method] = {
     # V's expectile at 0.9, as configs/policy/gralp_pointmaze.yaml (stitching data; docs/method.md "Expectile")
     "gralp_e09": replace(GRALP, flags=(*GRALP.flags, "--policy.expectile=0.9")),
     "gralp_s1long_n8": GRALP_S1LONG_N8,
-    "act": Method(("--policy.type=act", "--policy.chunk_size=20", "--policy.n_action_steps=10",
-                   "--policy.dim_model=256", "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2",
-                   "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4"),
-                  {"Lift": 2000, "PickPlaceCan": 3200, "PointMazeMedium": 2700}),
+    "act": ACT,
+    # ACT with twice the steps on PickPlaceCan, where it chose its last checkpoint (still improving): the same run
+    # continued from act's when that kept its last checkpoint, its candidates every 800 steps as act's
+    "act_long": replace(ACT, steps={"PickPlaceCan": 6400}, checkpoints=8, continues="act"),
     "diffusion": Method(("--policy.type=diffusion", "--policy.horizon=16", "--policy.n_action_steps=8",
                          "--policy.down_dims=[64,128,256]", "--policy.noise_scheduler_type=DDIM",
                          "--policy.num_inference_steps=10"),
@@ -371,8 +384,11 @@ def train(train_cmd: list[str], work: Path) -> float:
             print(f"warning: {work} has no record of when its interrupted training started: its seconds are unknown",
                   flush=True)
             earlier.append(float("nan"))
+        # The budget and spacing of this run, over the checkpoint's own (the same, unless it continues a shorter
+        # run: ``continue_from``); lerobot-train's CLI flags override a resumed config.
+        budget = [flag for flag in train_cmd if flag.startswith(("--steps=", "--save_freq="))]
         cmd = [train_cmd[0], "--resume=true", f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
-               f"--output_dir={work / 'train'}"]
+               *budget, f"--output_dir={work / 'train'}"]
         print(f"resuming {work / 'train'} from its last checkpoint ({last.resolve().name})", flush=True)
     else:
         if (work / "train").exists():  # an attempt killed before its first checkpoint
@@ -385,6 +401,52 @@ def train(train_cmd: list[str], work: Path) -> float:
     done.write_text(f"{seconds:.1f}")
     started.unlink()
     return seconds
+
+
+def continue_from(args, data: str, method: Method, seed: int, work: Path, steps: int) -> dict:
+    """Start ``work`` from the finished run of ``method.continues`` on the same (dataset, seed), if it can be
+    continued; returns what ``work/continued.json`` holds (``{}`` when the run trains from scratch).
+
+    The shorter run can be continued when its record exists, it kept its last checkpoint (a run keeps only the
+    checkpoint it chose, so: when it chose its last), and its checkpoints are spaced as this run's. Its training
+    folder is copied (whole, then renamed into place) and ``train`` resumes it to ``steps``: for a method whose
+    training does not depend on ``--steps`` and with lerobot-train's sample-exact resume, the run that training
+    this method from scratch would make. Its seconds count as this run's first piece, and the validation results
+    of its checkpoints are taken over (the checkpoints it did not keep are gone; the one it kept is the same
+    checkpoint), so only the new checkpoints are evaluated.
+    """
+    base = METHODS[method.continues]
+    base_steps = base.steps[DATASETS[data].task]
+    record = Path(args.results) / f"bench_{data}" / f"{method.continues}__seed{seed}.json"
+    base_work = Path(args.work) / data / method.continues / f"seed{seed}"
+    last_step = base_work / "train" / "checkpoints" / "last" / "training_state" / "training_step.json"
+    with work_lock(base_work):  # a run of the shorter method would otherwise delete checkpoints mid-copy
+        why = ""
+        if (base.flags != method.flags or steps <= base_steps
+                or base_steps // base.checkpoints != steps // method.checkpoints):
+            why = f"its flags, checkpoint spacing or steps ({steps}) do not extend {method.continues}'s ({base_steps})"
+        elif not record.exists():
+            why = f"{record} does not exist"
+        elif not last_step.exists() or json.loads(last_step.read_text())["step"] != base_steps:
+            why = f"{base_work} did not keep its last checkpoint (step {base_steps})"
+        if why:
+            print(f"{work}: not continuing {method.continues} ({why}): training from scratch", flush=True)
+            return {}
+        row = json.loads(record.read_text())["rows"][0]
+        partial = work / "train.partial"
+        shutil.rmtree(partial, ignore_errors=True)  # a copy killed midway
+        work.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(base_work / "train", partial, symlinks=True)  # ``last`` is a relative link
+    continued = {"record": str(record), "steps": base_steps, "train_s": row["train_s"],
+                 "validation": row["validation"]}
+    (work / "continued.json").write_text(json.dumps(continued, indent=1))
+    (work / "train_pieces").write_text(f"{row['train_s']:.1f}")
+    # ``train`` counts a piece from train_started to the last checkpoint's mtime: 0 s for the copied one
+    copied_step = partial / "checkpoints" / "last" / "training_state" / "training_step.json"
+    (work / "train_started").write_text(f"{copied_step.stat().st_mtime:.1f}")
+    partial.rename(work / "train")
+    print(f"{work}: continuing {base_work} from its step {base_steps} ({record})", flush=True)
+    return continued
 
 
 class WorkInUse(SystemExit):
@@ -474,18 +536,27 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
                      "--wandb.enable=false", "--log_freq=100", f"--output_dir={work / 'train'}"]
         if not (work / "train_seconds").exists():
             print(f"[{data} {method_name} seed {seed}] training {steps} steps -> {work / 'train'}", flush=True)
+        continued = {}
+        if method.continues and not (work / "train").exists():
+            continued = continue_from(args, data, method, seed, work, steps)
+        elif (work / "continued.json").exists():
+            continued = json.loads((work / "continued.json").read_text())
         train_s = train(train_cmd, work)
         saved = {int(p.name): p / "pretrained_model" for p in (work / "train" / "checkpoints").iterdir()
                  if p.name.isdigit()}
+        taken_over = {int(step): result for step, result in continued.get("validation", {}).items()}
         ckpts = [(step, saved[step]) for step in candidates(list(saved), method, steps)]
-        validation = {}
+        validation = dict(taken_over)
         for step, ckpt in ckpts:
-            validation[step] = evaluate(args, ckpt, spec.task, protocol.VALIDATION_SEED, args.val_episodes,
-                                        work / f"val_{step}")
-            print(f"[{data} {method_name} seed {seed}] step {step}: validation {validation[step]['success']:.2f}",
-                  flush=True)
+            if step not in taken_over:
+                validation[step] = evaluate(args, ckpt, spec.task, protocol.VALIDATION_SEED, args.val_episodes,
+                                            work / f"val_{step}")
+            print(f"[{data} {method_name} seed {seed}] step {step}: validation {validation[step]['success']:.2f}"
+                  + (" (taken over)" if step in taken_over else ""), flush=True)
         chosen = choose(validation)
-        test = evaluate(args, dict(ckpts)[chosen], spec.task, protocol.TEST_SEED, args.test_episodes, work / "test",
+        if chosen not in saved:  # the shorter run kept the checkpoint it chose, which beats its others
+            raise RuntimeError(f"{work}: checkpoint {chosen} was chosen but is not saved (saved: {sorted(saved)})")
+        test = evaluate(args, saved[chosen], spec.task, protocol.TEST_SEED, args.test_episodes, work / "test",
                         videos=args.videos)
         print(f"[{data} {method_name} seed {seed}] step {chosen} chosen: test {test['success']:.2f}", flush=True)
         row = {"variant": method_name, "seed": seed, "steps": steps, "train_s": train_s, "chosen_step": float(chosen),
@@ -493,6 +564,8 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
                "validation_success": validation[chosen]["success"],
                "success": test["success"], "successes": test["successes"], "eval_split": "test",
                "eval_seeds": test["seeds"], "eval_s": test["eval_s"]}
+        if continued:
+            row.update(continued_from=continued["record"], validation_taken_over=sorted(taken_over))
         if "steps_to_goal" in test:
             row.update(steps_to_goal=test["steps_to_goal"], episode_lengths=test["episode_lengths"])
         write_record(record_path, "benchmark_tasks.py", data, row, train_command=" ".join(train_cmd[1:]))
@@ -551,7 +624,8 @@ def main() -> None:
                     try:
                         run_one(args, data, method, seed)
                     except WorkInUse:  # another command runs this one: go on with the rest
-                        print(f"[{data} {method} seed {seed}] skipped: its work folder is in use by another run",
+                        print(f"[{data} {method} seed {seed}] skipped: its work folder (or the one it continues) is "
+                              "in use by another run",
                               flush=True)
                         in_use.append(f"{data} {method} seed {seed}")
         if in_use:

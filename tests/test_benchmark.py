@@ -1,5 +1,5 @@
 """scripts/benchmark_tasks.py: which checkpoints are candidates, which one is chosen, which episodes failed, how
-stats are floored, how a run resumes and holds its work folder."""
+stats are floored, how a run resumes, continues a shorter run and holds its work folder."""
 
 import argparse
 import json
@@ -286,7 +286,7 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint_and_counts_eac
     assert bench.train(train_cmd, work) == pytest.approx(50 + 100 + 30, abs=0.2)
     assert seen["pieces"] == "50.0 100.0" and seen["started"] == pytest.approx(time.time(), abs=60)
     config = work / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    assert calls[-1] == (["lerobot-train", "--resume=true", f"--config_path={config}",
+    assert calls[-1] == (["lerobot-train", "--resume=true", f"--config_path={config}", "--steps=800",
                           f"--output_dir={work / 'train'}"], "train.resume2.log")
     assert state.exists()  # the checkpoints it resumes from are kept
 
@@ -433,3 +433,90 @@ def test_the_pickplacecan_preset_checks_its_dataset_before_training(tmp_path, mo
     with pytest.raises(SystemExit, match="bad data"):
         bench.run_one(args, "can-mixed", "gralp_s1long_n8", 0)
     assert checked == [tmp_path / "can-mixed"] and trained == []
+
+
+def test_a_method_that_continues_another_extends_it_with_the_same_flags_and_spacing_and_no_lr_schedule():
+    import lerobot.policies  # noqa: F401  (registers LeRobot's policy configs)
+    from lerobot.configs.policies import PreTrainedConfig
+
+    continuing = {name: m for name, m in bench.METHODS.items() if m.continues}
+    assert "act_long" in continuing
+    for name, method in continuing.items():
+        base = bench.METHODS[method.continues]
+        assert method.flags == base.flags, name
+        for task, steps in method.steps.items():
+            assert steps > base.steps[task] and steps // method.checkpoints == base.steps[task] // base.checkpoints
+        # exact only where the training does not depend on --steps: no learning-rate schedule over the run
+        policy_type = next(f.split("=", 1)[1] for f in method.flags if f.startswith("--policy.type="))
+        assert PreTrainedConfig.get_choice_class(policy_type)().get_scheduler_preset() is None, name
+
+
+def _finished_act_run(tmp_path, kept: int, train_s: float = 3000.0) -> tuple[Path, Path]:
+    """A finished ``act`` run on can-clean-floor seed 0 as run_one leaves it: the record, and the training folder
+    with only the chosen checkpoint (``kept``) and ``last`` -> step 3200 (dangling unless 3200 was kept)."""
+    results, work = tmp_path / "results", tmp_path / "work"
+    validation = {"800": {"success": 0.05}, "1600": {"success": 0.15}, "2400": {"success": 0.45},
+                  "3200": {"success": 0.65}}
+    record = results / "bench_can-clean-floor" / "act__seed0.json"
+    record.parent.mkdir(parents=True)
+    record.write_text(json.dumps({"rows": [{"steps": 3200, "train_s": train_s, "validation": validation}]}))
+    checkpoints = work / "can-clean-floor" / "act" / "seed0" / "train" / "checkpoints"
+    state = checkpoints / f"{kept:06d}" / "training_state"
+    state.mkdir(parents=True)
+    (state / "training_step.json").write_text(json.dumps({"step": kept}))
+    (checkpoints / f"{kept:06d}" / "pretrained_model").mkdir()
+    (checkpoints / "last").symlink_to("003200")
+    return results, work
+
+
+def _run_act_long(tmp_path, monkeypatch, results, work):
+    calls, evaluated, rows = [], [], []
+
+    def sh(cmd, log=None):  # lerobot-train: writes the new checkpoints every 800 steps up to 6400
+        calls.append(cmd)
+        checkpoints = work / "can-clean-floor" / "act_long" / "seed0" / "train" / "checkpoints"
+        start = 800 if cmd[1] != "--resume=true" else 4000
+        for step in range(start, 6401, 800):
+            (checkpoints / f"{step:06d}" / "pretrained_model").mkdir(parents=True, exist_ok=True)
+        return 500.0
+
+    def evaluate(args, ckpt, task, first_seed, episodes, out, videos=False):
+        step = int(ckpt.parent.name)
+        evaluated.append((out.name, step))
+        success = {4000: 0.7, 4800: 0.9, 5600: 0.8, 6400: 0.85}.get(step, 0.0) if out.name != "test" else 0.8
+        return {"success": success, "successes": [], "seeds": [], "eval_s": 1.0}
+
+    monkeypatch.setattr(bench, "build_data", lambda args, name: tmp_path / name)
+    monkeypatch.setattr(bench, "sh", sh)
+    monkeypatch.setattr(bench, "evaluate", evaluate)
+    monkeypatch.setattr(bench, "write_record", lambda path, script, data, row, **k: rows.append(row))
+    args = argparse.Namespace(results=str(results), work=str(work), steps=None, val_episodes=2, test_episodes=2,
+                              videos=False, keep_checkpoints=True)
+    bench.run_one(args, "can-clean-floor", "act_long", 0)
+    return calls, evaluated, rows[0]
+
+
+def test_act_long_continues_acts_finished_run_and_evaluates_only_its_new_checkpoints(tmp_path, monkeypatch):
+    results, work = _finished_act_run(tmp_path, kept=3200)
+    calls, evaluated, row = _run_act_long(tmp_path, monkeypatch, results, work)
+    long_work = work / "can-clean-floor" / "act_long" / "seed0"
+    config = long_work / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    # one lerobot-train call: the copied run resumed to the longer budget (CLI flags override its config)
+    assert calls == [[calls[0][0], "--resume=true", f"--config_path={config}", "--steps=6400", "--save_freq=800",
+                      f"--output_dir={long_work / 'train'}"]]
+    assert evaluated == [("val_4000", 4000), ("val_4800", 4800), ("val_5600", 5600), ("val_6400", 6400),
+                         ("test", 4800)]
+    assert sorted(row["validation"], key=int) == [str(s) for s in range(800, 6401, 800)]
+    assert row["validation"]["2400"] == {"success": 0.45} and row["chosen_step"] == 4800
+    assert row["validation_taken_over"] == [800, 1600, 2400, 3200]
+    assert row["continued_from"] == str(results / "bench_can-clean-floor" / "act__seed0.json")
+    assert row["train_s"] == pytest.approx(3000.0 + 500.0, abs=0.2)  # the shorter run's seconds, then the new piece
+    assert (work / "can-clean-floor" / "act" / "seed0" / "train" / "checkpoints" / "003200").exists()  # copied
+
+
+def test_act_long_trains_from_scratch_when_act_did_not_keep_its_last_checkpoint(tmp_path, monkeypatch):
+    results, work = _finished_act_run(tmp_path, kept=2400)  # act chose 2400: 3200, where it ended, is gone
+    calls, evaluated, row = _run_act_long(tmp_path, monkeypatch, results, work)
+    assert len(calls) == 1 and calls[0][1] != "--resume=true" and "--steps=6400" in calls[0]
+    assert [step for name, step in evaluated if name != "test"] == list(range(800, 6401, 800))
+    assert "continued_from" not in row and row["train_s"] == 500.0
