@@ -116,8 +116,8 @@ class Method:
     #: critic and planner are untrained)
     candidates_from: float = 0.0
     #: the method (same flags and checkpoint spacing, fewer steps) whose finished run of the same (dataset, seed)
-    #: a run of this one continues instead of training those steps again (``continue_from``). Exact only for
-    #: methods whose training does not depend on the step budget (no learning-rate schedule over ``--steps``: ACT)
+    #: a run of this one continues instead of training those steps again (``continue_from``); only for methods
+    #: whose training does not depend on the step budget (no learning-rate schedule over ``--steps``: ACT)
     continues: str = ""
 
     def train_flags(self, steps: int) -> list[str]:
@@ -403,50 +403,70 @@ def train(train_cmd: list[str], work: Path) -> float:
     return seconds
 
 
-def continue_from(args, data: str, method: Method, seed: int, work: Path, steps: int) -> dict:
+def continue_from(args, data: str, method: Method, seed: int, work: Path, train_cmd: list[str], steps: int) -> dict:
     """Start ``work`` from the finished run of ``method.continues`` on the same (dataset, seed), if it can be
-    continued; returns what ``work/continued.json`` holds (``{}`` when the run trains from scratch).
+    continued (``why_not_continued``); returns what ``work/continued.json`` holds (``{}``: train from scratch).
 
-    The shorter run can be continued when its record exists, it kept its last checkpoint (a run keeps only the
-    checkpoint it chose, so: when it chose its last), and its checkpoints are spaced as this run's. Its training
-    folder is copied (whole, then renamed into place) and ``train`` resumes it to ``steps``: for a method whose
-    training does not depend on ``--steps`` and with lerobot-train's sample-exact resume, the run that training
-    this method from scratch would make. Its seconds count as this run's first piece, and the validation results
-    of its checkpoints are taken over (the checkpoints it did not keep are gone; the one it kept is the same
-    checkpoint), so only the new checkpoints are evaluated.
+    The shorter run's training folder is copied (whole, then renamed into place) and ``train`` resumes it to
+    ``steps`` with lerobot-train's sample-exact resume: for a method whose training does not depend on
+    ``--steps`` (no learning-rate schedule over the run) that is the longer run, up to the random draws after
+    the resume (a resumed run's dropout and noise are drawn afresh, as in any resumed run). Its seconds count as
+    this run's first piece, and the validation results of its checkpoints are taken over (those it did not keep
+    are gone; the one it kept is copied), so only the new checkpoints are evaluated.
     """
-    base = METHODS[method.continues]
-    base_steps = base.steps[DATASETS[data].task]
     record = Path(args.results) / f"bench_{data}" / f"{method.continues}__seed{seed}.json"
     base_work = Path(args.work) / data / method.continues / f"seed{seed}"
-    last_step = base_work / "train" / "checkpoints" / "last" / "training_state" / "training_step.json"
+    partial = work / "train.partial"
+    shutil.rmtree(partial, ignore_errors=True)  # a copy killed midway
     with work_lock(base_work):  # a run of the shorter method would otherwise delete checkpoints mid-copy
-        why = ""
-        if (base.flags != method.flags or steps <= base_steps
-                or base_steps // base.checkpoints != steps // method.checkpoints):
-            why = f"its flags, checkpoint spacing or steps ({steps}) do not extend {method.continues}'s ({base_steps})"
-        elif not record.exists():
-            why = f"{record} does not exist"
-        elif not last_step.exists() or json.loads(last_step.read_text())["step"] != base_steps:
-            why = f"{base_work} did not keep its last checkpoint (step {base_steps})"
+        why = why_not_continued(args, data, method, train_cmd, steps, record, base_work)
         if why:
             print(f"{work}: not continuing {method.continues} ({why}): training from scratch", flush=True)
             return {}
         row = json.loads(record.read_text())["rows"][0]
-        partial = work / "train.partial"
-        shutil.rmtree(partial, ignore_errors=True)  # a copy killed midway
         work.mkdir(parents=True, exist_ok=True)
         shutil.copytree(base_work / "train", partial, symlinks=True)  # ``last`` is a relative link
-    continued = {"record": str(record), "steps": base_steps, "train_s": row["train_s"],
-                 "validation": row["validation"]}
+    continued = {"record": str(record), "train_s": row["train_s"], "validation": row["validation"]}
     (work / "continued.json").write_text(json.dumps(continued, indent=1))
     (work / "train_pieces").write_text(f"{row['train_s']:.1f}")
     # ``train`` counts a piece from train_started to the last checkpoint's mtime: 0 s for the copied one
     copied_step = partial / "checkpoints" / "last" / "training_state" / "training_step.json"
     (work / "train_started").write_text(f"{copied_step.stat().st_mtime:.1f}")
     partial.rename(work / "train")
-    print(f"{work}: continuing {base_work} from its step {base_steps} ({record})", flush=True)
+    print(f"{work}: continuing {base_work} from its last step ({record})", flush=True)
     return continued
+
+
+def why_not_continued(args, data: str, method: Method, train_cmd: list[str], steps: int, record: Path,
+                      base_work: Path) -> str:
+    """Why the finished run of ``method.continues`` (record ``record``, folder ``base_work``) cannot be continued
+    into a run of ``method`` with ``train_cmd`` and ``steps``; ``""`` when it can: the same flags (its recorded
+    command but for the budget and the folder), ``steps`` more with its checkpoint spacing, its last checkpoint
+    kept (a run keeps the one it chose, unless ``--keep-checkpoints``), and its checkpoints validated on the
+    episodes this run validates on."""
+    from lerobot_gralp import protocol
+
+    base = METHODS[method.continues]
+    base_steps = base.steps[DATASETS[data].task]
+    if (base.flags != method.flags or steps <= base_steps
+            or base_steps // base.checkpoints != steps // method.checkpoints):
+        return f"its flags, checkpoint spacing or steps ({steps}) do not extend {method.continues}'s ({base_steps})"
+    if not record.exists():
+        return f"{record} does not exist"
+    saved = json.loads(record.read_text())
+
+    def without_budget(cmd: list[str]) -> list[str]:
+        return [flag for flag in cmd if not flag.startswith(("--steps=", "--save_freq=", "--output_dir="))]
+
+    if without_budget(saved["train_command"].split()) != without_budget(train_cmd[1:]):
+        return f"{record} was trained with other flags ({saved['train_command']})"
+    last_step = base_work / "train" / "checkpoints" / "last" / "training_state" / "training_step.json"
+    if not last_step.exists() or json.loads(last_step.read_text())["step"] != base_steps:
+        return f"{base_work} has no checkpoint at its last step {base_steps} (a run keeps the one it chose only)"
+    seeds = [protocol.VALIDATION_SEED, protocol.VALIDATION_SEED + args.val_episodes - 1]
+    if any(result["seeds"] != seeds for result in saved["rows"][0]["validation"].values()):
+        return f"its checkpoints were validated on other episodes than env seeds {seeds[0]}-{seeds[1]}"
+    return ""
 
 
 class WorkInUse(SystemExit):
@@ -511,6 +531,17 @@ def check_rewards_derivable(root: Path) -> None:
                              f"the stored rewards: {'; '.join(problems)}")
 
 
+def train_command(data: str, method: Method, seed: int, steps: int, root: Path, work: Path) -> list[str]:
+    """The lerobot-train command of a run: ``steps`` steps, ``method.checkpoints`` checkpoints, into ``work/train``."""
+    from lerobot_gralp import protocol
+
+    return [str(BIN / "lerobot-train"), f"--dataset.repo_id={DATASETS[data].repo_id(data)}", f"--dataset.root={root}",
+            f"--dataset.eval_split={protocol.EVAL_SPLIT}", *method.train_flags(steps),
+            f"--steps={steps}", f"--save_freq={steps // method.checkpoints}", f"--batch_size={method.batch_size}",
+            "--num_workers=1", f"--seed={seed}", "--policy.device=cpu", "--policy.push_to_hub=false",
+            "--wandb.enable=false", "--log_freq=100", f"--output_dir={work / 'train'}"]
+
+
 def run_one(args, data: str, method_name: str, seed: int) -> Path:
     from lerobot_gralp import protocol
 
@@ -528,23 +559,19 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
         if "--policy.reward_from=success" in method.flags:
             check_rewards_derivable(root)
         steps = method.steps[spec.task] if args.steps is None else args.steps
-        save_freq = steps // method.checkpoints
-        train_cmd = [str(BIN / "lerobot-train"), f"--dataset.repo_id={spec.repo_id(data)}", f"--dataset.root={root}",
-                     f"--dataset.eval_split={protocol.EVAL_SPLIT}", *method.train_flags(steps),
-                     f"--steps={steps}", f"--save_freq={save_freq}", f"--batch_size={method.batch_size}",
-                     "--num_workers=1", f"--seed={seed}", "--policy.device=cpu", "--policy.push_to_hub=false",
-                     "--wandb.enable=false", "--log_freq=100", f"--output_dir={work / 'train'}"]
+        train_cmd = train_command(data, method, seed, steps, root, work)
         if not (work / "train_seconds").exists():
             print(f"[{data} {method_name} seed {seed}] training {steps} steps -> {work / 'train'}", flush=True)
         continued = {}
         if method.continues and not (work / "train").exists():
-            continued = continue_from(args, data, method, seed, work, steps)
+            continued = continue_from(args, data, method, seed, work, train_cmd, steps)
         elif (work / "continued.json").exists():
             continued = json.loads((work / "continued.json").read_text())
         train_s = train(train_cmd, work)
         saved = {int(p.name): p / "pretrained_model" for p in (work / "train" / "checkpoints").iterdir()
                  if p.name.isdigit()}
         taken_over = {int(step): result for step, result in continued.get("validation", {}).items()}
+        taken_over = {step: taken_over[step] for step in candidates(list(taken_over), method, steps)}
         ckpts = [(step, saved[step]) for step in candidates(list(saved), method, steps)]
         validation = dict(taken_over)
         for step, ckpt in ckpts:

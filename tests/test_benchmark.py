@@ -451,29 +451,39 @@ def test_a_method_that_continues_another_extends_it_with_the_same_flags_and_spac
         assert PreTrainedConfig.get_choice_class(policy_type)().get_scheduler_preset() is None, name
 
 
-def _finished_act_run(tmp_path, kept: int, train_s: float = 3000.0) -> tuple[Path, Path]:
+def _finished_act_run(tmp_path, chosen: int = 3200, train_command: str | None = None,
+                      val_episodes: int = 2) -> tuple[Path, Path]:
     """A finished ``act`` run on can-clean-floor seed 0 as run_one leaves it: the record, and the training folder
-    with only the chosen checkpoint (``kept``) and ``last`` -> step 3200 (dangling unless 3200 was kept)."""
+    with only the chosen checkpoint and ``last`` -> step 3200 (dangling unless 3200 was chosen)."""
     results, work = tmp_path / "results", tmp_path / "work"
-    validation = {"800": {"success": 0.05}, "1600": {"success": 0.15}, "2400": {"success": 0.45},
-                  "3200": {"success": 0.65}}
+    base_work = work / "can-clean-floor" / "act" / "seed0"
+    if train_command is None:
+        cmd = bench.train_command("can-clean-floor", bench.METHODS["act"], 0, 3200, tmp_path / "can-clean-floor",
+                                  base_work)
+        train_command = " ".join(cmd[1:])
+    seeds = [100000, 100000 + val_episodes - 1]
+    validation = {str(step): {"success": success, "seeds": seeds}
+                  for step, success in ((800, 0.05), (1600, 0.15), (2400, 0.45), (3200, 0.65))}
     record = results / "bench_can-clean-floor" / "act__seed0.json"
     record.parent.mkdir(parents=True)
-    record.write_text(json.dumps({"rows": [{"steps": 3200, "train_s": train_s, "validation": validation}]}))
-    checkpoints = work / "can-clean-floor" / "act" / "seed0" / "train" / "checkpoints"
-    state = checkpoints / f"{kept:06d}" / "training_state"
+    record.write_text(json.dumps({"train_command": train_command, "rows": [
+        {"steps": 3200, "train_s": 3000.0, "chosen_step": float(chosen), "validation": validation}]}))
+    checkpoints = base_work / "train" / "checkpoints"
+    state = checkpoints / f"{chosen:06d}" / "training_state"
     state.mkdir(parents=True)
-    (state / "training_step.json").write_text(json.dumps({"step": kept}))
-    (checkpoints / f"{kept:06d}" / "pretrained_model").mkdir()
+    (state / "training_step.json").write_text(json.dumps({"step": chosen}))
+    (checkpoints / f"{chosen:06d}" / "pretrained_model").mkdir()
     (checkpoints / "last").symlink_to("003200")
     return results, work
 
 
-def _run_act_long(tmp_path, monkeypatch, results, work):
+def _run_act_long(tmp_path, monkeypatch, results, work, kill_training=False):
     calls, evaluated, rows = [], [], []
 
     def sh(cmd, log=None):  # lerobot-train: writes the new checkpoints every 800 steps up to 6400
         calls.append(cmd)
+        if kill_training:
+            raise KeyboardInterrupt("killed")
         checkpoints = work / "can-clean-floor" / "act_long" / "seed0" / "train" / "checkpoints"
         start = 800 if cmd[1] != "--resume=true" else 4000
         for step in range(start, 6401, 800):
@@ -491,15 +501,16 @@ def _run_act_long(tmp_path, monkeypatch, results, work):
     monkeypatch.setattr(bench, "evaluate", evaluate)
     monkeypatch.setattr(bench, "write_record", lambda path, script, data, row, **k: rows.append(row))
     args = argparse.Namespace(results=str(results), work=str(work), steps=None, val_episodes=2, test_episodes=2,
-                              videos=False, keep_checkpoints=True)
+                              videos=False, keep_checkpoints=False)
     bench.run_one(args, "can-clean-floor", "act_long", 0)
     return calls, evaluated, rows[0]
 
 
 def test_act_long_continues_acts_finished_run_and_evaluates_only_its_new_checkpoints(tmp_path, monkeypatch):
-    results, work = _finished_act_run(tmp_path, kept=3200)
-    calls, evaluated, row = _run_act_long(tmp_path, monkeypatch, results, work)
+    results, work = _finished_act_run(tmp_path)
     long_work = work / "can-clean-floor" / "act_long" / "seed0"
+    (long_work / "train.partial" / "junk").mkdir(parents=True)  # a copy killed midway is made again
+    calls, evaluated, row = _run_act_long(tmp_path, monkeypatch, results, work)
     config = long_work / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     # one lerobot-train call: the copied run resumed to the longer budget (CLI flags override its config)
     assert calls == [[calls[0][0], "--resume=true", f"--config_path={config}", "--steps=6400", "--save_freq=800",
@@ -507,16 +518,45 @@ def test_act_long_continues_acts_finished_run_and_evaluates_only_its_new_checkpo
     assert evaluated == [("val_4000", 4000), ("val_4800", 4800), ("val_5600", 5600), ("val_6400", 6400),
                          ("test", 4800)]
     assert sorted(row["validation"], key=int) == [str(s) for s in range(800, 6401, 800)]
-    assert row["validation"]["2400"] == {"success": 0.45} and row["chosen_step"] == 4800
+    assert row["validation"]["2400"]["success"] == 0.45 and row["chosen_step"] == 4800
     assert row["validation_taken_over"] == [800, 1600, 2400, 3200]
     assert row["continued_from"] == str(results / "bench_can-clean-floor" / "act__seed0.json")
     assert row["train_s"] == pytest.approx(3000.0 + 500.0, abs=0.2)  # the shorter run's seconds, then the new piece
+    # LeRobot's ``last`` stays a link (it replaces the link at every checkpoint; a copied folder would not do)
+    assert (long_work / "train" / "checkpoints" / "last").is_symlink() and not (long_work / "train.partial").exists()
+    assert sorted(p.name for p in (long_work / "train" / "checkpoints").iterdir()) == ["004800", "last"]
     assert (work / "can-clean-floor" / "act" / "seed0" / "train" / "checkpoints" / "003200").exists()  # copied
 
 
-def test_act_long_trains_from_scratch_when_act_did_not_keep_its_last_checkpoint(tmp_path, monkeypatch):
-    results, work = _finished_act_run(tmp_path, kept=2400)  # act chose 2400: 3200, where it ended, is gone
+def test_act_long_killed_after_the_copy_resumes_with_the_taken_over_validation(tmp_path, monkeypatch):
+    results, work = _finished_act_run(tmp_path)
+    with pytest.raises(KeyboardInterrupt):
+        _run_act_long(tmp_path, monkeypatch, results, work, kill_training=True)
+    calls, evaluated, row = _run_act_long(tmp_path, monkeypatch, results, work)
+    assert calls[0][1] == "--resume=true" and [name for name, _ in evaluated].count("val_3200") == 0
+    assert row["validation_taken_over"] == [800, 1600, 2400, 3200] and "continued_from" in row
+    assert row["train_s"] == pytest.approx(3000.0 + 500.0, abs=0.2)
+
+
+@pytest.mark.parametrize("base", [
+    {"chosen": 2400},  # act chose 2400: 3200, where it ended, is gone
+    {"train_command": "--policy.type=act --policy.chunk_size=50"},  # act trained with other flags
+    {"val_episodes": 20},  # act's checkpoints were validated on 20 episodes, this run validates on 2
+    {"record": False},  # act's training folder is there, its record is not (it has not finished)
+])
+def test_act_long_trains_from_scratch_when_acts_run_cannot_be_continued(tmp_path, monkeypatch, base):
+    keep_record = base.pop("record", True)
+    results, work = _finished_act_run(tmp_path, **base)
+    if not keep_record:
+        (results / "bench_can-clean-floor" / "act__seed0.json").unlink()
     calls, evaluated, row = _run_act_long(tmp_path, monkeypatch, results, work)
     assert len(calls) == 1 and calls[0][1] != "--resume=true" and "--steps=6400" in calls[0]
     assert [step for name, step in evaluated if name != "test"] == list(range(800, 6401, 800))
     assert "continued_from" not in row and row["train_s"] == 500.0
+
+
+def test_act_long_waits_for_an_act_run_that_holds_its_folder(tmp_path, monkeypatch):
+    results, work = _finished_act_run(tmp_path)
+    with bench.work_lock(work / "can-clean-floor" / "act" / "seed0"):
+        with pytest.raises(bench.WorkInUse):
+            _run_act_long(tmp_path, monkeypatch, results, work)
