@@ -38,6 +38,7 @@ DEFAULT_KEYS = ("success", "q_data_mean", "q_data_max", "mc_return_max", "q_bias
 PERCENT = {"success", "validation_success"}
 #: steps and seconds
 WHOLE = {"mean_len", "train_s_stage1", "train_s_stage2", "eval_s", "train_s", "chosen_step", "steps_to_goal"}
+MIN_SEEDS = 3  # training seeds a headline number needs (docs/method.md, "Evaluation protocol")
 
 
 def load_rows(folders: list[str]) -> list[dict]:
@@ -174,8 +175,9 @@ def summary(spec_path: str) -> list[str]:
             if len(set(seeds)) != len(seeds):
                 raise SystemExit(f"{where}, column {column!r}: {cell['runs']} holds several test runs of variant "
                                  f"{cell['variant']!r} for one seed (seeds {sorted(seeds)}): which one to show?")
-            one_seed = " (1 seed)" if len(seeds) == 1 else ""
-            cells.append(seeds_cell(key, group) + one_seed + cell.get("mark", ""))
+            # the protocol's headline needs three seeds: a cell with fewer says how many it has
+            few = f" ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})" if len(seeds) < MIN_SEEDS else ""
+            cells.append(seeds_cell(key, group) + few + cell.get("mark", ""))
         lines.append("| " + " | ".join(cells + ([row.get("goal", "")] if goals else [])) + " |")
     return lines
 

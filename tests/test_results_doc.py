@@ -64,18 +64,20 @@ def test_summary_is_one_row_per_dataset_with_the_named_runs(tmp_path):
     write_runs(tmp_path / "a", "other", {0: [0, 0]})  # another variant in the same folder is not picked
     write_runs(tmp_path / "a", "gralp", {0: [0, 0], 1: [0, 0]}, split="validation", name="val")  # nor validation
     write_runs(tmp_path / "b", "act", {0: [1, 0, 0, 0]})
+    write_runs(tmp_path / "c", "bc", {0: [1, 1], 1: [0, 1]})  # two seeds: 100%, 50% -> 75% +- 25%
     spec = tmp_path / "spec.json"
     spec.write_text(json.dumps({"setting_column": "setting", "columns": ["GRALP", "ACT", "BC"], "rows": [
         {"data": "Lift", "setting": "preset", "goal": ">= 90%", "cells": {
             "GRALP": {"runs": str(tmp_path / "a"), "variant": "gralp", "mark": " (a)"},
             "ACT": {"runs": str(tmp_path / "b"), "variant": "act"}}},
-        {"data": "Can", "cells": {"ACT": {"runs": str(tmp_path / "b"), "variant": "act"}}}]}))
+        {"data": "Can", "cells": {"ACT": {"runs": str(tmp_path / "b"), "variant": "act"},
+                                  "BC": {"runs": str(tmp_path / "c"), "variant": "bc"}}}]}))
     out = summary(spec)
     assert out.returncode == 0, out.stderr
     assert out.stdout.splitlines() == [
         "| data | setting | GRALP | ACT | BC | goal |", "|---|---|---|---|---|---|",
         "| Lift | preset | 67% +- 24% (50%, 100%, 50%) (a) | 25% (1 seed) | not run | >= 90% |",
-        "| Can |  | not run | 25% (1 seed) | not run |  |"]
+        "| Can |  | not run | 25% (1 seed) | 75% +- 25% (100%, 50%) (2 seeds) |  |"]
 
 
 def test_summary_refuses_a_cell_it_cannot_regenerate(tmp_path):
