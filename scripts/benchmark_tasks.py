@@ -405,7 +405,8 @@ def train(train_cmd: list[str], work: Path) -> float:
 
 def continue_from(args, data: str, method: Method, seed: int, work: Path, train_cmd: list[str], steps: int) -> dict:
     """Start ``work`` from the finished run of ``method.continues`` on the same (dataset, seed), if it can be
-    continued (``why_not_continued``); returns what ``work/continued.json`` holds (``{}``: train from scratch).
+    continued (``why_not_continued``); returns what ``work/train/continued.json`` holds (``{}``: train from
+    scratch).
 
     The shorter run's training folder is copied (whole, then renamed into place) and ``train`` resumes it to
     ``steps`` with lerobot-train's sample-exact resume: for a method whose training does not depend on
@@ -427,7 +428,8 @@ def continue_from(args, data: str, method: Method, seed: int, work: Path, train_
         work.mkdir(parents=True, exist_ok=True)
         shutil.copytree(base_work / "train", partial, symlinks=True)  # ``last`` is a relative link
     continued = {"record": str(record), "train_s": row["train_s"], "validation": row["validation"]}
-    (work / "continued.json").write_text(json.dumps(continued, indent=1))
+    # inside the copied folder, so that it is there exactly when the copy is (lerobot-train ignores the file)
+    (partial / "continued.json").write_text(json.dumps(continued, indent=1))
     (work / "train_pieces").write_text(f"{row['train_s']:.1f}")
     # ``train`` counts a piece from train_started to the last checkpoint's mtime: 0 s for the copied one
     copied_step = partial / "checkpoints" / "last" / "training_state" / "training_step.json"
@@ -458,13 +460,13 @@ def why_not_continued(args, data: str, method: Method, train_cmd: list[str], ste
     def without_budget(cmd: list[str]) -> list[str]:
         return [flag for flag in cmd if not flag.startswith(("--steps=", "--save_freq=", "--output_dir="))]
 
-    if without_budget(saved["train_command"].split()) != without_budget(train_cmd[1:]):
-        return f"{record} was trained with other flags ({saved['train_command']})"
+    if without_budget(saved.get("train_command", "").split()) != without_budget(train_cmd[1:]):
+        return f"{record} was trained with other flags ({saved.get('train_command', 'not recorded')})"
     last_step = base_work / "train" / "checkpoints" / "last" / "training_state" / "training_step.json"
     if not last_step.exists() or json.loads(last_step.read_text())["step"] != base_steps:
         return f"{base_work} has no checkpoint at its last step {base_steps} (a run keeps the one it chose only)"
     seeds = [protocol.VALIDATION_SEED, protocol.VALIDATION_SEED + args.val_episodes - 1]
-    if any(result["seeds"] != seeds for result in saved["rows"][0]["validation"].values()):
+    if any(result.get("seeds") != seeds for result in saved["rows"][0]["validation"].values()):
         return f"its checkpoints were validated on other episodes than env seeds {seeds[0]}-{seeds[1]}"
     return ""
 
@@ -565,8 +567,8 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
         continued = {}
         if method.continues and not (work / "train").exists():
             continued = continue_from(args, data, method, seed, work, train_cmd, steps)
-        elif (work / "continued.json").exists():
-            continued = json.loads((work / "continued.json").read_text())
+        elif (work / "train" / "continued.json").exists():
+            continued = json.loads((work / "train" / "continued.json").read_text())
         train_s = train(train_cmd, work)
         saved = {int(p.name): p / "pretrained_model" for p in (work / "train" / "checkpoints").iterdir()
                  if p.name.isdigit()}
