@@ -358,6 +358,11 @@ def choose(validation: dict[int, dict]) -> int:
     return max(validation, key=lambda step: (validation[step]["success"], step))
 
 
+def last_step_file(train_dir: Path) -> Path:
+    """The file lerobot-train writes with the step of its last checkpoint in the run folder ``train_dir``."""
+    return train_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
+
+
 def train(train_cmd: list[str], work: Path) -> float:
     """Train with ``train_cmd`` into ``work/train`` unless done; the training's wall-clock seconds.
 
@@ -373,7 +378,7 @@ def train(train_cmd: list[str], work: Path) -> float:
     if done.exists():
         return float(done.read_text())
     last = work / "train" / "checkpoints" / "last"
-    last_step = last / "training_state" / "training_step.json"
+    last_step = last_step_file(work / "train")
     earlier: list[float] = []
     if last_step.exists():  # interrupted after a checkpoint: count the piece up to it, then resume from it
         earlier = [float(x) for x in pieces.read_text().split()] if pieces.exists() else []
@@ -403,10 +408,10 @@ def train(train_cmd: list[str], work: Path) -> float:
     return seconds
 
 
-def continue_from(args, data: str, method: Method, seed: int, work: Path, train_cmd: list[str], steps: int) -> dict:
+def continue_from(args, data: str, method: Method, seed: int, work: Path, train_cmd: list[str], steps: int) -> None:
     """Start ``work`` from the finished run of ``method.continues`` on the same (dataset, seed), if it can be
-    continued (``why_not_continued``); returns what ``work/train/continued.json`` holds (``{}``: train from
-    scratch).
+    continued (``why_not_continued``), writing ``work/train/continued.json`` (the shorter run's record, seconds
+    and validation results); otherwise leave ``work`` to train from scratch.
 
     The shorter run's training folder is copied (whole, then renamed into place) and ``train`` resumes it to
     ``steps`` with lerobot-train's sample-exact resume: for a method whose training does not depend on
@@ -423,7 +428,7 @@ def continue_from(args, data: str, method: Method, seed: int, work: Path, train_
         why = why_not_continued(args, data, method, train_cmd, steps, record, base_work)
         if why:
             print(f"{work}: not continuing {method.continues} ({why}): training from scratch", flush=True)
-            return {}
+            return
         row = json.loads(record.read_text())["rows"][0]
         work.mkdir(parents=True, exist_ok=True)
         shutil.copytree(base_work / "train", partial, symlinks=True)  # ``last`` is a relative link
@@ -432,11 +437,9 @@ def continue_from(args, data: str, method: Method, seed: int, work: Path, train_
     (partial / "continued.json").write_text(json.dumps(continued, indent=1))
     (work / "train_pieces").write_text(f"{row['train_s']:.1f}")
     # ``train`` counts a piece from train_started to the last checkpoint's mtime: 0 s for the copied one
-    copied_step = partial / "checkpoints" / "last" / "training_state" / "training_step.json"
-    (work / "train_started").write_text(f"{copied_step.stat().st_mtime:.1f}")
+    (work / "train_started").write_text(f"{last_step_file(partial).stat().st_mtime:.1f}")
     partial.rename(work / "train")
     print(f"{work}: continuing {base_work} from its last step ({record})", flush=True)
-    return continued
 
 
 def why_not_continued(args, data: str, method: Method, train_cmd: list[str], steps: int, record: Path,
@@ -462,7 +465,7 @@ def why_not_continued(args, data: str, method: Method, train_cmd: list[str], ste
 
     if without_budget(saved.get("train_command", "").split()) != without_budget(train_cmd[1:]):
         return f"{record} was trained with other flags ({saved.get('train_command', 'not recorded')})"
-    last_step = base_work / "train" / "checkpoints" / "last" / "training_state" / "training_step.json"
+    last_step = last_step_file(base_work / "train")
     if not last_step.exists() or json.loads(last_step.read_text())["step"] != base_steps:
         return f"{base_work} has no checkpoint at its last step {base_steps} (a run keeps the one it chose only)"
     seeds = [protocol.VALIDATION_SEED, protocol.VALIDATION_SEED + args.val_episodes - 1]
@@ -564,11 +567,10 @@ def run_one(args, data: str, method_name: str, seed: int) -> Path:
         train_cmd = train_command(data, method, seed, steps, root, work)
         if not (work / "train_seconds").exists():
             print(f"[{data} {method_name} seed {seed}] training {steps} steps -> {work / 'train'}", flush=True)
-        continued = {}
         if method.continues and not (work / "train").exists():
-            continued = continue_from(args, data, method, seed, work, train_cmd, steps)
-        elif (work / "train" / "continued.json").exists():
-            continued = json.loads((work / "train" / "continued.json").read_text())
+            continue_from(args, data, method, seed, work, train_cmd, steps)
+        continued_file = work / "train" / "continued.json"  # there from the copy on, also after a kill
+        continued = json.loads(continued_file.read_text()) if continued_file.exists() else {}
         train_s = train(train_cmd, work)
         saved = {int(p.name): p / "pretrained_model" for p in (work / "train" / "checkpoints").iterdir()
                  if p.name.isdigit()}
