@@ -88,6 +88,8 @@ DATASETS: dict[str, Data] = {
     "can-mixed-success-floor": Data("PickPlaceCan", stats_floor_of=("can-mixed-success", 0.01)),
     "lift-varied": Data("Lift", ("--task", "Lift", "--episodes", "50", "--varied", "--seed", "0")),
     "can-varied": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--varied", "--seed", "0")),
+    "lift-varied-floor": Data("Lift", stats_floor_of=("lift-varied", 0.01)),
+    "can-varied-floor": Data("PickPlaceCan", stats_floor_of=("can-varied", 0.01)),
     # the varied demos' styles without their pauses (docs/RESULTS.md "PickPlaceCan and the varied demos")
     "can-varied-nopause": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--varied",
                                                 "--pause-prob", "0", "--seed", "0")),

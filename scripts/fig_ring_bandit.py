@@ -2,7 +2,10 @@
 """Conservative value-guided planning on a multi-modal 2-D ring bandit (the paper's Fig. 4): docs/fig_ring_bandit.png.
 
     python scripts/fig_ring_bandit.py --seeds $(seq 0 19) --stage1 300 --stage2 600 --batch-size 256 \\
-        --extra cql_alpha0.05 --results results/mechanisms/ring_bandit --figure docs/fig_ring_bandit.png
+        --results results/mechanisms/ring_bandit_defaults --figure docs/fig_ring_bandit_defaults.png
+    # the committed figure of the earlier defaults (Eq. 6 uncapped, one start):
+    python scripts/fig_ring_bandit.py --earlier-defaults --seeds $(seq 0 19) --stage1 300 --stage2 600 \\
+        --batch-size 256 --extra cql_alpha0.05 --results results/mechanisms/ring_bandit --figure docs/fig_ring_bandit.png
 
 The data: one-step episodes from a constant state; the 2-D action lies on a ring of radius 1 in six modes
 (angles 0, 60, ..., 300 degrees, angular spread 0.12 rad, radial 0.04), equally often each. The reward of an
@@ -53,9 +56,10 @@ STATE_DIM = 2
 #: the toy model: H = 1, a 2-D latent, networks smaller than the defaults (the task is one 2-D action)
 TOY = {"horizon": 1, "planner_context": 2, "latent_dim": 2, "encoder_hidden_dim": 64, "encoder_layers": 1,
        "prior_hidden_dim": 64, "decoder_hidden_dim": 128, "film_embed_dim": 64, "critic_hidden_dim": 128,
-       "planner_layers": 2, "planner_heads": 4, "planner_dim": 64,
-       # the records were made with these, the defaults before 2026-12-18: Eq. 6 uncapped, one DDIM start
-       "zforce_max_norm": None, "decode_starts": 1}
+       "planner_layers": 2, "planner_heads": 4, "planner_dim": 64}
+#: ``--earlier-defaults``: the defaults before 2026-12-18 (Eq. 6 uncapped, one DDIM start), with which the
+#: records of results/mechanisms/ring_bandit were made
+EARLIER_DEFAULTS = {"zforce_max_norm": None, "decode_starts": 1}
 VARIANTS = {"cql": {}, "no_cql": {"use_cql": False}}
 #: other critics, run with --extra NAME (diagnostics of why a critic does or does not rank the modes)
 EXTRA = {"cql_mean": {"cql_estimator": "mean"}, "cql_alpha0.05": {"cql_alpha": 0.05},
@@ -128,9 +132,10 @@ def act(policy, pre, post, seed: int, **acting) -> np.ndarray:
 
 
 @torch.no_grad()
-def maps(policy, pre, batches, rewards: np.ndarray, grid: int, seed: int) -> tuple[dict, dict]:
+def maps(policy, pre, batches, rewards: np.ndarray, modes: np.ndarray, grid: int, seed: int) -> tuple[dict, dict]:
     """For one model: (scalars, maps). The scalars check the critic on the data: the correlation of min Q at
-    each episode's posterior latent with its reward, mean Q on the data, and how far the highest min Q on a
+    each episode's posterior latent with its reward, mean Q on the data and per ring mode (beside the mean
+    reward per mode: how much of the modes' ranking the critic keeps), and how far the highest min Q on a
     grid over the latent plane (the data's latent range +- 1) lies above the highest on the data (> 0: the
     critic scores some latent off the data above every data latent). The maps are what the figure draws:
     data latents, min Q over the grid, the planner's Gaussian and CEM's rounds at the bandit's state."""
@@ -157,7 +162,9 @@ def maps(policy, pre, batches, rewards: np.ndarray, grid: int, seed: int) -> tup
     torch.manual_seed(seed)
     best, _ = cem_refine(score, mean, std, c.cem_iterations, c.cem_population, c.cem_elite_fraction, c.cem_min_std)
     scalars = {"q_data_reward_corr": float(np.corrcoef(q_data, rewards)[0, 1]), "q_data_mean": float(q_data.mean()),
-               "reward_mean": float(rewards.mean()), "q_grid_max_above_data": float(q_map.max()) - float(q_data.max())}
+               "reward_mean": float(rewards.mean()), "q_grid_max_above_data": float(q_map.max()) - float(q_data.max()),
+               "q_data_by_mode": [float(q_data[modes == m].mean()) for m in range(len(ANGLES))],
+               "reward_by_mode": [float(rewards[modes == m].mean()) for m in range(len(ANGLES))]}
     drawn = {"z_data": z_data.tolist(), "grid_x": gx.tolist(), "grid_y": gy.tolist(), "q_map": q_map.tolist(),
              "planner_mean": mean[0].tolist(), "planner_std": std[0].tolist(), "cem_rounds": rounds[1:],
              "cem_best": best[0].tolist()}
@@ -168,16 +175,17 @@ def run_seed(args, seed: int, data) -> dict:
     actions = data.dataset.hf_dataset.with_format("numpy")["action"]
     actions = np.stack(actions).astype(np.float32)
     modes = np.argmin(((actions[:, None] - CENTRES) ** 2).sum(-1), axis=1)
-    row = {"seed": seed, "toy": TOY, "stage1": args.stage1, "stage2": args.stage2, "batch_size": args.batch_size,
+    toy = {**TOY, **(EARLIER_DEFAULTS if args.earlier_defaults else {})}
+    row = {"seed": seed, "toy": toy, "earlier_defaults": args.earlier_defaults, "stage1": args.stage1, "stage2": args.stage2, "batch_size": args.batch_size,
            "per_mode": args.per_mode, "threads": torch.get_num_threads(), "git_commit": git_commit()}
-    policy, pre, post = inprocess.build(data, seed, **TOY, stage1_steps=args.stage1, stage2_steps=args.stage2)
+    policy, pre, post = inprocess.build(data, seed, **toy, stage1_steps=args.stage1, stage2_steps=args.stage2)
     batches = inprocess.windows(policy, data)  # every episode: the dataset is loaded with eval_split 0
     gen = torch.Generator().manual_seed(seed)
     row["train_s_stage1"] = inprocess.train(policy, pre, inprocess.optimizer(policy), batches, range(args.stage1),
                                             args.batch_size, gen, name=f"seed {seed} stage 1")
     after_stage1, gen_state = copy.deepcopy(policy.state_dict()), gen.get_state()
     for variant, overrides in {**VARIANTS, **{k: EXTRA[k] for k in args.extra}}.items():
-        model, pre, post = inprocess.build(data, seed, **TOY, **overrides, stage1_steps=args.stage1,
+        model, pre, post = inprocess.build(data, seed, **toy, **overrides, stage1_steps=args.stage1,
                                            stage2_steps=args.stage2)
         model.load_state_dict(after_stage1)
         gen.set_state(gen_state)
@@ -187,7 +195,7 @@ def run_seed(args, seed: int, data) -> dict:
         row[variant] = {"train_s_stage2": seconds,
                         "cem": landing(act(model, pre, post, seed), actions, modes),
                         "planner_mean": landing(act(model, pre, post, seed, use_cem=False), actions, modes)}
-        scalars, drawn = maps(model, pre, batches, reward(actions), args.grid, seed)
+        scalars, drawn = maps(model, pre, batches, reward(actions), modes, args.grid, seed)
         row[variant]["critic"] = scalars
         if seed == args.draw_seed:
             row[variant]["maps"] = drawn
@@ -217,6 +225,14 @@ def report(rows: list[dict]) -> None:
         print(f"{key} | {np.mean([c['q_data_reward_corr'] for c in crit]):.2f} | "
               f"{np.mean([c['q_data_mean'] for c in crit]):.2f} ({crit[0]['reward_mean']:.2f}) | "
               f"{np.mean([c['q_grid_max_above_data'] for c in crit]):+.2f}")
+    keyed = [k for k in (*VARIANTS, *EXTRA) if all("q_data_by_mode" in r.get(k, {}).get("critic", {}) for r in rows)]
+    if keyed:
+        print("mean min Q on the data per ring mode, modes " + ", ".join(f"{h:.1f}" for h in HEIGHTS) + " high "
+              "(mean reward per mode: " + ", ".join(f"{x:.2f}" for x in rows[0][keyed[0]]["critic"]["reward_by_mode"])
+              + ")")
+        for key in keyed:
+            by_mode = np.mean([r[key]["critic"]["q_data_by_mode"] for r in rows], axis=0)
+            print(f"{key} | " + ", ".join(f"{x:.2f}" for x in by_mode))
 
 
 def figure(rows: list[dict], path: Path, draw_seed: int) -> None:
@@ -289,11 +305,18 @@ def main() -> None:
     parser.add_argument("--draw-seed", type=int, default=0)
     parser.add_argument("--extra", nargs="*", choices=sorted(EXTRA), default=[],
                         help="other critics to train beside the two of the figure")
+    parser.add_argument("--earlier-defaults", action="store_true",
+                        help="train with the defaults before 2026-12-18 (EARLIER_DEFAULTS), as the committed records")
     parser.add_argument("--results", type=Path, required=True)
     parser.add_argument("--figure", type=Path, default=None)
     args = parser.parse_args()
 
     args.results.mkdir(parents=True, exist_ok=True)
+    for done in args.results.glob("seed*.json"):  # a folder holds one setting: refuse to mix them
+        # records without the key predate the flag, and were made when EARLIER_DEFAULTS were the defaults
+        if json.loads(done.read_text()).get("earlier_defaults", True) != args.earlier_defaults:
+            sys.exit(f"{done} was made {'without' if args.earlier_defaults else 'with'} --earlier-defaults: "
+                     f"{'drop' if args.earlier_defaults else 'add'} the flag or use another --results")
     todo = [s for s in args.seeds if not (args.results / f"seed{s}.json").exists()]
     if todo:
         with tempfile.TemporaryDirectory() as tmp:

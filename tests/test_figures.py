@@ -140,3 +140,17 @@ def test_ring_bandit_end_to_end_writes_a_row_per_seed_and_the_figure(tmp_path, m
     assert len(row["cql"]["maps"]["q_map"]) == 5 and len(row["cql"]["maps"]["cem_rounds"]) == 3
     assert (tmp_path / "fig.png").stat().st_size > 0
     assert "GRALP (CQL) | " in capsys.readouterr().out
+
+
+def test_ring_bandit_refuses_to_mix_settings_in_one_results_folder(tmp_path, monkeypatch):
+    # records without the key were made at the earlier defaults: a run at today's defaults may not add to them
+    (tmp_path / "res").mkdir()
+    (tmp_path / "res" / "seed0.json").write_text(json.dumps({"seed": 0}))
+    monkeypatch.setattr(sys, "argv", ["fig_ring_bandit.py", "--seeds", "1", "--results", str(tmp_path / "res")])
+    with pytest.raises(SystemExit, match="made with --earlier-defaults"):
+        ring.main()
+    (tmp_path / "res" / "seed0.json").write_text(json.dumps({"seed": 0, "earlier_defaults": False}))
+    monkeypatch.setattr(sys, "argv", ["fig_ring_bandit.py", "--earlier-defaults", "--seeds", "1",
+                                      "--results", str(tmp_path / "res")])
+    with pytest.raises(SystemExit, match="made without --earlier-defaults"):
+        ring.main()
