@@ -139,18 +139,41 @@ def test_ring_bandit_end_to_end_writes_a_row_per_seed_and_the_figure(tmp_path, m
     assert set(row) >= {"cql", "no_cql", "bc", "data_actions"}
     assert len(row["cql"]["maps"]["q_map"]) == 5 and len(row["cql"]["maps"]["cem_rounds"]) == 3
     assert (tmp_path / "fig.png").stat().st_size > 0
-    assert "GRALP (CQL) | " in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "GRALP (CQL) | " in out and "mean min Q on the data per ring mode" in out
+    assert row["earlier_defaults"] is False and "zforce_max_norm" not in row["toy"]
+    # per-mode values: the data's actions grouped by their nearest mode centre (4 per mode here)
+    data = np.asarray(row["data_actions"])
+    modes = np.argmin(((data[:, None] - ring.CENTRES) ** 2).sum(-1), axis=1)
+    critic = row["cql"]["critic"]
+    expected = [ring.reward(data[modes == m]).mean() for m in range(len(ring.ANGLES))]
+    assert critic["reward_by_mode"] == pytest.approx(expected, rel=1e-6)
+    assert np.mean(critic["q_data_by_mode"]) == pytest.approx(critic["q_data_mean"], rel=1e-5)
 
 
 def test_ring_bandit_refuses_to_mix_settings_in_one_results_folder(tmp_path, monkeypatch):
-    # records without the key were made at the earlier defaults: a run at today's defaults may not add to them
-    (tmp_path / "res").mkdir()
-    (tmp_path / "res" / "seed0.json").write_text(json.dumps({"seed": 0}))
-    monkeypatch.setattr(sys, "argv", ["fig_ring_bandit.py", "--seeds", "1", "--results", str(tmp_path / "res")])
+    # records without the key were made at the earlier defaults: a run at today's defaults may not add to them.
+    # A run that gets past the check starts by writing the dataset: the sentinel stops it there.
+    class Started(Exception):
+        pass
+
+    def started(*args, **kwargs):
+        raise Started
+
+    monkeypatch.setattr(ring, "write_dataset", started)
+    res = tmp_path / "res"
+    res.mkdir()
+
+    def run(record: dict, *flags: str):
+        (res / "seed0.json").write_text(json.dumps(record))
+        monkeypatch.setattr(sys, "argv", ["fig_ring_bandit.py", *flags, "--seeds", "1", "--results", str(res)])
+        ring.main()
+
     with pytest.raises(SystemExit, match="made with --earlier-defaults"):
-        ring.main()
-    (tmp_path / "res" / "seed0.json").write_text(json.dumps({"seed": 0, "earlier_defaults": False}))
-    monkeypatch.setattr(sys, "argv", ["fig_ring_bandit.py", "--earlier-defaults", "--seeds", "1",
-                                      "--results", str(tmp_path / "res")])
+        run({"seed": 0})
     with pytest.raises(SystemExit, match="made without --earlier-defaults"):
-        ring.main()
+        run({"seed": 0, "earlier_defaults": False}, "--earlier-defaults")
+    with pytest.raises(Started):  # the same setting as the folder's: the run goes ahead
+        run({"seed": 0}, "--earlier-defaults")
+    with pytest.raises(Started):
+        run({"seed": 0, "earlier_defaults": False})
