@@ -360,6 +360,10 @@ def choose(validation: dict[int, dict]) -> int:
     return max(validation, key=lambda step: (validation[step]["success"], step))
 
 
+#: the lerobot-train flags that set a run's budget and checkpoint spacing: all a continued run changes
+BUDGET_FLAGS = ("--steps=", "--save_freq=")
+
+
 def last_step_file(train_dir: Path) -> Path:
     """The file lerobot-train writes with the step of its last checkpoint in the run folder ``train_dir``."""
     return train_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
@@ -393,7 +397,7 @@ def train(train_cmd: list[str], work: Path) -> float:
             earlier.append(float("nan"))
         # The budget and spacing of this run, over the checkpoint's own (the same, unless it continues a shorter
         # run: ``continue_from``); lerobot-train's CLI flags override a resumed config.
-        budget = [flag for flag in train_cmd if flag.startswith(("--steps=", "--save_freq="))]
+        budget = [flag for flag in train_cmd if flag.startswith(BUDGET_FLAGS)]
         cmd = [train_cmd[0], "--resume=true", f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
                *budget, f"--output_dir={work / 'train'}"]
         print(f"resuming {work / 'train'} from its last checkpoint ({last.resolve().name})", flush=True)
@@ -463,7 +467,7 @@ def why_not_continued(args, data: str, method: Method, train_cmd: list[str], ste
     saved = json.loads(record.read_text())
 
     def without_budget(cmd: list[str]) -> list[str]:
-        return [flag for flag in cmd if not flag.startswith(("--steps=", "--save_freq=", "--output_dir="))]
+        return [flag for flag in cmd if not flag.startswith((*BUDGET_FLAGS, "--output_dir="))]
 
     if without_budget(saved.get("train_command", "").split()) != without_budget(train_cmd[1:]):
         return f"{record} was trained with other flags ({saved.get('train_command', 'not recorded')})"

@@ -1,11 +1,12 @@
 #!/usr/bin/env python
-"""Conservative value-guided planning on a multi-modal 2-D ring bandit (the paper's Fig. 4): docs/fig_ring_bandit.png.
+"""Conservative value-guided planning on a multi-modal 2-D ring bandit (the paper's Fig. 4): its figures in docs/.
 
     python scripts/fig_ring_bandit.py --seeds $(seq 0 19) --stage1 300 --stage2 600 --batch-size 256 \\
         --results results/mechanisms/ring_bandit_defaults --figure docs/fig_ring_bandit_defaults.png
     # the committed figure of the earlier defaults (Eq. 6 uncapped, one start):
     python scripts/fig_ring_bandit.py --earlier-defaults --seeds $(seq 0 19) --stage1 300 --stage2 600 \\
-        --batch-size 256 --extra cql_alpha0.05 --results results/mechanisms/ring_bandit --figure docs/fig_ring_bandit.png
+        --batch-size 256 --extra cql_alpha0.05 --results results/mechanisms/ring_bandit \\
+        --figure docs/fig_ring_bandit.png
 
 The data: one-step episodes from a constant state; the 2-D action lies on a ring of radius 1 in six modes
 (angles 0, 60, ..., 300 degrees, angular spread 0.12 rad, radial 0.04), equally often each. The reward of an
@@ -176,8 +177,9 @@ def run_seed(args, seed: int, data) -> dict:
     actions = np.stack(actions).astype(np.float32)
     modes = np.argmin(((actions[:, None] - CENTRES) ** 2).sum(-1), axis=1)
     toy = {**TOY, **(EARLIER_DEFAULTS if args.earlier_defaults else {})}
-    row = {"seed": seed, "toy": toy, "earlier_defaults": args.earlier_defaults, "stage1": args.stage1, "stage2": args.stage2, "batch_size": args.batch_size,
-           "per_mode": args.per_mode, "threads": torch.get_num_threads(), "git_commit": git_commit()}
+    row = {"seed": seed, "toy": toy, "earlier_defaults": args.earlier_defaults, "stage1": args.stage1,
+           "stage2": args.stage2, "batch_size": args.batch_size, "per_mode": args.per_mode,
+           "threads": torch.get_num_threads(), "git_commit": git_commit()}
     policy, pre, post = inprocess.build(data, seed, **toy, stage1_steps=args.stage1, stage2_steps=args.stage2)
     batches = inprocess.windows(policy, data)  # every episode: the dataset is loaded with eval_split 0
     gen = torch.Generator().manual_seed(seed)
