@@ -28,6 +28,39 @@ def fixed_starts(m: int, horizon: int, action_dim: int) -> Tensor:
     return torch.randn(m, horizon, action_dim, generator=torch.Generator().manual_seed(0))
 
 
+#: the aggregations of a decode's M chains into one chunk (``decode_aggregate``)
+DECODE_AGGREGATES = ("mean", "mode")
+#: fixed number of mean-shift steps of ``chains_mode`` (fixed, so the decode traces; it converges in a few)
+MODE_SHIFT_STEPS = 20
+
+
+def chains_mode(chains: Tensor, steps: int = MODE_SHIFT_STEPS) -> Tensor:
+    """The densest point of M chunks: mean shift from their mean, (N, M, H, A) -> (N, H, A).
+
+    The mean of the chains is the decoder's mean chunk; where the chains split into groups (z between two
+    skills of the data), it lies between them, off the data's support. Mean shift with a Gaussian kernel
+    m <- sum_i w_i x_i / sum_i w_i, w_i = exp(-||x_i - m||^2 / (2 h^2)), run from the mean, climbs to the
+    density mode whose basin holds the mean: the weighted mean of the group nearest to it. The bandwidth h^2
+    is, per sample, the median over the chains of the squared distance to their k-th nearest other chain,
+    k = ceil(M / 4): a group's own spread as long as it holds more than k chains. Where the chains are one
+    cloud (noise about one chunk), every chain lies at about the same distance from the mean and the weights
+    stay near-uniform, so the result stays near the mean and keeps its averaging (exactly the mean for
+    chains placed symmetrically about it). Deterministic; one chain is returned as it is.
+    """
+    n, m = chains.shape[:2]
+    if m == 1:
+        return chains[:, 0]
+    x = chains.flatten(2)  # (N, M, D)
+    d2 = torch.cdist(x, x).pow(2)  # (N, M, M)
+    k = -(-m // 4)  # ceil(M / 4): the k-th nearest other chain is column k of the sorted row (column 0: itself)
+    h2 = d2.sort(dim=-1).values[..., k].median(dim=-1).values.clamp(min=1e-12)  # (N,)
+    mode = x.mean(dim=1)
+    for _ in range(steps):
+        w = torch.softmax(-(x - mode.unsqueeze(1)).pow(2).sum(-1) / (2 * h2.unsqueeze(-1)), dim=-1)  # (N, M)
+        mode = torch.einsum("nm,nmd->nd", w, x)
+    return mode.view(n, *chains.shape[2:])
+
+
 class GRUPosterior(nn.Module):
     """q_phi(z | tau) over the tokens x_h = [s_{t+h}, a_{t+h}], h = 0..H-1.
 
@@ -202,9 +235,13 @@ class CDAE(nn.Module):
         K (typical draws have norm sqrt(H * A)) and decodes poorly. Where (s, z) leaves the chunk uncertain,
         one start turns that uncertainty into the same offset in every decoded chunk; the mean over M > 1
         chains approaches the decoder's mean chunk. ``starts`` overrides the buffer (diagnostics).
+        ``decode_aggregate="mode"`` takes the chains' densest point instead of their mean (:func:`chains_mode`).
         Returns (N, H, A) in normalised action units.
         """
-        return self.decode_chains(state, z, starts).mean(dim=1)
+        chains = self.decode_chains(state, z, starts)
+        if self.config.decode_aggregate == "mode":
+            return chains_mode(chains)
+        return chains.mean(dim=1)
 
     def decode_chains(self, state: Tensor, z: Tensor, starts: Tensor | None = None) -> Tensor:
         """The M chains of :meth:`decode`, before their mean: (N, M, H, A) in normalised action units."""

@@ -13,6 +13,7 @@ from typing import Literal
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from .cdae import DECODE_AGGREGATES
 from .critics import CQL_ESTIMATORS
 from .optim import GralpAdamConfig, GralpSchedulerConfig
 
@@ -29,7 +30,8 @@ def default_action_steps(horizon: int) -> int:
 
 #: Fields that change only how a trained policy acts, not its weights (``GralpPolicy.set_acting``).
 ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_elite_fraction", "cem_min_std",
-                           "planner_min_component_weight", "decode_starts", "traced_acting", "n_action_steps"})
+                           "planner_min_component_weight", "decode_starts", "decode_aggregate", "traced_acting",
+                           "n_action_steps"})
 
 #: Fields that stage 1 never reads (critics, planner, CEM, their schedule): models that differ only in these
 #: can share one trained CDAE (``scripts/sweep.py`` does).
@@ -122,6 +124,11 @@ class GralpConfig(PreTrainedConfig):
             1 decodes from a single fixed draw, a chunk boundary in half the time ("Acting speed"). It can be
             changed at evaluation time (``lerobot-eval --policy.decode_starts=1``) as the starts are fixed draws,
             not weights.
+        decode_aggregate: how the M chains become one chunk: ``"mean"`` (default), the decoder's mean chunk, or
+            ``"mode"`` (ours), their densest point by mean shift from the mean (``cdae.chains_mode``): where the
+            chains of a latent split into groups (a latent between two skills), the mean lies between them, off
+            the data's support, and the mode is the nearest group's mean; where they form one cloud, it stays
+            near the mean. An acting-time setting (``lerobot-eval --policy.decode_aggregate=mode``).
         beta_schedule: ``diffusers`` beta schedule name. Authors' code: cosine
             (``squaredcos_cap_v2``).
         state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3). The paper gives
@@ -284,6 +291,7 @@ class GralpConfig(PreTrainedConfig):
     num_train_timesteps: int = 5
     num_inference_steps: int = 5
     decode_starts: int = 32
+    decode_aggregate: str = "mean"
     beta_schedule: str = "squaredcos_cap_v2"
     state_dropout: float = 0.3
     zforce_weight: float = 0.01
@@ -362,6 +370,8 @@ class GralpConfig(PreTrainedConfig):
                self.critic_layers)
         _check(self.num_inference_steps <= self.num_train_timesteps, "num_inference_steps",
                f"<= num_train_timesteps ({self.num_train_timesteps})", self.num_inference_steps)
+        _check(self.decode_aggregate in DECODE_AGGREGATES, "decode_aggregate", f"one of {DECODE_AGGREGATES}",
+               self.decode_aggregate)
         _check(self.beta_schedule in ("linear", "scaled_linear", "squaredcos_cap_v2"), "beta_schedule",
                "one of 'linear', 'scaled_linear', 'squaredcos_cap_v2'", self.beta_schedule)
         for name in ("state_dropout", "planner_dropout"):

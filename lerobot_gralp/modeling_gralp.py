@@ -224,7 +224,7 @@ class GralpPolicy(PreTrainedPolicy):
         module, c = self._acting[name], self.config
         if c.traced_acting and not self.training:  # a trace holds the eval mode (no dropout) fixed
             settings = (c.cem_iterations, c.cem_population, c.cem_elite_fraction, c.cem_min_std,
-                        c.planner_min_component_weight, c.num_inference_steps)
+                        c.planner_min_component_weight, c.num_inference_steps, c.decode_aggregate)
             return self._traced(name, module, *inputs, settings=settings)
         return module(*inputs)
 

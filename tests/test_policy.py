@@ -9,7 +9,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from synthetic import optimize
 
-from lerobot_gralp.cdae import fixed_starts, zforce_loss
+from lerobot_gralp.cdae import chains_mode, fixed_starts, zforce_loss
 from lerobot_gralp.cem import cem_refine
 from lerobot_gralp.configuration_gralp import GralpConfig
 from lerobot_gralp.critics import h_step_target
@@ -542,6 +542,41 @@ def test_decode_starts_averages_the_chains_of_fixed_starts():
     one = GralpPolicy(small_config()).cdae.decode_noise
     torch.testing.assert_close(one[0], torch.randn(policy.config.horizon, A,
                                                    generator=torch.Generator().manual_seed(0)), rtol=0, atol=0)
+
+
+def test_chains_mode_picks_the_group_nearest_the_mean_and_keeps_one_cloud_at_its_mean():
+    # 1-D chains 0, 0.1, 0.2 and 10 (M = 4, k = ceil(4 / 4) = 1): each chain's squared distance to its nearest
+    # other chain is 0.01, 0.01, 0.01, 96.04, so h^2 = the median 0.01. From the mean 2.575 the first step puts
+    # all weight on 0.2 (the next weight is e^-24 of it), and the shift then settles at the mode of the kernel
+    # density of the group 0, 0.1, 0.2 (bandwidth 0.1, the group's spacing), 0.1 by symmetry; the outlier 10
+    # is 9.8 bandwidths away and weighs nothing. The mean, 2.575, lies between the groups.
+    chains = torch.tensor([0.0, 0.1, 0.2, 10.0]).view(1, 4, 1, 1)
+    assert chains_mode(chains).item() == pytest.approx(0.1, abs=1e-4)
+    assert chains.mean().item() == pytest.approx(2.575)
+    # Chains placed symmetrically about a point (each x beside 2c - x) are one cloud: its weights are symmetric at
+    # every step, so the shift never leaves the mean, which is c.
+    half = torch.tensor([[1.0, 2.0], [3.0, -1.0], [-1.0, 5.0], [-3.0, 0.0]])
+    c = torch.tensor([0.5, 0.25])
+    cloud = torch.cat([half, 2 * c - half]).view(1, 8, 1, 2)
+    torch.testing.assert_close(chains_mode(cloud), c.view(1, 1, 2), rtol=0, atol=1e-6)
+    # One chain is returned as it is; samples of a batch are independent.
+    one = torch.randn(3, 1, 2, 2)
+    assert torch.equal(chains_mode(one), one[:, 0])
+    both = torch.cat([chains.expand(1, 4, 1, 1), torch.tensor([5.0, 5.0, 5.0, 5.0]).view(1, 4, 1, 1)])
+    torch.testing.assert_close(chains_mode(both).flatten(), torch.tensor([0.1, 5.0]), rtol=0, atol=1e-4)
+
+
+def test_decode_aggregate_mode_decodes_the_mode_of_the_same_chains():
+    torch.manual_seed(0)
+    policy = GralpPolicy(small_config(decode_starts=5)).eval()
+    s, z = torch.randn(2, S + E), torch.randn(2, policy.config.latent_dim)
+    chains = policy.cdae.decode_chains(s, z)
+    torch.testing.assert_close(policy.cdae.decode(s, z), chains.mean(1), rtol=0, atol=0)
+    policy.set_acting(decode_aggregate="mode")
+    torch.testing.assert_close(policy.cdae.decode(s, z), chains_mode(chains), rtol=0, atol=0)
+    assert (chains_mode(chains) - chains.mean(1)).abs().max() > 1e-4  # the two differ on these chains
+    with pytest.raises(ValueError, match="decode_aggregate must be one of"):
+        policy.set_acting(decode_aggregate="median")
 
 
 def test_set_acting_changes_acting_only_and_validates():

@@ -32,9 +32,10 @@ def rollout(policy: GralpPolicy, traced: bool, b: int = 2, calls: int = 13, seed
     return torch.stack([policy.select_action(obs(b=b, seed=t)) for t in range(calls)])
 
 
-@pytest.mark.parametrize("overrides", [{}, {"decode_starts": 3}, {"use_rtg": True}, {"use_cem": False}, "mish",
-                                       {"planner_components": 3}],
-                         ids=["defaults", "decode_starts=3", "use_rtg", "no_cem", "one-exp-mish", "mixture"])
+@pytest.mark.parametrize("overrides", [{}, {"decode_starts": 3}, {"decode_starts": 5, "decode_aggregate": "mode"},
+                                       {"use_rtg": True}, {"use_cem": False}, "mish", {"planner_components": 3}],
+                         ids=["defaults", "decode_starts=3", "decode_mode", "use_rtg", "no_cem", "one-exp-mish",
+                              "mixture"])
 def test_traced_acting_gives_the_eager_actions(overrides, monkeypatch):
     if overrides == "mish":  # these tiny models never reach Mish's one-exponential size: make them
         monkeypatch.setattr(Mish, "MIN_NUMEL", 0)
