@@ -186,7 +186,8 @@ def run_seed(args, seed: int, data) -> dict:
     row["train_s_stage1"] = inprocess.train(policy, pre, inprocess.optimizer(policy), batches, range(args.stage1),
                                             args.batch_size, gen, name=f"seed {seed} stage 1")
     after_stage1, gen_state = copy.deepcopy(policy.state_dict()), gen.get_state()
-    for variant, overrides in {**VARIANTS, **{k: EXTRA[k] for k in args.extra}}.items():
+    trained = {k: VARIANTS[k] for k in args.variants}
+    for variant, overrides in {**trained, **{k: EXTRA[k] for k in args.extra}}.items():
         model, pre, post = inprocess.build(data, seed, **toy, **overrides, stage1_steps=args.stage1,
                                            stage2_steps=args.stage2)
         model.load_state_dict(after_stage1)
@@ -197,6 +198,9 @@ def run_seed(args, seed: int, data) -> dict:
         row[variant] = {"train_s_stage2": seconds,
                         "cem": landing(act(model, pre, post, seed), actions, modes),
                         "planner_mean": landing(act(model, pre, post, seed, use_cem=False), actions, modes)}
+        if args.acting:  # the same model acting otherwise (``--acting``), CEM and decode as set there
+            row[variant]["acting"] = {name: landing(act(model, pre, post, seed, **settings), actions, modes)
+                                      for name, settings in args.acting.items()}
         scalars, drawn = maps(model, pre, batches, reward(actions), modes, args.grid, seed)
         row[variant]["critic"] = scalars
         if seed == args.draw_seed:
@@ -215,9 +219,14 @@ def report(rows: list[dict]) -> None:
     entries = [("GRALP (CQL)", "cql", "cem"), ("GRALP without CQL", "no_cql", "cem"),
                ("planner mean, no CEM (CQL)", "cql", "planner_mean"),
                ("planner mean, no CEM (no CQL)", "no_cql", "planner_mean"), ("behaviour cloning (MLP)", "bc", None)]
+    entries = [e for e in entries if all(e[1] in r for r in rows)]
     entries += [(f"GRALP {k}", k, "cem") for k in EXTRA if all(k in r for r in rows)]
+    acting = sorted({a for r in rows for k in (*VARIANTS, *EXTRA) if k in r for a in r[k].get("acting", {})})
+    entries += [(f"GRALP ({k}), acting {a}", k, ("acting", a)) for k in (*VARIANTS, *EXTRA) for a in acting
+                if all(a in r.get(k, {}).get("acting", {}) for r in rows)]
     for label, key, mode in entries:
-        picks = [r[key] if mode is None else r[key][mode] for r in rows]
+        picks = [r[key] if mode is None else r[key][mode[0]][mode[1]] if isinstance(mode, tuple) else r[key][mode]
+                 for r in rows]
         best = sum(p["best_mode"] for p in picks)
         print(f"{label} | {best}/{n} ({100 * best / n:.0f}%) | {np.mean([p['reward'] for p in picks]):.2f} | "
               f"{np.median([p['support_distance'] for p in picks]):.3f}")
@@ -307,11 +316,23 @@ def main() -> None:
     parser.add_argument("--draw-seed", type=int, default=0)
     parser.add_argument("--extra", nargs="*", choices=sorted(EXTRA), default=[],
                         help="other critics to train beside the two of the figure")
+    parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(VARIANTS),
+                        help="the stage-2 variants to train (default: both of the figure)")
+    parser.add_argument("--acting", action="append", default=[], metavar="NAME=JSON",
+                        help="also act with these acting-time settings (GralpConfig fields), each trained model")
     parser.add_argument("--earlier-defaults", action="store_true",
                         help="train with the defaults before 2026-12-18 (EARLIER_DEFAULTS), as the committed records")
     parser.add_argument("--results", type=Path, required=True)
     parser.add_argument("--figure", type=Path, default=None)
     args = parser.parse_args()
+    if args.figure and set(args.variants) != set(VARIANTS):
+        parser.error(f"--figure draws every variant of {sorted(VARIANTS)}: train them all (drop --variants)")
+    acting = [a.split("=", 1) for a in args.acting]
+    args.acting = {name: json.loads(spec) for name, spec in acting}
+    from lerobot_gralp.configuration_gralp import ACTING_FIELDS
+
+    if unknown := sorted({k for settings in args.acting.values() for k in settings} - ACTING_FIELDS):
+        parser.error(f"--acting sets {unknown}, not acting-time fields; use one of {sorted(ACTING_FIELDS)}")
 
     args.results.mkdir(parents=True, exist_ok=True)
     for done in args.results.glob("seed*.json"):  # a folder holds one setting: refuse to mix them

@@ -151,6 +151,24 @@ def test_ring_bandit_end_to_end_writes_a_row_per_seed_and_the_figure(tmp_path, m
     assert np.mean(critic["q_data_by_mode"]) == pytest.approx(critic["q_data_mean"], rel=1e-5)
 
 
+def test_ring_bandit_trains_the_chosen_variants_and_acts_each_model_as_told(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["fig_ring_bandit.py", "--seeds", "0", "--per-mode", "4", "--stage1", "2",
+                                      "--stage2", "2", "--batch-size", "8", "--grid", "5", "--variants", "cql",
+                                      "--acting", 'no_cem={"use_cem": false}', "--acting",
+                                      'mode={"decode_aggregate": "mode"}', "--results", str(tmp_path / "res")])
+    ring.main()
+    row = json.loads((tmp_path / "res" / "seed0.json").read_text())
+    assert "no_cql" not in row and set(row["cql"]["acting"]) == {"no_cem", "mode"}
+    # acting without CEM through --acting is the record's own planner-mean landing, to the last bit
+    assert row["cql"]["acting"]["no_cem"] == row["cql"]["planner_mean"]
+    out = capsys.readouterr().out
+    assert "GRALP (CQL) | " in out and "GRALP without CQL" not in out and "GRALP (cql), acting mode | " in out
+    monkeypatch.setattr(sys, "argv", ["fig_ring_bandit.py", "--seeds", "0", "--variants", "cql", "--acting",
+                                      'x={"horizon": 2}', "--results", str(tmp_path / "res")])
+    with pytest.raises(SystemExit):  # not an acting-time field
+        ring.main()
+
+
 def test_ring_bandit_refuses_to_mix_settings_in_one_results_folder(tmp_path, monkeypatch):
     # records without the key were made at the earlier defaults: a run at today's defaults may not add to them.
     # A run that gets past the check starts by writing the dataset: the sentinel stops it there.
