@@ -263,6 +263,9 @@ def figure(rows: list[dict], path: Path, draw_seed: int) -> None:
             continue
         pts = np.asarray([r[key]["cem"]["action"] for r in rows])
         ax.scatter(*pts.T, s=28, c=colour, marker=marker, label=f"{label} ({len(rows)} seeds)")
+    if all("mode" in r["cql"].get("acting", {}) for r in rows):  # --acting mode: the decode's mode, with CQL
+        pts = np.asarray([r["cql"]["acting"]["mode"]["action"] for r in rows])
+        ax.scatter(*pts.T, s=28, c="tab:purple", marker="D", label=f"GRALP, decode mode ({len(rows)} seeds)")
     bc = np.asarray([r["bc"]["action"] for r in rows])
     ax.scatter(*bc.T, s=28, c="tab:red", marker="s", label="behaviour cloning")
     ax.set_title("(A) data and final actions", fontsize=10)

@@ -132,11 +132,13 @@ def test_zforce_measures_in_env_action_units(tmp_path):
 
 def test_ring_bandit_end_to_end_writes_a_row_per_seed_and_the_figure(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["fig_ring_bandit.py", "--seeds", "0", "--per-mode", "4", "--stage1", "2",
-                                      "--stage2", "2", "--batch-size", "8", "--grid", "5",
+                                      "--stage2", "2", "--batch-size", "8", "--grid", "5", "--acting",
+                                      'mode={"decode_aggregate": "mode"}',
                                       "--results", str(tmp_path / "res"), "--figure", str(tmp_path / "fig.png")])
     ring.main()
     row = json.loads((tmp_path / "res" / "seed0.json").read_text())
     assert set(row) >= {"cql", "no_cql", "bc", "data_actions"}
+    assert set(row["cql"]["acting"]) == set(row["no_cql"]["acting"]) == {"mode"}  # drawn in panel A
     assert len(row["cql"]["maps"]["q_map"]) == 5 and len(row["cql"]["maps"]["cem_rounds"]) == 3
     assert (tmp_path / "fig.png").stat().st_size > 0
     out = capsys.readouterr().out
