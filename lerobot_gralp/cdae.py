@@ -35,30 +35,43 @@ MODE_SHIFT_STEPS = 20
 
 
 def chains_mode(chains: Tensor, steps: int = MODE_SHIFT_STEPS) -> Tensor:
-    """The densest point of M chunks: mean shift from their mean, (N, M, H, A) -> (N, H, A).
+    """The mode of the chains' density around their mean: mean shift from the mean, (N, M, H, A) -> (N, H, A).
 
     The mean of the chains is the decoder's mean chunk; where the chains split into groups (z between two
     skills of the data), it lies between them, off the data's support. Mean shift with a Gaussian kernel
     m <- sum_i w_i x_i / sum_i w_i, w_i = exp(-||x_i - m||^2 / (2 h^2)), run from the mean, climbs to the
-    density mode whose basin holds the mean: the weighted mean of the group nearest to it. The bandwidth h^2
-    is, per sample, the median over the chains of the squared distance to their k-th nearest other chain,
-    k = ceil(M / 4): a group's own spread as long as it holds more than k chains. Where the chains are one
-    cloud (noise about one chunk), every chain lies at about the same distance from the mean and the weights
-    stay near-uniform, so the result stays near the mean and keeps its averaging (exactly the mean for
-    chains placed symmetrically about it). Deterministic; one chain is returned as it is.
+    density mode whose basin holds the mean: the weighted mean of the group around it, which is not always the
+    largest group. The bandwidth h^2 is, per sample, the median (the lower middle value for an even M) over the
+    chains of the squared distance to their k-th nearest other chain, k = ceil(M / 4): a group's own spread as
+    long as it holds more than k chains. Where the chains are one cloud in many dimensions (noise about one
+    chunk; a chunk has H * A of them) every chain lies at about the same distance from the mean, the weights
+    stay near-uniform, and the result stays near the mean with its averaging; in two or three dimensions
+    it moves further from the mean. Chains placed symmetrically about a point (one cloud, or two equal groups)
+    keep it at that point, the mean; two chains always give their mean. Deterministic; one chain is returned as
+    it is. Computed in float32 at least, with the pairwise distances taken directly (not through the matrix
+    product ``torch.cdist`` uses for many chains, whose rounding, TF32 included, can swamp a tight cloud's
+    spread).
     """
     n, m = chains.shape[:2]
     if m == 1:
         return chains[:, 0]
-    x = chains.flatten(2)  # (N, M, D)
-    d2 = torch.cdist(x, x).pow(2)  # (N, M, M)
-    k = -(-m // 4)  # ceil(M / 4): the k-th nearest other chain is column k of the sorted row (column 0: itself)
-    h2 = d2.sort(dim=-1).values[..., k].median(dim=-1).values.clamp(min=1e-12)  # (N,)
+    x = chains.flatten(2)
+    x = x.float() if x.dtype in (torch.float16, torch.bfloat16) else x  # (N, M, D)
+    h2 = chains_bandwidth(x)
     mode = x.mean(dim=1)
     for _ in range(steps):
         w = torch.softmax(-(x - mode.unsqueeze(1)).pow(2).sum(-1) / (2 * h2.unsqueeze(-1)), dim=-1)  # (N, M)
         mode = torch.einsum("nm,nmd->nd", w, x)
-    return mode.view(n, *chains.shape[2:])
+    return mode.view(n, *chains.shape[2:]).to(chains.dtype)
+
+
+def chains_bandwidth(x: Tensor) -> Tensor:
+    """:func:`chains_mode`'s squared bandwidth per sample, (N, M, D) -> (N,), M >= 2: the median (the lower middle
+    value for an even M) over the chains of the squared distance to their k-th nearest other chain, k = ceil(M / 4),
+    at least the dtype's smallest positive number."""
+    d2 = (x.unsqueeze(2) - x.unsqueeze(1)).pow(2).sum(-1)  # (N, M, M), exact zeros on the diagonal
+    k = -(-x.shape[1] // 4)  # the k-th nearest other chain is column k of the sorted row (column 0: itself)
+    return d2.sort(dim=-1).values[..., k].median(dim=-1).values.clamp(min=torch.finfo(x.dtype).tiny)
 
 
 class GRUPosterior(nn.Module):
@@ -235,7 +248,7 @@ class CDAE(nn.Module):
         K (typical draws have norm sqrt(H * A)) and decodes poorly. Where (s, z) leaves the chunk uncertain,
         one start turns that uncertainty into the same offset in every decoded chunk; the mean over M > 1
         chains approaches the decoder's mean chunk. ``starts`` overrides the buffer (diagnostics).
-        ``decode_aggregate="mode"`` takes the chains' densest point instead of their mean (:func:`chains_mode`).
+        ``decode_aggregate="mode"`` takes the mode of the chains around their mean instead (:func:`chains_mode`).
         Returns (N, H, A) in normalised action units.
         """
         chains = self.decode_chains(state, z, starts)

@@ -125,10 +125,12 @@ class GralpConfig(PreTrainedConfig):
             changed at evaluation time (``lerobot-eval --policy.decode_starts=1``) as the starts are fixed draws,
             not weights.
         decode_aggregate: how the M chains become one chunk: ``"mean"`` (default), the decoder's mean chunk, or
-            ``"mode"`` (ours), their densest point by mean shift from the mean (``cdae.chains_mode``): where the
-            chains of a latent split into groups (a latent between two skills), the mean lies between them, off
-            the data's support, and the mode is the nearest group's mean; where they form one cloud, it stays
-            near the mean. An acting-time setting (``lerobot-eval --policy.decode_aggregate=mode``).
+            ``"mode"`` (ours), the mode of their density around the mean, by mean shift from it
+            (``cdae.chains_mode``): where the chains of a latent split into groups (a latent between two skills),
+            the mean lies between them, off the data's support, and the mode is the mean of the group around it;
+            where they form one cloud, it stays near the mean. An acting-time setting
+            (``lerobot-eval --policy.decode_aggregate=mode``), also used by ``gralp-diagnose``'s decode errors.
+            Measured: docs/method.md, "The decode's mode".
         beta_schedule: ``diffusers`` beta schedule name. Authors' code: cosine
             (``squaredcos_cap_v2``).
         state_dropout: p_drop, probability of zeroing s in the decoder's FiLM input (Sec. 3.3). The paper gives

@@ -11,8 +11,9 @@ about two thirds of the eager time here (``docs/RESULTS.md``, "Acting speed").
 so a new batch size costs one trace (a fraction of a second). The traced modules are small wrappers that
 hold the policy's own submodules, so the traces read the live parameters and buffers: training or loading
 weights in place does not make them stale. What a trace does hold fixed is its Python values (the CEM
-settings, the number of DDIM steps) and tensors assigned anew (``decode_noise``): those settings are part of
-each trace's signature, and ``GralpPolicy.set_acting``, which assigns new starts, drops the traces. Where
+settings, the number of DDIM steps, how the decode's chains are combined) and tensors assigned anew
+(``decode_noise``): those settings are part of each trace's signature, and ``GralpPolicy.set_acting``, which
+assigns new starts, drops the traces. Where
 tracing fails, the call runs eagerly and a warning says so once.
 
 On a CPU the traces give the eager numbers bit for bit. On a GPU, TorchScript may fuse chains of elementwise

@@ -51,6 +51,10 @@ STAGE1_LOSS_IS_DIFFUSION_PLUS_KL_PLUS_ZFORCE = f"{METHOD}::test_stage1_loss_is_d
 STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS = f"{METHOD}::test_stage2_loss_is_the_papers_equations"
 STATE_DROPOUT_MASKS_THE_DECODERS_STATE = f"{METHOD}::test_state_dropout_masks_the_decoders_state"
 MISH = f"{METHOD}::test_mish_is_mish_in_training_and_on_large_inputs_when_acting"
+CHAINS_MODE = f"{POLICY}::test_chains_mode_picks_the_group_nearest_the_mean_and_keeps_one_cloud_at_its_mean"
+CHAINS_BANDWIDTH = (f"{POLICY}::"
+                    "test_chains_bandwidth_is_the_median_squared_distance_to_the_ceil_m_over_4th_nearest_chain")
+DECODE_AGGREGATE = f"{POLICY}::test_decode_aggregate_mode_decodes_the_mode_of_the_same_chains"
 TRACED_ACTS_AS_EAGER = "tests/test_traced.py::test_traced_acting_gives_the_eager_actions"
 TRACES_FOLLOW = "tests/test_traced.py::test_traces_follow_new_weights_and_acting_settings"
 ZFORCE_IGNORES_PADDED_STEPS = f"{METHOD}::test_zforce_ignores_padded_steps"
@@ -120,6 +124,14 @@ MUTATIONS = [
     Mutation("trace_key_without_settings", "lerobot_gralp/traced.py",
              "key = (name, settings, torch.is_autocast_enabled(),", "key = (name, torch.is_autocast_enabled(),",
              (TRACES_FOLLOW,)),
+    Mutation("trace_key_without_decode_aggregate", "lerobot_gralp/modeling_gralp.py",
+             "c.num_inference_steps, c.decode_aggregate)", "c.num_inference_steps)", (TRACES_FOLLOW,)),
+    Mutation("chains_mode_starts_at_a_chain", "lerobot_gralp/cdae.py", "    mode = x.mean(dim=1)\n",
+             "    mode = x[:, 0]\n", (CHAINS_MODE,)),
+    Mutation("chains_bandwidth_floor_m_over_4", "lerobot_gralp/cdae.py", "k = -(-x.shape[1] // 4)",
+             "k = x.shape[1] // 4", (CHAINS_BANDWIDTH,)),
+    Mutation("decode_aggregate_ignored", "lerobot_gralp/cdae.py", 'if self.config.decode_aggregate == "mode":',
+             "if False:", (DECODE_AGGREGATE,)),
     Mutation("mish_one_exp_wrong", "lerobot_gralp/nn_utils.py", "return n.div_(n + 2.0).mul_(x)",
              "return n.div_(n + 1.0).mul_(x)", (MISH,)),
     Mutation("cem_scores_with_max", "lerobot_gralp/critics.py",

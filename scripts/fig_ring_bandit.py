@@ -222,7 +222,8 @@ def report(rows: list[dict]) -> None:
     entries = [e for e in entries if all(e[1] in r for r in rows)]
     entries += [(f"GRALP {k}", k, "cem") for k in EXTRA if all(k in r for r in rows)]
     acting = sorted({a for r in rows for k in (*VARIANTS, *EXTRA) if k in r for a in r[k].get("acting", {})})
-    entries += [(f"GRALP ({k}), acting {a}", k, ("acting", a)) for k in (*VARIANTS, *EXTRA) for a in acting
+    trained = {"cql": "GRALP (CQL)", "no_cql": "GRALP without CQL", **{k: f"GRALP {k}" for k in EXTRA}}
+    entries += [(f"{trained[k]}, acting {a}", k, ("acting", a)) for k in trained for a in acting
                 if all(a in r.get(k, {}).get("acting", {}) for r in rows)]
     for label, key, mode in entries:
         picks = [r[key] if mode is None else r[key][mode[0]][mode[1]] if isinstance(mode, tuple) else r[key][mode]

@@ -164,7 +164,7 @@ def test_ring_bandit_trains_the_chosen_variants_and_acts_each_model_as_told(tmp_
     # acting without CEM through --acting is the record's own planner-mean landing, to the last bit
     assert row["cql"]["acting"]["no_cem"] == row["cql"]["planner_mean"]
     out = capsys.readouterr().out
-    assert "GRALP (CQL) | " in out and "GRALP without CQL" not in out and "GRALP (cql), acting mode | " in out
+    assert "GRALP (CQL) | " in out and "GRALP without CQL" not in out and "GRALP (CQL), acting mode | " in out
     monkeypatch.setattr(sys, "argv", ["fig_ring_bandit.py", "--seeds", "0", "--variants", "cql", "--acting",
                                       'x={"horizon": 2}', "--results", str(tmp_path / "res")])
     with pytest.raises(SystemExit):  # not an acting-time field

@@ -30,6 +30,14 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_traces_follow_new_weights_and_acting_settings`` (test_traced.py)
 - ``trace_key_without_settings``, a trace reused after a CEM setting changed:
   ``test_traces_follow_new_weights_and_acting_settings`` (test_traced.py)
+- ``trace_key_without_decode_aggregate``, a decode trace reused after ``decode_aggregate`` changed:
+  ``test_traces_follow_new_weights_and_acting_settings`` (test_traced.py)
+- ``chains_mode_starts_at_a_chain``, the decode's mode shifted from the first chain instead of the chains' mean:
+  ``test_chains_mode_picks_the_group_nearest_the_mean_and_keeps_one_cloud_at_its_mean`` (test_policy.py)
+- ``chains_bandwidth_floor_m_over_4``, the mode's bandwidth from the floor(M / 4)-th nearest chain:
+  ``test_chains_bandwidth_is_the_median_squared_distance_to_the_ceil_m_over_4th_nearest_chain`` (test_policy.py)
+- ``decode_aggregate_ignored``, ``decode_aggregate="mode"`` still decodes the mean:
+  ``test_decode_aggregate_mode_decodes_the_mode_of_the_same_chains`` (test_policy.py)
 - ``mish_one_exp_wrong``, the one-exponential Mish off by its constant:
   ``test_mish_is_mish_in_training_and_on_large_inputs_when_acting``
 - ``q_target_from_the_online_critic``, V and the advantages read the online critic instead of the target:

@@ -9,7 +9,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from synthetic import optimize
 
-from lerobot_gralp.cdae import chains_mode, fixed_starts, zforce_loss
+from lerobot_gralp.cdae import chains_bandwidth, chains_mode, fixed_starts, zforce_loss
 from lerobot_gralp.cem import cem_refine
 from lerobot_gralp.configuration_gralp import GralpConfig
 from lerobot_gralp.critics import h_step_target
@@ -545,12 +545,14 @@ def test_decode_starts_averages_the_chains_of_fixed_starts():
 
 
 def test_chains_mode_picks_the_group_nearest_the_mean_and_keeps_one_cloud_at_its_mean():
-    # 1-D chains 0, 0.1, 0.2 and 10 (M = 4, k = ceil(4 / 4) = 1): each chain's squared distance to its nearest
-    # other chain is 0.01, 0.01, 0.01, 96.04, so h^2 = the median 0.01. From the mean 2.575 the first step puts
-    # all weight on 0.2 (the next weight is e^-24 of it), and the shift then settles at the mode of the kernel
-    # density of the group 0, 0.1, 0.2 (bandwidth 0.1, the group's spacing), 0.1 by symmetry; the outlier 10
-    # is 9.8 bandwidths away and weighs nothing. The mean, 2.575, lies between the groups.
-    chains = torch.tensor([0.0, 0.1, 0.2, 10.0]).view(1, 4, 1, 1)
+    # 1-D chains 10, 0, 0.1 and 0.2 (M = 4, k = ceil(4 / 4) = 1): each chain's squared distance to its nearest
+    # other chain is 96.04, 0.01, 0.01, 0.01, so h^2 = their lower middle value 0.01. From the mean 2.575 the first
+    # step puts all weight on 0.2 (the next weight is e^-24 of it), and the shift then settles at the mode of the
+    # kernel density of the group 0, 0.1, 0.2 (bandwidth 0.1, the group's spacing), 0.1 by symmetry; the outlier
+    # 10 is 98 bandwidths away and weighs nothing. The mean, 2.575, lies between the groups, and a shift started
+    # from the first chain would stay at 10.
+    chains = torch.tensor([10.0, 0.0, 0.1, 0.2]).view(1, 4, 1, 1)
+    assert chains_bandwidth(chains.flatten(2)).item() == pytest.approx(0.01)
     assert chains_mode(chains).item() == pytest.approx(0.1, abs=1e-4)
     assert chains.mean().item() == pytest.approx(2.575)
     # Chains placed symmetrically about a point (each x beside 2c - x) are one cloud: its weights are symmetric at
@@ -564,6 +566,19 @@ def test_chains_mode_picks_the_group_nearest_the_mean_and_keeps_one_cloud_at_its
     assert torch.equal(chains_mode(one), one[:, 0])
     both = torch.cat([chains.expand(1, 4, 1, 1), torch.tensor([5.0, 5.0, 5.0, 5.0]).view(1, 4, 1, 1)])
     torch.testing.assert_close(chains_mode(both).flatten(), torch.tensor([0.1, 5.0]), rtol=0, atol=1e-4)
+
+
+def test_chains_bandwidth_is_the_median_squared_distance_to_the_ceil_m_over_4th_nearest_chain():
+    # Six 1-D chains 0, 1, 3, 6, 10, 15 (k = ceil(6 / 4) = 2). Each one's distances to the others, nearest first:
+    # 0: 1, 3, ...; 1: 1, 2, ...; 3: 2, 3, ...; 6: 3, 4, ...; 10: 4, 5, ...; 15: 5, 9, ... The 2nd nearest, squared:
+    # 9, 4, 9, 16, 25, 81, whose lower middle value is 9 (k = 1 would give 4: 1, 1, 4, 9, 16, 25; k = 3, 25).
+    x = torch.tensor([0.0, 1.0, 3.0, 6.0, 10.0, 15.0]).view(1, 6, 1)
+    assert chains_bandwidth(x).item() == pytest.approx(9.0)
+    # in several dimensions the squared Euclidean distance, per sample: the same chains in two equal dimensions
+    # (each squared distance twice as large: 18), and those scaled by 2 (four times that: 72)
+    two = torch.cat([x, x], dim=-1)
+    torch.testing.assert_close(chains_bandwidth(torch.cat([two, 2 * two])), torch.tensor([18.0, 72.0]),
+                               rtol=0, atol=1e-5)
 
 
 def test_decode_aggregate_mode_decodes_the_mode_of_the_same_chains():

@@ -58,6 +58,13 @@ def test_traces_follow_new_weights_and_acting_settings():
     assert torch.equal(rollout(policy, traced=True), rollout(policy, traced=False))
     policy.config.cem_population = 5  # a setting a trace holds fixed, changed without set_acting
     assert torch.equal(rollout(policy, traced=True), rollout(policy, traced=False))
+    policy.set_acting(decode_starts=5, traced_acting=True)  # five chains, whose mode is not their mean
+    mean = rollout(policy, traced=True)  # the decode traced with the mean
+    policy.config.decode_aggregate = "mode"  # held fixed by the decode's trace, changed without set_acting
+    mode = rollout(policy, traced=False)
+    assert not torch.equal(mode, mean)
+    assert torch.equal(rollout(policy, traced=True), mode)
+    policy.config.decode_aggregate = "mean"
     policy.set_acting(decode_starts=2, traced_acting=True)  # new DDIM starts: a tensor the decode's trace held
     torch.manual_seed(1)
     traced = torch.stack([policy.select_action(obs(b=2, seed=t)) for t in range(9)])
