@@ -331,8 +331,16 @@ def main() -> None:
     args = parser.parse_args()
     if args.figure and set(args.variants) != set(VARIANTS):
         parser.error(f"--figure draws every variant of {sorted(VARIANTS)}: train them all (drop --variants)")
-    acting = [a.split("=", 1) for a in args.acting]
-    args.acting = {name: json.loads(spec) for name, spec in acting}
+    acting = {}
+    for spec in args.acting:
+        name, _, settings = spec.partition("=")
+        try:
+            acting[name] = json.loads(settings)
+        except json.JSONDecodeError as err:
+            parser.error(f"--acting {spec!r}: expected NAME=JSON (a JSON object of GralpConfig fields): {err}")
+        if not name or not isinstance(acting[name], dict):
+            parser.error(f"--acting {spec!r}: expected NAME=JSON (a JSON object of GralpConfig fields)")
+    args.acting = acting
     from lerobot_gralp.configuration_gralp import ACTING_FIELDS
 
     if unknown := sorted({k for settings in args.acting.values() for k in settings} - ACTING_FIELDS):

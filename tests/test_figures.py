@@ -169,6 +169,10 @@ def test_ring_bandit_trains_the_chosen_variants_and_acts_each_model_as_told(tmp_
                                       'x={"horizon": 2}', "--results", str(tmp_path / "res")])
     with pytest.raises(SystemExit):  # not an acting-time field
         ring.main()
+    for bad in ("mode", 'mode={"decode_aggregate": mode}', "mode=[1]"):  # no JSON object: a usage error, no traceback
+        monkeypatch.setattr(sys, "argv", ["fig_ring_bandit.py", "--acting", bad, "--results", str(tmp_path / "res")])
+        with pytest.raises(SystemExit):
+            ring.main()
 
 
 def test_ring_bandit_refuses_to_mix_settings_in_one_results_folder(tmp_path, monkeypatch):
