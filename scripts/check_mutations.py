@@ -375,6 +375,8 @@ def main() -> int:
     parser.add_argument("-k", default="", help="only mutations whose name contains this")
     args = parser.parse_args()
     chosen = [m for m in MUTATIONS if args.k in m.name]
+    if not chosen:  # else pytest would get no test ids and collect the whole suite
+        parser.error(f"no mutation's name contains {args.k!r}")
     all_tests = tuple(dict.fromkeys(t for m in chosen for t in m.tests))
     start = time.perf_counter()
     status, last = check(None, all_tests)
