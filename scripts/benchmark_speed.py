@@ -19,7 +19,8 @@ over policies and batch sizes, and the medians over repeats are printed, with ra
 defaults: 100-step chunks) measured beside it. GRALP's chunk boundary is broken down into the posterior of the
 executed chunk (the planner's previous-skill token), the planner, CEM and the DDIM decode. Policies: GRALP's
 defaults (32 DDIM starts, a plan every 4 steps), with 1 start, with 1 start and whole 8-step chunks (the
-defaults before 2026-12-18), with 32 starts and whole chunks, eager (``traced_acting=false``), a diagnostic GRALP
+defaults before 2026-12-18), with 32 starts and whole chunks, with the chains' mode instead of their mean
+(``decode_aggregate=mode``), eager (``traced_acting=false``), a diagnostic GRALP
 with a 4x narrower decoder (those two at 1 start and whole chunks, as first measured), ACT's defaults,
 diffusion's defaults and diffusion at the CPU size of the benchmark (``scripts/benchmark_tasks.py``).
 
@@ -87,6 +88,7 @@ POLICIES = {
     "gralp 1 start": ("gralp", {"decode_starts": 1}),
     "gralp 1 start, whole chunks": ("gralp", WHOLE_CHUNKS_ONE_START),
     "gralp decode_starts=32": ("gralp", {"decode_starts": 32, "n_action_steps": 8}),
+    "gralp decode mode": ("gralp", {"decode_aggregate": "mode"}),  # the defaults, the chains' mode (20 shift steps)
     "gralp eager": ("gralp", {"traced_acting": False, **WHOLE_CHUNKS_ONE_START}),
     # a diagnostic, not a setting to use: 16x fewer decoder weights, to see how much of the decode is weight traffic
     "gralp narrow decoder": ("gralp", {"decoder_hidden_dim": 128, **WHOLE_CHUNKS_ONE_START}),
