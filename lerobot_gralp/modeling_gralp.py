@@ -194,9 +194,9 @@ class GralpPolicy(PreTrainedPolicy):
 
     def set_acting(self, **overrides) -> None:
         """Change how this trained policy acts, leaving its weights as they are: the ``ACTING_FIELDS`` of
-        GralpConfig (``use_cem``, ``cem_*``, ``planner_min_component_weight``, ``decode_starts``, ``decode_aggregate``,
-        ``n_action_steps``, ``traced_acting``), validated as the config validates them. ``decode_starts`` rebuilds the fixed DDIM
-        starts. Clears the action queue and planner context."""
+        GralpConfig (``use_cem``, ``cem_*``, ``planner_min_component_weight``, ``decode_starts``,
+        ``decode_aggregate``, ``n_action_steps``, ``traced_acting``), validated as the config validates them.
+        ``decode_starts`` rebuilds the fixed DDIM starts. Clears the action queue and planner context."""
         if unknown := sorted(set(overrides) - ACTING_FIELDS):
             raise ValueError(f"set_acting: {unknown} are not acting-time fields (allowed: {sorted(ACTING_FIELDS)})")
         checked = replace(self.config, **overrides)  # GralpConfig.__post_init__ checks and resolves the new values
