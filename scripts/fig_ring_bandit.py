@@ -45,7 +45,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import inprocess  # noqa: E402
-from sweep import git_commit  # noqa: E402
+from sweep import git_commit, parse_acting  # noqa: E402
 
 ANGLES = np.deg2rad([0, 60, 120, 180, 240, 300])
 HEIGHTS = np.array([0.3, 0.5, 1.0, 0.4, 0.2, 0.8])
@@ -216,18 +216,23 @@ def report(rows: list[dict]) -> None:
     print(f"\nring bandit, {n} training seeds: share landing in the best in-support mode (reward 1.0), mean true "
           f"reward, median distance to the nearest data action")
     print("policy | best mode | reward | support distance")
-    entries = [("GRALP (CQL)", "cql", "cem"), ("GRALP without CQL", "no_cql", "cem"),
-               ("planner mean, no CEM (CQL)", "cql", "planner_mean"),
-               ("planner mean, no CEM (no CQL)", "no_cql", "planner_mean"), ("behaviour cloning (MLP)", "bc", None)]
-    entries = [e for e in entries if all(e[1] in r for r in rows)]
-    entries += [(f"GRALP {k}", k, "cem") for k in EXTRA if all(k in r for r in rows)]
-    acting = sorted({a for r in rows for k in (*VARIANTS, *EXTRA) if k in r for a in r[k].get("acting", {})})
-    trained = {"cql": "GRALP (CQL)", "no_cql": "GRALP without CQL", **{k: f"GRALP {k}" for k in EXTRA}}
-    entries += [(f"{trained[k]}, acting {a}", k, ("acting", a)) for k in trained for a in acting
-                if all(a in r.get(k, {}).get("acting", {}) for r in rows)]
-    for label, key, mode in entries:
-        picks = [r[key] if mode is None else r[key][mode[0]][mode[1]] if isinstance(mode, tuple) else r[key][mode]
-                 for r in rows]
+    labels = {"cql": "GRALP (CQL)", "no_cql": "GRALP without CQL", **{k: f"GRALP {k}" for k in EXTRA}}
+    acting = sorted({a for r in rows for k in labels if k in r for a in r[k].get("acting", {})})
+    entries = [(labels["cql"], ("cql", "cem")), (labels["no_cql"], ("no_cql", "cem")),
+               ("planner mean, no CEM (CQL)", ("cql", "planner_mean")),
+               ("planner mean, no CEM (no CQL)", ("no_cql", "planner_mean")), ("behaviour cloning (MLP)", ("bc",))]
+    entries += [(labels[k], (k, "cem")) for k in EXTRA]
+    entries += [(f"{labels[k]}, acting {a}", (k, "acting", a)) for k in labels for a in acting]
+
+    def pick(row: dict, path: tuple[str, ...]) -> dict | None:
+        for key in path:
+            row = row.get(key) if row is not None else None
+        return row
+
+    for label, path in entries:
+        picks = [pick(r, path) for r in rows]
+        if any(p is None for p in picks):  # not recorded for every seed (another --variants, --extra, --acting)
+            continue
         best = sum(p["best_mode"] for p in picks)
         print(f"{label} | {best}/{n} ({100 * best / n:.0f}%) | {np.mean([p['reward'] for p in picks]):.2f} | "
               f"{np.median([p['support_distance'] for p in picks]):.3f}")
@@ -331,20 +336,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.figure and set(args.variants) != set(VARIANTS):
         parser.error(f"--figure draws every variant of {sorted(VARIANTS)}: train them all (drop --variants)")
-    acting = {}
-    for spec in args.acting:
-        name, _, settings = spec.partition("=")
-        try:
-            acting[name] = json.loads(settings)
-        except json.JSONDecodeError as err:
-            parser.error(f"--acting {spec!r}: expected NAME=JSON (a JSON object of GralpConfig fields): {err}")
-        if not name or not isinstance(acting[name], dict):
-            parser.error(f"--acting {spec!r}: expected NAME=JSON (a JSON object of GralpConfig fields)")
-    args.acting = acting
-    from lerobot_gralp.configuration_gralp import ACTING_FIELDS
-
-    if unknown := sorted({k for settings in args.acting.values() for k in settings} - ACTING_FIELDS):
-        parser.error(f"--acting sets {unknown}, not acting-time fields; use one of {sorted(ACTING_FIELDS)}")
+    args.acting = dict(parse_acting(parser, args.acting))
 
     args.results.mkdir(parents=True, exist_ok=True)
     for done in args.results.glob("seed*.json"):  # a folder holds one setting: refuse to mix them

@@ -396,12 +396,32 @@ def recorded_rows(path: Path | None, name: str, seed: int) -> list[dict] | None:
     return json.loads(path.read_text())["rows"]
 
 
+def parse_acting(parser: argparse.ArgumentParser, specs: list[str]) -> list[tuple[str, dict]]:
+    """``--acting NAME=JSON`` values as (name, GralpConfig acting-time overrides); a malformed value or a field that
+    is not an acting-time one is a usage error."""
+    from lerobot_gralp.configuration_gralp import ACTING_FIELDS
+
+    acting = []
+    for spec in specs:
+        name, _, settings = spec.partition("=")
+        try:
+            overrides = json.loads(settings)
+        except json.JSONDecodeError as err:
+            parser.error(f"--acting {spec!r}: expected NAME=JSON (a JSON object of GralpConfig fields): {err}")
+        if not name or not isinstance(overrides, dict):
+            parser.error(f"--acting {spec!r}: expected NAME=JSON (a JSON object of GralpConfig fields)")
+        if unknown := sorted(set(overrides) - ACTING_FIELDS):
+            parser.error(f"--acting {name} sets {unknown}, not acting-time fields; use one of "
+                         f"{sorted(ACTING_FIELDS)} (train-time fields go in --variant)")
+        acting.append((name, overrides))
+    return acting
+
+
 def main() -> None:
     from lerobot.datasets import LeRobotDatasetMetadata
 
     import lerobot_policy_gralp  # noqa: F401  (registers --policy.type=gralp)
     from lerobot_gralp import protocol
-    from lerobot_gralp.configuration_gralp import ACTING_FIELDS
     from lerobot_gralp.data.writer import TargetExistsError
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -467,12 +487,7 @@ def main() -> None:
     if not split[1]:
         print(f"--eval-split {args.eval_split} holds no episode out: no health report (it is of held-out episodes)")
     print(f"{args.repo_id}: training on {len(split[0])} episodes, {len(split[1])} held out {split[1]}", flush=True)
-    acting = [v.split("=", 1) for v in args.acting]
-    args.acting = ([] if args.acting_only else [["", {}]]) + [[name, json.loads(spec)] for name, spec in acting]
-    for name, overrides in args.acting:
-        if unknown := sorted(set(overrides) - ACTING_FIELDS):
-            parser.error(f"--acting {name} sets {unknown}, not acting-time fields; use one of "
-                         f"{sorted(ACTING_FIELDS)} (train-time fields go in --variant)")
+    args.acting = ([] if args.acting_only else [["", {}]]) + [list(a) for a in parse_acting(parser, args.acting)]
     results = Path(args.results) if args.results else None
     if results:
         results.mkdir(parents=True, exist_ok=True)
