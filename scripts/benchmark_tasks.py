@@ -169,8 +169,10 @@ METHODS: dict[str, Method] = {
     "gralp_no_cql": replace(GRALP, flags=(*GRALP.flags, "--policy.use_cql=false")),
     "gralp_critic_ignore": replace(GRALP, flags=(*GRALP.flags, "--policy.use_cem=false")),
     "gralp_h1": replace(GRALP, flags=(*GRALP.flags, "--policy.horizon=1")),
-    # V's expectile at 0.9, as configs/policy/gralp_pointmaze.yaml (stitching data; docs/method.md "Expectile")
-    "gralp_e09": replace(GRALP, flags=(*GRALP.flags, "--policy.expectile=0.9")),
+    # the stitching preset configs/policy/gralp_pointmaze.yaml (the quickstart's with V's expectile at 0.9;
+    # docs/method.md "Expectile"), as a user runs it: --config_path, the steps of each stage from its budget
+    "gralp_pointmaze": replace(GRALP, flags=("--config_path=configs/policy/gralp_pointmaze.yaml",
+                                             *GRALP.flags[1:]), steps={"PointMazeMedium": 4000}),
     "gralp_s1long_n8": GRALP_S1LONG_N8,
     "act": ACT,
     # ACT with twice the steps on PickPlaceCan, where it chose its last checkpoint (still improving): the same run

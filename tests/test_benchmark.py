@@ -560,3 +560,22 @@ def test_act_long_waits_for_an_act_run_that_holds_its_folder(tmp_path, monkeypat
     with bench.work_lock(work / "can-clean-floor" / "act" / "seed0"):
         with pytest.raises(bench.WorkInUse):
             _run_act_long(tmp_path, monkeypatch, results, work)
+
+
+def test_gralp_pointmaze_runs_the_stitching_preset_with_its_stage_budgets():
+    """``--method gralp_pointmaze`` is the shipped preset as a user runs it: its yaml (V's expectile 0.9 on the
+    quickstart's sizes), each stage's steps from the budget, PointMaze only."""
+    import draccus
+    import yaml
+
+    from lerobot_gralp.configuration_gralp import GralpConfig
+
+    method = bench.METHODS["gralp_pointmaze"]
+    flags = method.train_flags(method.steps["PointMazeMedium"])
+    assert flags[0] == "--config_path=configs/policy/gralp_pointmaze.yaml" and set(method.steps) == {"PointMazeMedium"}
+    preset = yaml.safe_load((bench.REPO / "configs/policy/gralp_pointmaze.yaml").read_text())["policy"]
+    preset.pop("type")
+    args = [f"--{k}={v}" for k, v in preset.items()] + [f.replace("--policy.", "--") for f in flags[1:]]
+    config = draccus.parse(GralpConfig, args=args)
+    assert (config.expectile, config.horizon, config.planner_context) == (0.9, 8, 2)
+    assert (config.stage1_steps, config.stage2_steps) == (2000, 2000)
