@@ -34,6 +34,7 @@ CEM_FIRST_ROUND_USES_THE_STD_FLOOR = f"{METHOD}::test_cem_first_round_uses_the_s
 CEM_SCORES = f"{METHOD}::test_cem_scores_each_candidate_by_q_min_of_its_state"
 CEM_RETURNS_ITS_BEST_CANDIDATE = f"{METHOD}::test_cem_returns_its_best_candidate"
 CONSERVATIVE_GAP_VALUES_AND_GRADIENTS = f"{METHOD}::test_conservative_gap_values_and_gradients"
+SOFT_MAXIMUM_FIXED_POINT = f"{METHOD}::test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state"
 DECODE_IS_DDIM_OF_THE_DENOISER_GIVEN_S_AND_Z = f"{METHOD}::test_decode_is_ddim_of_the_denoiser_given_s_and_z"
 EXPECTILE_LOSS_WEIGHTS_THE_TWO_SIDES = f"{METHOD}::test_expectile_loss_weights_the_two_sides"
 H_STEP_TARGET_AT_EPISODE_ENDS = f"{POLICY}::test_h_step_target_at_episode_ends"
@@ -105,6 +106,9 @@ MUTATIONS = [
              "return temperature * torch.logsumexp(both / temperature, dim=-1) - data",
              "return torch.zeros_like(data)",
              (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
+    Mutation("soft_maximum_data_term_detached", "lerobot_gralp/critics.py",
+             'data = q_data if estimator == "logsumexp" else q_data.detach()', "data = q_data.detach()",
+             (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, SOFT_MAXIMUM_FIXED_POINT)),
     Mutation("cql_gap_dropped_in_wiring", "lerobot_gralp/modeling_gralp.py",
              "l_q1, td1, gap1 = cql_q_loss(q1, y, gap_1, c.cql_alpha, td_weight)",
              "l_q1, td1, gap1 = cql_q_loss(q1, y, None, c.cql_alpha, td_weight)",

@@ -13,6 +13,9 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_stage2_loss_is_the_papers_equations``
 - ``soft_maximum_gap_zero``, the default estimator's (the soft maximum's) gap set to 0:
   ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations``
+- ``soft_maximum_data_term_detached``, the soft maximum's gap gives Q(s, z_D) no gradient (as
+  ``logsumexp_detached``): ``test_conservative_gap_values_and_gradients``,
+  ``test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state``
 - ``cql_gap_dropped_in_wiring``, the stage-2 loss drops the CQL gap: ``test_stage2_loss_is_the_papers_equations``
 - ``hinge_pushes_the_data_latent``, the hinge estimator lets its gradient reach Q(s, z_D):
   ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations``
@@ -220,6 +223,39 @@ def test_cql_q_loss_is_alpha_gap_plus_half_squared_td():
     assert loss.item() == pytest.approx(2.0 * 1.25 + 1.25)
     loss, _, gap_mean = cql_q_loss(q, y, None, alpha=2.0, weight=weight)
     assert loss.item() == pytest.approx(1.25) and gap_mean.item() == 0.0
+
+
+def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
+    """The fixed point docs/method.md states ("Known limit: several modes of different value at one state").
+
+    One state whose data show modes k with shares p_k and returns r_k (one step: y = r_k), the proposals covering
+    every mode (the prior's samples do), a table Q_k. The expected loss sum_k p_k [alpha gap_k + (Q_k - r_k)^2 / 2]
+    is convex; as T -> 0 the gap is max_j Q_j - Q_k, so every mode below the maximum settles at r_k + alpha and
+    the maximum at r_best - alpha (1 - p_best) / p_best. Where that falls below the next mode, the modes S at the
+    top tie at c = mean_S(r) + alpha (1 - 1 / sum_S p): with six equal shares, r = 0.2 .. 1.0 in steps of 0.16
+    and alpha 0.3, S is the top five (mean 0.68) and c = 0.68 + 0.3 (1 - 6/5) = 0.62, the lowest mode 0.2 + 0.3.
+    Two modes p = (1/2, 1/2), r = (1, 0), alpha 0.1 keep their order: 1 - 0.1 = 0.9 and 0 + 0.1.
+    """
+    def fixed_point(r, p, alpha, t):
+        r, p = torch.tensor(r, dtype=torch.float64), torch.tensor(p, dtype=torch.float64)
+        q = r.clone().requires_grad_(True)
+        opt = torch.optim.LBFGS([q], max_iter=500, tolerance_grad=1e-12, tolerance_change=1e-14,
+                                line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            gap = conservative_gap(q, q.expand(len(r), -1), "logsumexp", t)  # sample k: z_D = mode k
+            loss = cql_q_loss(q, r, gap, alpha, weight=p)[0]
+            loss.backward()
+            return loss
+
+        for _ in range(20):
+            opt.step(closure)
+        return q.detach().tolist()
+
+    rewards = [0.2, 0.36, 0.52, 0.68, 0.84, 1.0]
+    assert fixed_point(rewards, [1 / 6] * 6, 0.3, 0.001) == pytest.approx([0.5] + [0.62] * 5, abs=2e-3)
+    assert fixed_point([1.0, 0.0], [0.5, 0.5], 0.1, 0.001) == pytest.approx([0.9, 0.1], abs=1e-3)
 
 
 def test_expectile_loss_weights_the_two_sides():
