@@ -7,6 +7,7 @@
     python scripts/results_table.py results/test_lift_clean --variants std_floor_0.01         # some variants only
     python scripts/results_table.py results/critic_lift_clean results/critic2_lift_scripted --settings  # + "run"
     python scripts/results_table.py --summary docs/results_summary.json   # the README's one table: data x method
+    python scripts/results_table.py --summary docs/results_summary.json --train-minutes   # its training times
 
 Per variant (the default), each column is the mean +- std over the variant's training seeds followed by the
 per-seed values in brackets; success is in percent of the evaluated episodes, with their split (validation or
@@ -95,6 +96,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--write", metavar="DOC", help="regenerate every marked table of DOC in place")
     p.add_argument("--summary", metavar="SPEC",
                    help="one row per dataset and one column per method, as the JSON file SPEC picks the runs")
+    p.add_argument("--train-minutes", action="store_true",
+                   help="with --summary: per method, the range of training minutes of the runs it shows")
     return p
 
 
@@ -134,6 +137,35 @@ def seeds_cell(key: str, group: list[dict]) -> str:
     return f"{fmt(key, float(np.mean(vals)))} +- {fmt(key, float(np.std(vals)))} ({per_seed})"
 
 
+def summary_cells(spec: dict, spec_path: str):
+    """Each (row, column, its test runs or None) of a summary spec (:func:`summary` has the spec's format), the
+    runs checked as the summary shows them: one per training seed, each with the spec's test episodes."""
+    for row in spec["rows"]:
+        where = f"{spec_path}: row {row['data']!r}"
+        unknown = set(row["cells"]) - set(spec["columns"])
+        if unknown:
+            raise SystemExit(f"{where} names columns {sorted(unknown)} not in {spec['columns']}")
+        for column in spec["columns"]:
+            cell = row["cells"].get(column)
+            if cell is None:
+                yield row, column, None
+                continue
+            group = [r for r in load_rows([cell["runs"]])
+                     if r["variant"] == cell["variant"] and r.get("eval_split") == "test"]
+            if not group:
+                raise SystemExit(f"{where}, column {column!r}: no test runs of variant {cell['variant']!r} in "
+                                 f"{cell['runs']}")
+            counts = sorted({len(r.get("successes", [])) for r in group})
+            if "episodes" in spec and counts != [spec["episodes"]]:
+                raise SystemExit(f"{where}, column {column!r}: the runs of {cell['runs']} evaluated {counts} test "
+                                 f"episodes, the summary says {spec['episodes']}")
+            seeds = [r["seed"] for r in group]
+            if len(set(seeds)) != len(seeds):
+                raise SystemExit(f"{where}, column {column!r}: {cell['runs']} holds several test runs of variant "
+                                 f"{cell['variant']!r} for one seed (seeds {sorted(seeds)}): which one to show?")
+            yield row, column, group
+
+
 def summary(spec_path: str) -> list[str]:
     """The one-table summary a spec file describes: one row per dataset, one column per method, test runs only.
 
@@ -151,35 +183,41 @@ def summary(spec_path: str) -> list[str]:
     goals = any("goal" in row for row in spec["rows"])
     head = ["data", *([setting] if setting else []), *columns, *(["goal"] if goals else [])]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for row in spec["rows"]:
-        where = f"{spec_path}: row {row['data']!r}"
-        unknown = set(row["cells"]) - set(columns)
-        if unknown:
-            raise SystemExit(f"{where} names columns {sorted(unknown)} not in {columns}")
-        cells = [row["data"], *([row.get("setting", "")] if setting else [])]
-        for column in columns:
-            cell = row["cells"].get(column)
-            if cell is None:
-                cells.append("not run")
-                continue
-            group = [r for r in load_rows([cell["runs"]])
-                     if r["variant"] == cell["variant"] and r.get("eval_split") == "test"]
-            if not group:
-                raise SystemExit(f"{where}, column {column!r}: no test runs of variant {cell['variant']!r} in "
-                                 f"{cell['runs']}")
-            counts = sorted({len(r.get("successes", [])) for r in group})
-            if "episodes" in spec and counts != [spec["episodes"]]:
-                raise SystemExit(f"{where}, column {column!r}: the runs of {cell['runs']} evaluated {counts} test "
-                                 f"episodes, the summary says {spec['episodes']}")
-            seeds = [r["seed"] for r in group]
-            if len(set(seeds)) != len(seeds):
-                raise SystemExit(f"{where}, column {column!r}: {cell['runs']} holds several test runs of variant "
-                                 f"{cell['variant']!r} for one seed (seeds {sorted(seeds)}): which one to show?")
+    cells: list[str] = []
+    for row, column, group in summary_cells(spec, spec_path):
+        if column == columns[0]:
+            cells = [row["data"], *([row.get("setting", "")] if setting else [])]
+        if group is None:
+            cells.append("not run")
+        else:
             # the protocol's headline needs three seeds: a cell with fewer says how many it has
-            few = f" ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})" if len(seeds) < MIN_SEEDS else ""
-            cells.append(seeds_cell(key, group) + few + cell.get("mark", ""))
-        lines.append("| " + " | ".join(cells + ([row.get("goal", "")] if goals else [])) + " |")
+            seeds = len(group)
+            few = f" ({seeds} seed{'s' if seeds > 1 else ''})" if seeds < MIN_SEEDS else ""
+            cells.append(seeds_cell(key, group) + few + row["cells"][column].get("mark", ""))
+        if column == columns[-1]:
+            lines.append("| " + " | ".join(cells + ([row.get("goal", "")] if goals else [])) + " |")
     return lines
+
+
+def summary_train_minutes(spec_path: str) -> list[str]:
+    """Per column of the summary, the range of its runs' training wall-clock in minutes (``train_s``, or the two
+    stages' ``train_s_stage1 + train_s_stage2`` of in-process runs), over every run its cells show."""
+    spec = json.loads(Path(spec_path).read_text())
+    minutes: dict[str, list[float]] = {column: [] for column in spec["columns"]}
+    untimed: dict[str, int] = dict.fromkeys(spec["columns"], 0)
+    for _, column, group in summary_cells(spec, spec_path):
+        for r in group or []:
+            seconds = r.get("train_s")
+            if not isinstance(seconds, float):
+                seconds = r.get("train_s_stage1", float("nan")) + r.get("train_s_stage2", float("nan"))
+            if seconds == seconds:
+                minutes[column].append(seconds / 60)
+            else:  # evaluated a model it loaded (sweep.py --load): its training time is in another record
+                untimed[column] += 1
+    return [f"{column}: {min(m):.0f}-{max(m):.0f} minutes of training per run ({len(m)} run{'s' * (len(m) != 1)}"
+            + (f"; {untimed[column]} more evaluated loaded models, their training recorded elsewhere)"
+               if untimed[column] else ")")
+            for column, m in minutes.items() if m]
 
 
 def regenerate(doc: Path) -> tuple[list[str], list[str]]:
@@ -216,7 +254,7 @@ def main() -> None:
         print(f"{doc}: {markers} tables agree with results/")
         return
     if args.summary:
-        print("\n".join(summary(args.summary)))
+        print("\n".join(summary_train_minutes(args.summary) if args.train_minutes else summary(args.summary)))
         return
     if not args.folders:
         parser().error("give result folders, --summary SPEC, --check DOC or --write DOC")

@@ -80,6 +80,29 @@ def test_summary_is_one_row_per_dataset_with_the_named_runs(tmp_path):
         "| Can |  | not run | 25% (1 seed) | 75% +- 25% (100%, 50%) (2 seeds) |  |"]
 
 
+def test_summary_train_minutes_spans_the_runs_each_column_shows(tmp_path):
+    def runs(folder: Path, variant: str, times: list[dict]) -> None:
+        folder.mkdir()
+        rows = [{"variant": variant, "seed": seed, "eval_split": "test", "successes": [1], "success": 1.0, **t}
+                for seed, t in enumerate(times)]
+        (folder / "r.json").write_text(json.dumps({"repo_id": "local/x", "rows": rows}))
+
+    # GRALP: one lerobot-train run (train_s), one in-process (its stages add up), one that loaded its model
+    runs(tmp_path / "g", "gralp", [{"train_s": 600.0}, {"train_s_stage1": 1200.0, "train_s_stage2": 1800.0},
+                                   {"train_s_stage1": float("nan"), "train_s_stage2": float("nan")}])
+    runs(tmp_path / "a", "act", [{"train_s": 1230.0}])
+    runs(tmp_path / "o", "other", [{"train_s": 99999.0}])  # not in the summary: not counted
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps({"columns": ["GRALP", "ACT"], "rows": [
+        {"data": "Lift", "cells": {"GRALP": {"runs": str(tmp_path / "g"), "variant": "gralp"},
+                                   "ACT": {"runs": str(tmp_path / "a"), "variant": "act"}}}]}))
+    out = subprocess.run([sys.executable, str(SCRIPT), "--summary", str(spec), "--train-minutes"],
+                         capture_output=True, text=True, cwd=REPO, check=True).stdout
+    assert out.splitlines() == [
+        "GRALP: 10-50 minutes of training per run (2 runs; 1 more evaluated loaded models, their training recorded "
+        "elsewhere)", "ACT: 20-20 minutes of training per run (1 run)"]
+
+
 def test_summary_refuses_a_cell_it_cannot_regenerate(tmp_path):
     write_runs(tmp_path / "a", "gralp", {0: [1]})
     spec = tmp_path / "spec.json"
