@@ -2,9 +2,9 @@
 
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
-change again in a scratch copy of the repository and checks that its tests fail (64 of 64 caught on
-2026-12-18, and the six mixture-planner ones with ``acting_ignores_cems_latent`` on 2026-12-22; some catch
-errors in the data, env and camera code, in the test files named beside them).
+change again in a scratch copy of the repository and checks that its tests fail (75 of 75 caught on
+2026-12-24, in 36 minutes beside two training runs; some catch errors in the data, env and camera code, in the
+test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
