@@ -208,16 +208,22 @@ def summary_train_minutes(spec_path: str) -> list[str]:
     for _, column, group in summary_cells(spec, spec_path):
         for r in group or []:
             seconds = r.get("train_s")
-            if not isinstance(seconds, float):
+            if not isinstance(seconds, (int, float)):
                 seconds = r.get("train_s_stage1", float("nan")) + r.get("train_s_stage2", float("nan"))
             if seconds == seconds:
                 minutes[column].append(seconds / 60)
             else:  # evaluated a model it loaded (sweep.py --load): its training time is in another record
                 untimed[column] += 1
-    return [f"{column}: {min(m):.0f}-{max(m):.0f} minutes of training per run ({len(m)} run{'s' * (len(m) != 1)}"
-            + (f"; {untimed[column]} more evaluated loaded models, their training recorded elsewhere)"
-               if untimed[column] else ")")
-            for column, m in minutes.items() if m]
+    lines = []
+    for column, m in minutes.items():
+        n = untimed[column]
+        loaded = f"{n} run{'s' * (n != 1)} evaluated loaded models, their training recorded elsewhere"
+        if m:
+            lines.append(f"{column}: {min(m):.0f}-{max(m):.0f} minutes of training per run ({len(m)} "
+                         f"run{'s' * (len(m) != 1)}" + (f"; {loaded})" if n else ")"))
+        elif n:
+            lines.append(f"{column}: no training time ({loaded})")
+    return lines
 
 
 def regenerate(doc: Path) -> tuple[list[str], list[str]]:
@@ -253,6 +259,8 @@ def main() -> None:
             sys.exit(f"{doc}: tables disagree with results/ (regenerate: scripts/results_table.py --write {doc})")
         print(f"{doc}: {markers} tables agree with results/")
         return
+    if args.train_minutes and not args.summary:
+        parser().error("--train-minutes needs --summary SPEC")
     if args.summary:
         print("\n".join(summary_train_minutes(args.summary) if args.train_minutes else summary(args.summary)))
         return

@@ -562,20 +562,30 @@ def test_act_long_waits_for_an_act_run_that_holds_its_folder(tmp_path, monkeypat
             _run_act_long(tmp_path, monkeypatch, results, work)
 
 
-def test_gralp_pointmaze_runs_the_stitching_preset_with_its_stage_budgets():
-    """``--method gralp_pointmaze`` is the shipped preset as a user runs it: its yaml (V's expectile 0.9 on the
-    quickstart's sizes), each stage's steps from the budget, PointMaze only."""
-    import draccus
-    import yaml
+def test_gralp_pointmaze_runs_the_stitching_preset_with_its_stage_budgets(tmp_path, monkeypatch):
+    """``--method gralp_pointmaze`` is the shipped preset as a user runs it: its lerobot-train command, parsed by
+    LeRobot's own parser, gives the yaml's policy (V's expectile 0.9 on the quickstart's sizes, the defaults
+    elsewhere) with each stage's steps from the budget and the benchmark's seed, workers and checkpoints over the
+    yaml's. A budget of 3000 (not the yaml's 2000 + 2000) shows that the flags win."""
+    from lerobot.configs import parser
+    from lerobot.configs.train import TrainPipelineConfig
 
-    from lerobot_gralp.configuration_gralp import GralpConfig
+    import lerobot_gralp  # noqa: F401  (registers the policy type the yaml names)
 
     method = bench.METHODS["gralp_pointmaze"]
-    flags = method.train_flags(method.steps["PointMazeMedium"])
-    assert flags[0] == "--config_path=configs/policy/gralp_pointmaze.yaml" and set(method.steps) == {"PointMazeMedium"}
-    preset = yaml.safe_load((bench.REPO / "configs/policy/gralp_pointmaze.yaml").read_text())["policy"]
-    preset.pop("type")
-    args = [f"--{k}={v}" for k, v in preset.items()] + [f.replace("--policy.", "--") for f in flags[1:]]
-    config = draccus.parse(GralpConfig, args=args)
-    assert (config.expectile, config.horizon, config.planner_context) == (0.9, 8, 2)
-    assert (config.stage1_steps, config.stage2_steps) == (2000, 2000)
+    assert set(method.steps) == {"PointMazeMedium"} and method.steps["PointMazeMedium"] == 4000
+
+    @parser.wrap()
+    def parse(cfg: TrainPipelineConfig) -> TrainPipelineConfig:
+        return cfg
+
+    monkeypatch.chdir(bench.REPO)  # the yaml's path is relative to the repository, as lerobot-train runs it
+    cmd = bench.train_command("maze-medium", method, 7, 3000, tmp_path / "maze-medium", tmp_path / "work")
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", *cmd[1:]])
+    cfg = parse()
+    policy = cfg.policy
+    assert type(policy).__name__ == "GralpConfig"
+    assert (policy.expectile, policy.horizon, policy.planner_context) == (0.9, 8, 2)
+    assert (policy.stage1_steps, policy.stage2_steps, cfg.steps) == (1500, 1500, 3000)
+    assert (cfg.seed, cfg.num_workers, cfg.save_freq, cfg.batch_size) == (7, 1, 3000 // 8, 64)
+    assert (policy.zforce_max_norm, policy.decode_starts, policy.n_action_steps) == (2.0, 32, 4)  # the defaults

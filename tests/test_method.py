@@ -232,8 +232,9 @@ def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
     every mode (the prior's samples do), a table Q_k. The expected loss sum_k p_k [alpha gap_k + (Q_k - r_k)^2 / 2]
     is convex; as T -> 0 the gap is max_j Q_j - Q_k, so every mode below the maximum settles at r_k + alpha and
     the maximum at r_best - alpha (1 - p_best) / p_best. Where that falls below the next mode, the modes S at the
-    top tie at c = mean_S(r) + alpha (1 - 1 / sum_S p): with six equal shares, r = 0.2 .. 1.0 in steps of 0.16
-    and alpha 0.3, S is the top five (mean 0.68) and c = 0.68 + 0.3 (1 - 6/5) = 0.62, the lowest mode 0.2 + 0.3.
+    top (those with r_k + alpha >= c) tie at c = sum_S p_k r_k / sum_S p + alpha (1 - 1 / sum_S p): with six equal
+    shares, r = 0.2 .. 1.0 in steps of 0.16 and alpha 0.3, S is the top five (mean 0.68) and c = 0.68 + 0.3 (1 - 6/5)
+    = 0.62, the lowest mode 0.2 + 0.3 = 0.5 < 0.62.
     Two modes p = (1/2, 1/2), r = (1, 0), alpha 0.1 keep their order: 1 - 0.1 = 0.9 and 0 + 0.1.
     """
     def fixed_point(r, p, alpha, t):
@@ -254,8 +255,11 @@ def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
         return q.detach().tolist()
 
     rewards = [0.2, 0.36, 0.52, 0.68, 0.84, 1.0]
-    assert fixed_point(rewards, [1 / 6] * 6, 0.3, 0.001) == pytest.approx([0.5] + [0.62] * 5, abs=2e-3)
-    assert fixed_point([1.0, 0.0], [0.5, 0.5], 0.1, 0.001) == pytest.approx([0.9, 0.1], abs=1e-3)
+    assert fixed_point(rewards, [1 / 6] * 6, 0.3, 1e-4) == pytest.approx([0.5] + [0.62] * 5, abs=1e-3)
+    # unequal shares: S = the top three, c = (0.2 * 0.5 + 0.3 * 0.6 + 0.4 * 0.7) / 0.9 + 0.3 (1 - 1 / 0.9) = 0.5889
+    assert fixed_point([0.0, 0.5, 0.6, 0.7], [0.1, 0.2, 0.3, 0.4], 0.3, 1e-4) == pytest.approx(
+        [0.3] + [0.5889] * 3, abs=1e-3)
+    assert fixed_point([1.0, 0.0], [0.5, 0.5], 0.1, 1e-4) == pytest.approx([0.9, 0.1], abs=1e-3)
 
 
 def test_expectile_loss_weights_the_two_sides():

@@ -90,7 +90,7 @@ def test_summary_train_minutes_spans_the_runs_each_column_shows(tmp_path):
     # GRALP: one lerobot-train run (train_s), one in-process (its stages add up), one that loaded its model
     runs(tmp_path / "g", "gralp", [{"train_s": 600.0}, {"train_s_stage1": 1200.0, "train_s_stage2": 1800.0},
                                    {"train_s_stage1": float("nan"), "train_s_stage2": float("nan")}])
-    runs(tmp_path / "a", "act", [{"train_s": 1230.0}])
+    runs(tmp_path / "a", "act", [{"train_s": 1230}])  # a whole number of seconds is a time too
     runs(tmp_path / "o", "other", [{"train_s": 99999.0}])  # not in the summary: not counted
     spec = tmp_path / "spec.json"
     spec.write_text(json.dumps({"columns": ["GRALP", "ACT"], "rows": [
@@ -99,8 +99,10 @@ def test_summary_train_minutes_spans_the_runs_each_column_shows(tmp_path):
     out = subprocess.run([sys.executable, str(SCRIPT), "--summary", str(spec), "--train-minutes"],
                          capture_output=True, text=True, cwd=REPO, check=True).stdout
     assert out.splitlines() == [
-        "GRALP: 10-50 minutes of training per run (2 runs; 1 more evaluated loaded models, their training recorded "
+        "GRALP: 10-50 minutes of training per run (2 runs; 1 run evaluated loaded models, their training recorded "
         "elsewhere)", "ACT: 20-20 minutes of training per run (1 run)"]
+    refused = subprocess.run([sys.executable, str(SCRIPT), "--train-minutes"], capture_output=True, text=True, cwd=REPO)
+    assert refused.returncode == 2 and "--train-minutes needs --summary SPEC" in refused.stderr
 
 
 def test_summary_refuses_a_cell_it_cannot_regenerate(tmp_path):
