@@ -137,18 +137,20 @@ def seeds_cell(key: str, group: list[dict]) -> str:
     return f"{fmt(key, float(np.mean(vals)))} +- {fmt(key, float(np.std(vals)))} ({per_seed})"
 
 
-def summary_cells(spec: dict, spec_path: str):
-    """Each (row, column, its test runs or None) of a summary spec (:func:`summary` has the spec's format), the
-    runs checked as the summary shows them: one per training seed, each with the spec's test episodes."""
+def summary_rows(spec: dict, spec_path: str):
+    """Each row of a summary spec (:func:`summary` has the spec's format) with its cells' test runs, a dict
+    column -> runs (None for a column the row leaves out), the runs checked as the summary shows them: one per
+    training seed, each with the spec's test episodes."""
     for row in spec["rows"]:
         where = f"{spec_path}: row {row['data']!r}"
         unknown = set(row["cells"]) - set(spec["columns"])
         if unknown:
             raise SystemExit(f"{where} names columns {sorted(unknown)} not in {spec['columns']}")
+        groups: dict[str, list[dict] | None] = {}
         for column in spec["columns"]:
             cell = row["cells"].get(column)
             if cell is None:
-                yield row, column, None
+                groups[column] = None
                 continue
             group = [r for r in load_rows([cell["runs"]])
                      if r["variant"] == cell["variant"] and r.get("eval_split") == "test"]
@@ -163,7 +165,8 @@ def summary_cells(spec: dict, spec_path: str):
             if len(set(seeds)) != len(seeds):
                 raise SystemExit(f"{where}, column {column!r}: {cell['runs']} holds several test runs of variant "
                                  f"{cell['variant']!r} for one seed (seeds {sorted(seeds)}): which one to show?")
-            yield row, column, group
+            groups[column] = group
+        yield row, groups
 
 
 def summary(spec_path: str) -> list[str]:
@@ -183,19 +186,17 @@ def summary(spec_path: str) -> list[str]:
     goals = any("goal" in row for row in spec["rows"])
     head = ["data", *([setting] if setting else []), *columns, *(["goal"] if goals else [])]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    cells: list[str] = []
-    for row, column, group in summary_cells(spec, spec_path):
-        if column == columns[0]:
-            cells = [row["data"], *([row.get("setting", "")] if setting else [])]
-        if group is None:
-            cells.append("not run")
-        else:
+    for row, groups in summary_rows(spec, spec_path):
+        cells = [row["data"], *([row.get("setting", "")] if setting else [])]
+        for column, group in groups.items():
+            if group is None:
+                cells.append("not run")
+                continue
             # the protocol's headline needs three seeds: a cell with fewer says how many it has
             seeds = len(group)
             few = f" ({seeds} seed{'s' if seeds > 1 else ''})" if seeds < MIN_SEEDS else ""
             cells.append(seeds_cell(key, group) + few + row["cells"][column].get("mark", ""))
-        if column == columns[-1]:
-            lines.append("| " + " | ".join(cells + ([row.get("goal", "")] if goals else [])) + " |")
+        lines.append("| " + " | ".join(cells + ([row.get("goal", "")] if goals else [])) + " |")
     return lines
 
 
@@ -205,15 +206,16 @@ def summary_train_minutes(spec_path: str) -> list[str]:
     spec = json.loads(Path(spec_path).read_text())
     minutes: dict[str, list[float]] = {column: [] for column in spec["columns"]}
     untimed: dict[str, int] = dict.fromkeys(spec["columns"], 0)
-    for _, column, group in summary_cells(spec, spec_path):
-        for r in group or []:
-            seconds = r.get("train_s")
-            if not isinstance(seconds, (int, float)):
-                seconds = r.get("train_s_stage1", float("nan")) + r.get("train_s_stage2", float("nan"))
-            if seconds == seconds:
-                minutes[column].append(seconds / 60)
-            else:  # evaluated a model it loaded (sweep.py --load): its training time is in another record
-                untimed[column] += 1
+    runs = [(column, r) for _, groups in summary_rows(spec, spec_path) for column, group in groups.items()
+            for r in group or []]
+    for column, r in runs:
+        seconds = r.get("train_s")
+        if not isinstance(seconds, (int, float)):
+            seconds = r.get("train_s_stage1", float("nan")) + r.get("train_s_stage2", float("nan"))
+        if seconds == seconds:
+            minutes[column].append(seconds / 60)
+        else:  # evaluated a model it loaded (sweep.py --load): its training time is in another record
+            untimed[column] += 1
     lines = []
     for column, m in minutes.items():
         n = untimed[column]
