@@ -65,6 +65,11 @@ MIXTURE_PLANNER_BY_HAND = f"{METHOD}::test_mixture_planner_head_nll_and_kl_bound
 MIXTURE_CEM = f"{METHOD}::test_mixture_cem_searches_inside_each_component_and_skips_light_ones"
 MIXTURE_ACTING = f"{METHOD}::test_mixture_planner_acts_from_its_best_eligible_component"
 MIXTURE_ROWS = f"{METHOD}::test_mixture_cem_keeps_each_rows_components_and_states_apart"
+CQL_PROPOSALS = f"{METHOD}::test_cql_proposals_are_perturbed_data_then_prior_then_head_samples"
+DIFFUSION_LOSS = f"{METHOD}::test_diffusion_loss_is_the_noise_error_over_unpadded_steps"
+FORWARD_PROCESS = f"{METHOD}::test_forward_process_and_one_step_prediction_by_hand"
+ZFORCE_BY_HAND = f"{METHOD}::test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step"
+AWR_PLANNER_LOSS = f"{METHOD}::test_awr_planner_loss_is_weighted_nll_plus_kl"
 MAZE = "tests/test_pointmaze.py"
 DICT_OBSERVATION_RULE = f"{MAZE}::test_dict_observation_rule"
 GOAL_RADIUS = f"{MAZE}::test_goal_radius_is_half_a_cell_by_hand"
@@ -272,6 +277,37 @@ MUTATIONS = [
     Mutation("rtg_token_not_v_when_acting", "lerobot_gralp/modeling_gralp.py",
              'ctx["rtg"][:, -1] = self.critic.v(state)', 'ctx["rtg"][:, -1] = 0.0',
              (RTG_TOKEN,)),
+    Mutation("prior_proposals_are_the_head", "lerobot_gralp/critics.py",
+             "sample_n(prior, n), sample_n(proposal, n)", "sample_n(proposal, n), sample_n(proposal, n)",
+             (CQL_PROPOSALS,)),
+    Mutation("proposal_noise_ignored", "lerobot_gralp/critics.py",
+             "perturbed = z_data.unsqueeze(-2) + noise_std * torch.randn(",
+             "perturbed = z_data.unsqueeze(-2) + 0.0 * torch.randn(", (CQL_PROPOSALS,)),
+    Mutation("cql_proposals_from_the_head_in_wiring", "lerobot_gralp/modeling_gralp.py",
+             "mu = cql_proposals(z, behaviour, detached(proposal),",
+             "mu = cql_proposals(z, detached(proposal), detached(proposal),", (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
+    Mutation("expectile_unweighted", "lerobot_gralp/critics.py",
+             "return (weight * w * u.pow(2)).sum() / weight.sum().clamp(min=1.0)", "return (w * u.pow(2)).mean()",
+             (EXPECTILE_LOSS_WEIGHTS_THE_TWO_SIDES, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
+    Mutation("awr_kl_weight_ignored", "lerobot_gralp/planner.py",
+             "(weights * nll + kl_weight * kl)", "(weights * nll + kl)",
+             (AWR_PLANNER_LOSS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
+    Mutation("awr_padding_ignored", "lerobot_gralp/planner.py",
+             "    v = valid.to(z_data.dtype)\n", "    v = torch.ones_like(valid, dtype=z_data.dtype)\n",
+             (AWR_PLANNER_LOSS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
+    Mutation("proposal_matching_unmasked", "lerobot_gralp/planner.py",
+             "    v = valid.to(proposal.mean.dtype)\n", "    v = torch.ones_like(valid, dtype=proposal.mean.dtype)\n",
+             (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
+    Mutation("diffusion_loss_unmasked", "lerobot_gralp/cdae.py",
+             "    valid = (~action_is_pad).float()\n    return (err * valid)",
+             "    valid = torch.ones_like(action_is_pad).float()\n    return (err * valid)", (DIFFUSION_LOSS,)),
+    Mutation("diffusion_mask_dropped_in_wiring", "lerobot_gralp/modeling_gralp.py",
+             "z, keep), noise, action_is_pad)", "z, keep), noise, None)", (DIFFUSION_LOSS,)),
+    Mutation("predict_clean_roots_swapped", "lerobot_gralp/cdae.py",
+             "return (noisy - (1.0 - abar).sqrt() * eps) / abar.sqrt()",
+             "return (noisy - abar.sqrt() * eps) / (1.0 - abar).sqrt()", (FORWARD_PROCESS, ZFORCE_BY_HAND)),
+    Mutation("zforce_at_the_first_step", "lerobot_gralp/cdae.py",
+             "cdae.config.num_train_timesteps // 2,", "0,", (ZFORCE_BY_HAND,)),
     # the stitching test's data and env (tests/test_pointmaze.py)
     Mutation("goal_keys_swapped", "lerobot_gralp/data/layout.py",
              "rest = [k for k in GOAL_KEYS if k in keys]", "rest = [k for k in reversed(GOAL_KEYS) if k in keys]",

@@ -2,9 +2,10 @@
 
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
-change again in a scratch copy of the repository and checks that its tests fail (75 of 75 caught on
-2026-12-24, in 36 minutes beside two training runs; some catch errors in the data, env and camera code, in the
-test files named beside them).
+change again in a scratch copy of the repository and checks that its tests fail (75 of 75 caught on 2026-12-24,
+in 36 minutes beside two training runs; the 11 added after that run, ``prior_proposals_are_the_head`` to
+``zforce_at_the_first_step`` below, each caught when run alone with ``-k`` the same day; some catch errors in the
+data, env and camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
@@ -114,6 +115,27 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_rtg_token_is_the_target_in_training_and_v_when_acting``
 - ``rtg_token_not_v_when_acting``, ``use_rtg=true``: the acting RTG token is not V(s):
   ``test_rtg_token_is_the_target_in_training_and_v_when_acting``
+- ``prior_proposals_are_the_head``, mu(z)'s prior block drawn from the proposal head:
+  ``test_cql_proposals_are_perturbed_data_then_prior_then_head_samples``
+- ``proposal_noise_ignored``, mu(z)'s perturbations of z_D without their noise: the same test
+- ``cql_proposals_from_the_head_in_wiring``, the stage-2 loss passes the proposal head as the prior of mu(z):
+  ``test_stage2_loss_is_the_papers_equations``
+- ``expectile_unweighted``, the expectile loss ignores its padding weights:
+  ``test_expectile_loss_weights_the_two_sides``,
+  ``test_stage2_loss_is_the_papers_equations``
+- ``awr_kl_weight_ignored``, the planner's KL to the prior at weight 1 whatever ``planner_kl_weight`` says:
+  ``test_awr_planner_loss_is_weighted_nll_plus_kl``, ``test_stage2_loss_is_the_papers_equations``
+- ``awr_padding_ignored``, the AWR loss averaged over padded tokens too: the same tests
+- ``proposal_matching_unmasked``, the proposal head matched to the planner on padded tokens too:
+  ``test_stage2_loss_is_the_papers_equations``
+- ``diffusion_loss_unmasked``, Eq. 5 averaged over padded steps too:
+  ``test_diffusion_loss_is_the_noise_error_over_unpadded_steps``
+- ``diffusion_mask_dropped_in_wiring``, the stage-1 loss does not pass ``action_is_pad`` to Eq. 5: the same test
+- ``predict_clean_roots_swapped``, the one-step prediction with sqrt(abar) and sqrt(1 - abar) swapped:
+  ``test_forward_process_and_one_step_prediction_by_hand``,
+  ``test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step``
+- ``zforce_at_the_first_step``, Z-force's prediction taken at diffusion step 0 instead of K // 2:
+  ``test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step``
 - ``goal_keys_swapped``, the Dict rule puts ``desired_goal`` before ``achieved_goal``: ``test_dict_observation_rule``
 - ``goal_radius_045``, PointMaze's goal radius 0.45 (gymnasium-robotics') instead of maze2d's 0.5:
   ``test_goal_radius_is_half_a_cell_by_hand``
@@ -165,11 +187,12 @@ from test_policy import A, E, S, make_batch, obs, small_config, train_steps
 from torch import nn
 
 from lerobot_gralp import modeling_gralp
-from lerobot_gralp.cdae import kl_loss, zforce_loss
+from lerobot_gralp.cdae import diffusion_loss, kl_loss, zforce_loss
 from lerobot_gralp.cem import cem_refine, mixture_cem_refine
 from lerobot_gralp.critics import (
     LatentCritic,
     conservative_gap,
+    cql_proposals,
     cql_q_loss,
     expectile_value_loss,
     polyak_update,
@@ -223,6 +246,27 @@ def test_cql_q_loss_is_alpha_gap_plus_half_squared_td():
     assert loss.item() == pytest.approx(2.0 * 1.25 + 1.25)
     loss, _, gap_mean = cql_q_loss(q, y, None, alpha=2.0, weight=weight)
     assert loss.item() == pytest.approx(1.25) and gap_mean.item() == 0.0
+
+
+def test_cql_proposals_are_perturbed_data_then_prior_then_head_samples():
+    """mu(z) of Sec. 3.4, in its three blocks of n: z_D + noise_std * eps, samples of the state prior p(z|s),
+    samples of the proposal head; no gradient reaches the data latent, the prior or the head through them.
+    The prior and the head sit far apart (+-100, std 1e-3), so each block shows which distribution it came from;
+    with n = 4000 the perturbations' std is noise_std within 5%, and noise_std = 0 gives z_D exactly."""
+    torch.manual_seed(0)
+    z_data = torch.tensor([[0.0, 1.0, -1.0], [10.0, 10.0, 10.0]], requires_grad=True)  # (B=2, Dz=3)
+    loc = torch.ones(2, 3, requires_grad=True)
+    tiny = torch.full((2, 3), 1e-3)
+    prior, head = diag_gaussian(100.0 * loc, tiny), diag_gaussian(-100.0 * loc, tiny)
+    n, noise = 4000, 0.5
+    mu = cql_proposals(z_data, prior, head, n, noise)
+    assert mu.shape == (2, 3 * n, 3) and not mu.requires_grad
+    eps = (mu[:, :n] - z_data.detach().unsqueeze(1)) / noise
+    assert eps.mean().abs().item() < 0.05 and eps.std().item() == pytest.approx(1.0, rel=0.05)
+    torch.testing.assert_close(mu[:, n:2 * n], torch.full((2, n, 3), 100.0), atol=0.01, rtol=0)
+    torch.testing.assert_close(mu[:, 2 * n:], torch.full((2, n, 3), -100.0), atol=0.01, rtol=0)
+    exact = cql_proposals(z_data, prior, head, 2, 0.0)[:, :2]
+    assert torch.equal(exact, z_data.detach().unsqueeze(1).expand(-1, 2, -1))
 
 
 def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
@@ -351,22 +395,30 @@ def test_planner_is_causal_and_ignores_padded_tokens():
 
 
 # ---- the stage 2 loss, wired: Eq. 8-12 by hand -------------------------------------------------
-def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -> torch.Tensor:
-    """Algorithm 1 lines 13-16 written out from the paper's equations, independently of the policy's code."""
+def _reference_boundary_states_and_latents(policy: GralpPolicy, batch: dict) -> tuple[torch.Tensor, ...]:
+    """The window's chunk-boundary states s_t, s_t+H, (B, L, S) each, and the posterior means of its segments."""
     c = policy.config
     h, length = c.horizon, c.planner_context
     states = torch.cat([batch["observation.state"], batch["observation.environment_state"]], -1)
     b = states.shape[0]
-    pad = batch["observation.state_is_pad"]
     s_all = states[:, ::h]  # chunk-boundary states, (B, L + 1, S)
-    s, s_next = s_all[:, :-1], s_all[:, 1:]
-    valid = ~pad[:, ::h][:, :-1]
     seg_s = states[:, :-1].reshape(b, length, h, -1)
     seg_a = batch["action"].reshape(b, length, h, -1)
     seg_pad = batch["action_is_pad"].reshape(b, length, h)
     with torch.no_grad():
         z = policy.cdae.posterior(seg_s.flatten(0, 1), seg_a.flatten(0, 1), seg_pad.flatten(0, 1)).mean
-        z = z.view(b, length, -1)
+    return s_all[:, :-1], s_all[:, 1:], z.view(b, length, -1)
+
+
+def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -> torch.Tensor:
+    """Algorithm 1 lines 13-16 written out from the paper's equations, independently of the policy's code."""
+    c = policy.config
+    h, length = c.horizon, c.planner_context
+    b = batch["action"].shape[0]
+    pad = batch["observation.state_is_pad"]
+    s, s_next, z = _reference_boundary_states_and_latents(policy, batch)
+    valid = ~pad[:, ::h][:, :-1]
+    with torch.no_grad():
         prior = policy.cdae.prior(s)
         target = policy.critic_target
         v_next = target.v(s_next)
@@ -442,10 +494,25 @@ def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, ep
     batch = make_batch(cfg, b=6, seed=3)
     z_shape = (6, cfg.planner_context, 2 * cfg.cql_num_samples, cfg.latent_dim)
     mu = torch.randn(z_shape, generator=torch.Generator().manual_seed(1))
-    monkeypatch.setattr(modeling_gralp, "cql_proposals", lambda *a, **k: mu)  # fixed proposals for both sides
+    calls = []
+
+    def fixed_proposals(*args):  # fixed proposals for both sides; the arguments are checked below
+        calls.append(args)
+        return mu
+
+    monkeypatch.setattr(modeling_gralp, "cql_proposals", fixed_proposals)
     policy.train()
     loss, info = policy.forward(batch)
     expected = _reference_stage2_loss(policy, batch, mu)
+    if use_cql:  # mu(z) is drawn around the posterior latents, from the state prior and from the proposal head
+        (z_d, prior, head, n, noise_std), = calls
+        s, _, want_z = _reference_boundary_states_and_latents(policy, batch)
+        torch.testing.assert_close(z_d, want_z)
+        torch.testing.assert_close(prior.mean, policy.cdae.prior(s).mean)
+        torch.testing.assert_close(head.mean, policy.proposal(s).mean)
+        assert (n, noise_std) == (cfg.cql_num_samples, cfg.cql_noise_std)
+    else:
+        assert calls == []
     torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
     # the same gradients on the critic: nothing detached or attached where the equations do not say so
     got = torch.autograd.grad(loss, list(policy.critic.parameters()), allow_unused=True)
@@ -480,6 +547,89 @@ def test_stage1_loss_is_diffusion_plus_kl_plus_zforce():
     assert info["zforce_loss"] != 0.0
     assert info["stage1_loss"] == pytest.approx(info["diffusion_loss"] + 0.2 * info["kl"] + 0.3 * info["zforce_loss"],
                                                 rel=1e-5)
+
+
+def _cosine_abar_by_hand(k_train: int) -> list[float]:
+    """abar_k of the "squaredcos_cap_v2" schedule (Nichol & Dhariwal 2021): beta_i = min(1 - f(i + 1) / f(i), 0.999),
+    f(t) = cos((t / K + 0.008) / 1.008 * pi / 2)^2, abar_k = prod_{i <= k} (1 - beta_i)."""
+    def f(t):
+        return math.cos((t / k_train + 0.008) / 1.008 * math.pi / 2) ** 2
+    abar, prod = [], 1.0
+    for i in range(k_train):
+        prod *= 1.0 - min(1.0 - f(i + 1) / f(i), 0.999)
+        abar.append(prod)
+    return abar
+
+
+def test_diffusion_loss_is_the_noise_error_over_unpadded_steps(monkeypatch):
+    """Eq. 5 on a (1, 3, 2) chunk whose last step is padding: per step the mean over action dims of the squared
+    error, averaged over the two real steps; without a mask, over all three. The stage-1 loss passes the window's
+    ``action_is_pad`` of each segment."""
+    eps = torch.zeros(1, 3, 2)
+    eps_pred = torch.tensor([[[1.0, 3.0], [2.0, 0.0], [10.0, 10.0]]])
+    pad = torch.tensor([[False, False, True]])
+    assert diffusion_loss(eps_pred, eps, pad).item() == pytest.approx(((1 + 9) / 2 + (4 + 0) / 2) / 2)
+    assert diffusion_loss(eps_pred, eps, None).item() == pytest.approx(((1 + 9) / 2 + 2 + 100) / 3)
+    seen = []
+    monkeypatch.setattr(modeling_gralp, "diffusion_loss", lambda p, e, m: seen.append(m) or diffusion_loss(p, e, m))
+    policy = GralpPolicy(small_config()).train()
+    batch = make_batch(policy.config)
+    policy.forward(batch)
+    h, length = policy.config.horizon, policy.config.planner_context
+    segments = batch["action_is_pad"].reshape(-1, length, h)
+    trained = ~batch["observation.state_is_pad"][:, :-1:h]  # segments that start inside the episode
+    (mask,) = seen
+    assert torch.equal(mask, segments[trained]) and mask.any()  # make_batch's row 1 ends inside its last segment
+
+
+def test_forward_process_and_one_step_prediction_by_hand():
+    """The CDAE's schedule is the cosine one written out; a_k = sqrt(abar_k) a_0 + sqrt(1 - abar_k) eps, and
+    predict_clean inverts it: (a_k - sqrt(1 - abar_k) eps) / sqrt(abar_k)."""
+    policy = GralpPolicy(small_config(num_train_timesteps=5, num_inference_steps=5))
+    cdae = policy.cdae
+    abar = _cosine_abar_by_hand(5)
+    assert cdae.scheduler.alphas_cumprod.tolist() == pytest.approx(abar, rel=1e-4)  # float32
+    g = torch.Generator().manual_seed(0)
+    clean, eps = torch.rand(5, 2, A, generator=g) * 2 - 1, torch.randn(5, 2, A, generator=g)
+    k = torch.arange(5)
+    a_bar = torch.tensor(abar).view(-1, 1, 1)
+    noisy = cdae.add_noise(clean, eps, k)
+    torch.testing.assert_close(noisy, a_bar.sqrt() * clean + (1 - a_bar).sqrt() * eps)
+    torch.testing.assert_close(cdae.predict_clean(noisy, eps, k), clean, rtol=1e-4, atol=1e-5)
+    other = torch.randn(5, 2, A, generator=g)
+    torch.testing.assert_close(cdae.predict_clean(noisy, other, k), (noisy - (1 - a_bar).sqrt() * other) / a_bar.sqrt(),
+                               rtol=1e-4, atol=1e-5)  # abar_4 ~ 1e-4: dividing by its root magnifies float32 error
+
+
+def test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step(monkeypatch):
+    """Eq. 6 with the CDAE's own schedule and a denoiser linear in z, eps(a_k, k, s, z) = z W: the one-step
+    prediction a_0 = (a_k - sqrt(1 - abar_k) z W) / sqrt(abar_k) at k = K // 2 has J^T v = -c W v with
+    c = sqrt(1 - abar_k) / sqrt(abar_k), so the barrier is -mean_n log(||c W v_n|| + eps) for the loss's own
+    projection draws v_n (reproduced from the seed); the gradient reaches W, not z."""
+    policy = GralpPolicy(small_config(num_train_timesteps=5, num_inference_steps=5))
+    cdae, n, h, dz, eps_floor = policy.cdae, 4, policy.config.horizon, policy.config.latent_dim, 1e-3
+    w = torch.randn(dz, h * A, generator=torch.Generator().manual_seed(1), requires_grad=True)
+    steps = []
+
+    def linear_in_z(noisy, k, state, z, keep):
+        steps.append(k)
+        return (z @ w).view_as(noisy)
+
+    monkeypatch.setattr(cdae.denoiser, "forward", linear_in_z)
+    z = torch.randn(n, dz, requires_grad=True)
+    torch.manual_seed(3)
+    torch.randn(n, h, A)  # the loss's diffusion noise, then its projection v
+    v = torch.randn(n, h * A)
+    abar = _cosine_abar_by_hand(5)[5 // 2]
+    c = math.sqrt(1 - abar) / math.sqrt(abar)
+    g = (c * v @ w.detach().T).norm(dim=-1)
+    torch.manual_seed(3)
+    loss, norm = zforce_loss(cdae, torch.zeros(n, h, A), torch.zeros(n, S + E), z, torch.ones(n, 1), eps_floor)
+    assert [k.tolist() for k in steps] == [[2] * n]
+    assert loss.item() == pytest.approx(-torch.log(g + eps_floor).mean().item(), rel=1e-5)
+    assert norm.item() == pytest.approx(g.mean().item(), rel=1e-5)
+    grad_w, grad_z = torch.autograd.grad(loss, [w, z], allow_unused=True)
+    assert grad_z is None and grad_w.abs().sum() > 0
 
 
 @pytest.mark.parametrize(("use", "expected_share"), [(True, 0.5), (False, 0.0)])
