@@ -70,6 +70,8 @@ DIFFUSION_LOSS = f"{METHOD}::test_diffusion_loss_is_the_noise_error_over_unpadde
 FORWARD_PROCESS = f"{METHOD}::test_forward_process_and_one_step_prediction_by_hand"
 ZFORCE_BY_HAND = f"{METHOD}::test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step"
 AWR_PLANNER_LOSS = f"{METHOD}::test_awr_planner_loss_is_weighted_nll_plus_kl"
+POSTERIOR_PADDING = f"{METHOD}::test_posterior_reads_the_last_real_step_of_a_padded_segment"
+CEM_REFIT = f"{METHOD}::test_cem_refits_to_its_elites_with_the_std_floor"
 MAZE = "tests/test_pointmaze.py"
 DICT_OBSERVATION_RULE = f"{MAZE}::test_dict_observation_rule"
 GOAL_RADIUS = f"{MAZE}::test_goal_radius_is_half_a_cell_by_hand"
@@ -308,6 +310,18 @@ MUTATIONS = [
              "return (noisy - abar.sqrt() * eps) / (1.0 - abar).sqrt()", (FORWARD_PROCESS, ZFORCE_BY_HAND)),
     Mutation("zforce_at_the_first_step", "lerobot_gralp/cdae.py",
              "cdae.config.num_train_timesteps // 2,", "0,", (ZFORCE_BY_HAND,)),
+    Mutation("reward_scale_ignored", "lerobot_gralp/modeling_gralp.py",
+             "rewards.reshape(b, length, c.horizon) * c.reward_scale", "rewards.reshape(b, length, c.horizon)",
+             (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
+    Mutation("posterior_reads_the_last_step", "lerobot_gralp/cdae.py",
+             "last = out[torch.arange(out.shape[0], device=out.device), n_valid - 1]", "last = out[:, -1]",
+             (POSTERIOR_PADDING,)),
+    Mutation("cem_refit_unfloored", "lerobot_gralp/cem.py",
+             "std = elites.std(dim=1, unbiased=False).clamp(min=min_std) if n_elites > 1",
+             "std = elites.std(dim=1, unbiased=False) if n_elites > 1", (CEM_REFIT,)),
+    Mutation("cem_refit_sample_std", "lerobot_gralp/cem.py",
+             "std = elites.std(dim=1, unbiased=False).clamp(min=min_std) if n_elites > 1",
+             "std = elites.std(dim=1, unbiased=True).clamp(min=min_std) if n_elites > 1", (CEM_REFIT,)),
     # the stitching test's data and env (tests/test_pointmaze.py)
     Mutation("goal_keys_swapped", "lerobot_gralp/data/layout.py",
              "rest = [k for k in GOAL_KEYS if k in keys]", "rest = [k for k in reversed(GOAL_KEYS) if k in keys]",

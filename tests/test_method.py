@@ -3,8 +3,8 @@
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (75 of 75 caught on 2026-12-24,
-in 36 minutes beside two training runs; the 11 added after that run, ``prior_proposals_are_the_head`` to
-``zforce_at_the_first_step`` below, each caught when run alone with ``-k`` the same day; some catch errors in the
+in 36 minutes beside two training runs; the 15 added after that run, ``prior_proposals_are_the_head`` to
+``cem_refit_sample_std`` below, each caught when run alone with ``-k`` the same day; some catch errors in the
 data, env and camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
@@ -136,6 +136,13 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step``
 - ``zforce_at_the_first_step``, Z-force's prediction taken at diffusion step 0 instead of K // 2:
   ``test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step``
+- ``reward_scale_ignored``, the targets built from ``next.reward`` without ``reward_scale``:
+  ``test_stage2_loss_is_the_papers_equations``
+- ``posterior_reads_the_last_step``, a padded segment encoded from the GRU's output at step H, padding included:
+  ``test_posterior_reads_the_last_real_step_of_a_padded_segment``
+- ``cem_refit_unfloored``, CEM's refitted std without the ``cem_min_std`` floor:
+  ``test_cem_refits_to_its_elites_with_the_std_floor``
+- ``cem_refit_sample_std``, CEM's refitted std the elites' sample std (n - 1) instead of their spread: the same test
 - ``goal_keys_swapped``, the Dict rule puts ``desired_goal`` before ``achieved_goal``: ``test_dict_observation_rule``
 - ``goal_radius_045``, PointMaze's goal radius 0.45 (gymnasium-robotics') instead of maze2d's 0.5:
   ``test_goal_radius_is_half_a_cell_by_hand``
@@ -486,7 +493,7 @@ def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, ep
     torch.manual_seed(0)
     cfg = small_config(stage1_steps=0, planner_dropout=0.0, cql_estimator=estimator, use_cql=use_cql,
                        episode_end=episode_end, cql_alpha=0.7, expectile=0.8, awr_temperature=0.5,
-                       value_target=value_target)
+                       value_target=value_target, reward_scale=2.5)
     policy = GralpPolicy(cfg)
     with torch.no_grad():  # a target critic that differs from the online one
         for p in policy.critic_target.parameters():
@@ -520,6 +527,24 @@ def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, ep
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-6)
     assert (info["cql_gap"] != 0.0) is use_cql
+
+
+def test_posterior_reads_the_last_real_step_of_a_padded_segment():
+    """A segment that ends n < H steps in is encoded from its n real steps: the same Gaussian as the GRU run on
+    those steps alone, whatever the padded steps hold."""
+    torch.manual_seed(0)
+    posterior = GralpPolicy(small_config()).cdae.posterior
+    h = 4
+    states, actions = torch.randn(2, h, S + E), torch.randn(2, h, A)
+    pad = torch.tensor([[False, False, True, True], [False] * h])
+    full = posterior(states, actions, pad)
+    prefix = posterior(states[:1, :2], actions[:1, :2])
+    torch.testing.assert_close(full.mean[:1], prefix.mean)
+    torch.testing.assert_close(full.stddev[:1], prefix.stddev)
+    other_states, other_actions = states.clone(), actions.clone()
+    other_states[0, 2:], other_actions[0, 2:] = 5.0, -5.0
+    torch.testing.assert_close(posterior(other_states, other_actions, pad).mean, full.mean)
+    torch.testing.assert_close(full.mean[1:], posterior(states[1:], actions[1:]).mean)  # unpadded: all H steps
 
 
 # ---- stage 1: Eq. 5-7 --------------------------------------------------------------------------
@@ -780,6 +805,32 @@ def test_cem_first_round_uses_the_std_floor():
                elite_fraction=0.1, min_std=0.5)
     first_round = seen[1][0]  # seen[0] is the planner mean itself
     assert first_round.std(dim=0).tolist() == pytest.approx([0.5] * 3, rel=0.05)
+
+
+def test_cem_refits_to_its_elites_with_the_std_floor():
+    """Round two samples around the elites of round one: mean = their mean, std = their (population) std per
+    dimension, floored at ``min_std``. The score only cares about dimension 0, so there the 10 elites of 200 sit
+    close together (floored at 0.3) and in dimension 1 they keep a spread of about 1 (not floored). The draws of
+    both rounds are reproduced from the seed."""
+    seen = []
+
+    def score(c):
+        seen.append(c)
+        return -100.0 * (c[..., 0] - 1.0) ** 2
+
+    torch.manual_seed(0)
+    eps1, eps2 = torch.randn(1, 200, 2), torch.randn(1, 200, 2)
+    round1 = eps1  # mean 0, std 1 (above the floor)
+    elites = round1[0, score(round1)[0].topk(10).indices]
+    seen.clear()
+    mean, std = elites.mean(dim=0), elites.std(dim=0, unbiased=False)
+    assert std[0] < 0.3 < std[1]
+    round2 = mean + torch.stack([torch.tensor(0.3), std[1]]) * eps2
+    torch.manual_seed(0)
+    cem_refine(score, torch.zeros(1, 2), torch.ones(1, 2), iterations=2, population=200, elite_fraction=0.05,
+               min_std=0.3)
+    torch.testing.assert_close(seen[1], round1)
+    torch.testing.assert_close(seen[2], round2)
 
 
 @pytest.mark.parametrize("use_cem", [True, False])
