@@ -72,6 +72,10 @@ ZFORCE_BY_HAND = f"{METHOD}::test_zforce_is_the_barrier_on_the_one_step_predicti
 AWR_PLANNER_LOSS = f"{METHOD}::test_awr_planner_loss_is_weighted_nll_plus_kl"
 POSTERIOR_PADDING = f"{METHOD}::test_posterior_reads_the_last_real_step_of_a_padded_segment"
 CEM_REFIT = f"{METHOD}::test_cem_refits_to_its_elites_with_the_std_floor"
+PREDICT_CHUNK_BOUNDS = f"{POLICY}::test_predict_action_chunk_shape_and_bounds"
+STD_FLOOR = "tests/test_processor.py::test_floor_raises_only_the_small_state_stds"
+STD_FLOOR_PIPELINE = ("tests/test_processor.py::"
+                      "test_pipeline_standardizes_with_the_floored_std_and_the_checkpoint_keeps_it")
 MAZE = "tests/test_pointmaze.py"
 DICT_OBSERVATION_RULE = f"{MAZE}::test_dict_observation_rule"
 GOAL_RADIUS = f"{MAZE}::test_goal_radius_is_half_a_cell_by_hand"
@@ -322,6 +326,18 @@ MUTATIONS = [
     Mutation("cem_refit_sample_std", "lerobot_gralp/cem.py",
              "std = elites.std(dim=1, unbiased=False).clamp(min=min_std) if n_elites > 1",
              "std = elites.std(dim=1, unbiased=True).clamp(min=min_std) if n_elites > 1", (CEM_REFIT,)),
+    Mutation("ddim_unclipped", "lerobot_gralp/cdae.py",
+             "x0 = ((x - sqrt_1m_abar * eps) / sqrt_abar).clamp_(-clip, clip)",
+             "x0 = ((x - sqrt_1m_abar * eps) / sqrt_abar)",
+             (DECODE_IS_DDIM_OF_THE_DENOISER_GIVEN_S_AND_Z, PREDICT_CHUNK_BOUNDS)),
+    Mutation("uninformative_segments_fit", "lerobot_gralp/critics.py",
+             "    weight = (n > 0).to(rewards.dtype)\n", "    weight = torch.ones_like(r_h)\n",
+             (H_STEP_TARGET_AT_EPISODE_ENDS,)),
+    Mutation("std_floor_ignored", "lerobot_gralp/processor_gralp.py",
+             "torch.clamp(std, min=config.state_std_floor)", "std", (STD_FLOOR,)),
+    Mutation("std_floor_ignored_for_array_stats", "lerobot_gralp/processor_gralp.py",
+             "np.maximum(np.asarray(std), config.state_std_floor))", "np.asarray(std))",
+             (STD_FLOOR_PIPELINE,)),
     # the stitching test's data and env (tests/test_pointmaze.py)
     Mutation("goal_keys_swapped", "lerobot_gralp/data/layout.py",
              "rest = [k for k in GOAL_KEYS if k in keys]", "rest = [k for k in reversed(GOAL_KEYS) if k in keys]",

@@ -3,9 +3,9 @@
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (75 of 75 caught on 2026-12-24,
-in 36 minutes beside two training runs; the 15 added after that run, ``prior_proposals_are_the_head`` to
-``cem_refit_sample_std`` below, each caught when run alone with ``-k`` the same day; some catch errors in the
-data, env and camera code, in the test files named beside them).
+in 36 minutes beside two training runs; the 19 added after that run, ``prior_proposals_are_the_head`` to
+``std_floor_ignored_for_array_stats`` below, each caught when run alone with ``-k`` the same day; some catch
+errors in the data, env and camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
@@ -143,6 +143,15 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``cem_refit_unfloored``, CEM's refitted std without the ``cem_min_std`` floor:
   ``test_cem_refits_to_its_elites_with_the_std_floor``
 - ``cem_refit_sample_std``, CEM's refitted std the elites' sample std (n - 1) instead of their spread: the same test
+- ``ddim_unclipped``, DDIM's one-step prediction not clipped to [-1, 1]:
+  ``test_decode_is_ddim_of_the_denoiser_given_s_and_z``, ``test_predict_action_chunk_shape_and_bounds``
+  (test_policy.py)
+- ``uninformative_segments_fit``, a time-out segment that starts on the last frame still fitted (weight 1):
+  ``test_h_step_target_at_episode_ends`` (test_policy.py)
+- ``std_floor_ignored``, the state statistics' std not floored at ``state_std_floor`` (tensor statistics):
+  ``test_floor_raises_only_the_small_state_stds`` (test_processor.py)
+- ``std_floor_ignored_for_array_stats``, the same for statistics stored as arrays or lists, as a checkpoint's:
+  ``test_pipeline_standardizes_with_the_floored_std_and_the_checkpoint_keeps_it`` (test_processor.py)
 - ``goal_keys_swapped``, the Dict rule puts ``desired_goal`` before ``achieved_goal``: ``test_dict_observation_rule``
 - ``goal_radius_045``, PointMaze's goal radius 0.45 (gymnasium-robotics') instead of maze2d's 0.5:
   ``test_goal_radius_is_half_a_cell_by_hand``
