@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Break the method on purpose, one change at a time, and check that the tests notice.
 
-    python scripts/check_mutations.py            # every mutation (about 5 minutes on 2 cores)
+    python scripts/check_mutations.py            # every mutation (about 40 minutes on 2 cores)
     python scripts/check_mutations.py -k awr     # the mutations whose name contains "awr"
 
 For each mutation below, the repository's package and tests are copied to a scratch folder, one exact piece
@@ -76,6 +76,7 @@ PREDICT_CHUNK_BOUNDS = f"{POLICY}::test_predict_action_chunk_shape_and_bounds"
 STD_FLOOR = "tests/test_processor.py::test_floor_raises_only_the_small_state_stds"
 STD_FLOOR_PIPELINE = ("tests/test_processor.py::"
                       "test_pipeline_standardizes_with_the_floored_std_and_the_checkpoint_keeps_it")
+STAGE1_WIRING = f"{METHOD}::test_stage1_loss_feeds_eq5_and_the_kl_from_the_window"
 MAZE = "tests/test_pointmaze.py"
 DICT_OBSERVATION_RULE = f"{MAZE}::test_dict_observation_rule"
 GOAL_RADIUS = f"{MAZE}::test_goal_radius_is_half_a_cell_by_hand"
@@ -337,7 +338,21 @@ MUTATIONS = [
              "torch.clamp(std, min=config.state_std_floor)", "std", (STD_FLOOR,)),
     Mutation("std_floor_ignored_for_array_stats", "lerobot_gralp/processor_gralp.py",
              "np.maximum(np.asarray(std), config.state_std_floor))", "np.asarray(std))",
-             (STD_FLOOR_PIPELINE,)),
+             (STD_FLOOR, STD_FLOOR_PIPELINE)),
+    Mutation("zforce_reaches_the_encoder", "lerobot_gralp/cdae.py",
+             "z = z.detach().requires_grad_(True)", "z = z.requires_grad_(True)", (ZFORCE_BY_HAND,)),
+    Mutation("stage1_kl_reversed", "lerobot_gralp/modeling_gralp.py",
+             "l_kl = kl_loss(posterior, prior)", "l_kl = kl_loss(prior, posterior)", (STAGE1_WIRING,)),
+    Mutation("stage1_predicts_the_actions", "lerobot_gralp/modeling_gralp.py",
+             "z, keep), noise, action_is_pad)", "z, keep), actions, action_is_pad)", (STAGE1_WIRING,)),
+    Mutation("stage1_decodes_the_posterior_mean", "lerobot_gralp/modeling_gralp.py",
+             "        z = posterior.rsample()\n", "        z = posterior.mean\n", (STAGE1_WIRING,)),
+    Mutation("stage1_state_is_the_segment_end", "lerobot_gralp/modeling_gralp.py",
+             "s0 = w.boundary[:, :-1][valid]  # (N, S) segment start states",
+             "s0 = w.boundary[:, 1:][valid]  # (N, S) segment start states", (STAGE1_WIRING,)),
+    Mutation("denoiser_ignores_the_step", "lerobot_gralp/cdae.py",
+             "torch.cat([timestep_embedding(k, self.k_dim),", "torch.cat([timestep_embedding(0 * k, self.k_dim),",
+             (STAGE1_WIRING,)),
     # the stitching test's data and env (tests/test_pointmaze.py)
     Mutation("goal_keys_swapped", "lerobot_gralp/data/layout.py",
              "rest = [k for k in GOAL_KEYS if k in keys]", "rest = [k for k in reversed(GOAL_KEYS) if k in keys]",

@@ -3,8 +3,8 @@
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (75 of 75 caught on 2026-12-24,
-in 36 minutes beside two training runs; the 19 added after that run, ``prior_proposals_are_the_head`` to
-``std_floor_ignored_for_array_stats`` below, each caught when run alone with ``-k`` the same day; some catch
+in 36 minutes beside two training runs; the 25 added after that run, ``prior_proposals_are_the_head`` to
+``denoiser_ignores_the_step`` below, each caught when run alone with ``-k`` the same day; some catch
 errors in the data, env and camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
@@ -142,7 +142,8 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_posterior_reads_the_last_real_step_of_a_padded_segment``
 - ``cem_refit_unfloored``, CEM's refitted std without the ``cem_min_std`` floor:
   ``test_cem_refits_to_its_elites_with_the_std_floor``
-- ``cem_refit_sample_std``, CEM's refitted std the elites' sample std (n - 1) instead of their spread: the same test
+- ``cem_refit_sample_std``, CEM's refitted std the elites' sample std (divisor n - 1) instead of their population
+  std (divisor n): the same test
 - ``ddim_unclipped``, DDIM's one-step prediction not clipped to [-1, 1]:
   ``test_decode_is_ddim_of_the_denoiser_given_s_and_z``, ``test_predict_action_chunk_shape_and_bounds``
   (test_policy.py)
@@ -150,8 +151,16 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_h_step_target_at_episode_ends`` (test_policy.py)
 - ``std_floor_ignored``, the state statistics' std not floored at ``state_std_floor`` (tensor statistics):
   ``test_floor_raises_only_the_small_state_stds`` (test_processor.py)
-- ``std_floor_ignored_for_array_stats``, the same for statistics stored as arrays or lists, as a checkpoint's:
+- ``std_floor_ignored_for_array_stats``, the same for NumPy or list statistics, as LeRobot's dataset metadata
+  (``meta/stats.json``) gives them: ``test_floor_raises_only_the_small_state_stds``,
   ``test_pipeline_standardizes_with_the_floored_std_and_the_checkpoint_keeps_it`` (test_processor.py)
+- ``zforce_reaches_the_encoder``, Z-force's z not detached, so the barrier trains what z was computed from:
+  ``test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step``
+- ``stage1_kl_reversed``, the stage-1 KL taken as KL(p || q): ``test_stage1_loss_feeds_eq5_and_the_kl_from_the_window``
+- ``stage1_predicts_the_actions``, Eq. 5's target the clean actions instead of the noise: the same test
+- ``stage1_decodes_the_posterior_mean``, stage 1 decodes the posterior's mean instead of a draw: the same test
+- ``stage1_state_is_the_segment_end``, the decoder conditioned on s_t+H instead of s_t: the same test
+- ``denoiser_ignores_the_step``, the denoiser's FiLM input without the diffusion step: the same test
 - ``goal_keys_swapped``, the Dict rule puts ``desired_goal`` before ``achieved_goal``: ``test_dict_observation_rule``
 - ``goal_radius_045``, PointMaze's goal radius 0.45 (gymnasium-robotics') instead of maze2d's 0.5:
   ``test_goal_radius_is_half_a_cell_by_hand``
@@ -267,20 +276,24 @@ def test_cql_q_loss_is_alpha_gap_plus_half_squared_td():
 def test_cql_proposals_are_perturbed_data_then_prior_then_head_samples():
     """mu(z) of Sec. 3.4, in its three blocks of n: z_D + noise_std * eps, samples of the state prior p(z|s),
     samples of the proposal head; no gradient reaches the data latent, the prior or the head through them.
-    The prior and the head sit far apart (+-100, std 1e-3), so each block shows which distribution it came from;
-    with n = 4000 the perturbations' std is noise_std within 5%, and noise_std = 0 gives z_D exactly."""
+    The prior and the head sit far apart (+-100, std 0.5 and 2), so each block shows which distribution it came
+    from; with n = 4000 each block's mean is its distribution's within 0.1 and its std within 5% (per row and
+    dimension: draws, not one shared offset), and noise_std = 0 gives z_D exactly."""
     torch.manual_seed(0)
     z_data = torch.tensor([[0.0, 1.0, -1.0], [10.0, 10.0, 10.0]], requires_grad=True)  # (B=2, Dz=3)
     loc = torch.ones(2, 3, requires_grad=True)
-    tiny = torch.full((2, 3), 1e-3)
-    prior, head = diag_gaussian(100.0 * loc, tiny), diag_gaussian(-100.0 * loc, tiny)
-    n, noise = 4000, 0.5
+    prior = diag_gaussian(100.0 * loc, torch.full((2, 3), 0.5))
+    head = diag_gaussian(-100.0 * loc, torch.full((2, 3), 2.0))
+    n, noise = 4000, 0.3
     mu = cql_proposals(z_data, prior, head, n, noise)
     assert mu.shape == (2, 3 * n, 3) and not mu.requires_grad
+    blocks = ((mu[:, :n], z_data.detach(), noise), (mu[:, n:2 * n], torch.full((2, 3), 100.0), 0.5),
+              (mu[:, 2 * n:], torch.full((2, 3), -100.0), 2.0))
+    for block, mean, std in blocks:
+        torch.testing.assert_close(block.mean(dim=1), mean, atol=0.1, rtol=0)
+        torch.testing.assert_close(block.std(dim=1), torch.full((2, 3), std), atol=0, rtol=0.05)
     eps = (mu[:, :n] - z_data.detach().unsqueeze(1)) / noise
-    assert eps.mean().abs().item() < 0.05 and eps.std().item() == pytest.approx(1.0, rel=0.05)
-    torch.testing.assert_close(mu[:, n:2 * n], torch.full((2, n, 3), 100.0), atol=0.01, rtol=0)
-    torch.testing.assert_close(mu[:, 2 * n:], torch.full((2, n, 3), -100.0), atol=0.01, rtol=0)
+    assert (eps[0] - eps[1]).abs().mean() > 0.5  # each row draws its own perturbations
     exact = cql_proposals(z_data, prior, head, 2, 0.0)[:, :2]
     assert torch.equal(exact, z_data.detach().unsqueeze(1).expand(-1, 2, -1))
 
@@ -596,14 +609,15 @@ def _cosine_abar_by_hand(k_train: int) -> list[float]:
 
 
 def test_diffusion_loss_is_the_noise_error_over_unpadded_steps(monkeypatch):
-    """Eq. 5 on a (1, 3, 2) chunk whose last step is padding: per step the mean over action dims of the squared
-    error, averaged over the two real steps; without a mask, over all three. The stage-1 loss passes the window's
-    ``action_is_pad`` of each segment."""
-    eps = torch.zeros(1, 3, 2)
-    eps_pred = torch.tensor([[[1.0, 3.0], [2.0, 0.0], [10.0, 10.0]]])
-    pad = torch.tensor([[False, False, True]])
-    assert diffusion_loss(eps_pred, eps, pad).item() == pytest.approx(((1 + 9) / 2 + (4 + 0) / 2) / 2)
-    assert diffusion_loss(eps_pred, eps, None).item() == pytest.approx(((1 + 9) / 2 + 2 + 100) / 3)
+    """Eq. 5 on two (3, 2) chunks, the first with its last step padded, the second with its last two: per step
+    the mean over action dims of the squared error (the paper's squared norm divided by A), averaged over the
+    batch's three real steps (not per chunk first); without a mask, over all six. The stage-1 loss passes the
+    window's ``action_is_pad`` of each segment."""
+    eps = torch.zeros(2, 3, 2)
+    eps_pred = torch.tensor([[[1.0, 3.0], [2.0, 0.0], [10.0, 10.0]], [[4.0, 0.0], [7.0, 7.0], [7.0, 7.0]]])
+    pad = torch.tensor([[False, False, True], [False, True, True]])
+    assert diffusion_loss(eps_pred, eps, pad).item() == pytest.approx((5 + 2 + 8) / 3)
+    assert diffusion_loss(eps_pred, eps, None).item() == pytest.approx((5 + 2 + 100 + 8 + 49 + 49) / 6)
     seen = []
     monkeypatch.setattr(modeling_gralp, "diffusion_loss", lambda p, e, m: seen.append(m) or diffusion_loss(p, e, m))
     policy = GralpPolicy(small_config()).train()
@@ -636,34 +650,88 @@ def test_forward_process_and_one_step_prediction_by_hand():
 
 
 def test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step(monkeypatch):
-    """Eq. 6 with the CDAE's own schedule and a denoiser linear in z, eps(a_k, k, s, z) = z W: the one-step
-    prediction a_0 = (a_k - sqrt(1 - abar_k) z W) / sqrt(abar_k) at k = K // 2 has J^T v = -c W v with
-    c = sqrt(1 - abar_k) / sqrt(abar_k), so the barrier is -mean_n log(||c W v_n|| + eps) for the loss's own
-    projection draws v_n (reproduced from the seed); the gradient reaches W, not z."""
+    """Eq. 6 with the CDAE's own schedule and a denoiser eps(a_k, k, s, z) = tanh(z) W: the one-step
+    prediction a_0 = (a_k - sqrt(1 - abar_k) tanh(z) W) / sqrt(abar_k) at k = K // 2 has
+    J^T v = -c (1 - tanh(z)^2) * (W v) with c = sqrt(1 - abar_k) / sqrt(abar_k), so the barrier is
+    -mean_n log(||J^T v_n|| + eps) for the loss's own projection draws v_n (reproduced from the seed). Its
+    gradient reaches W (the decoder), not what z was computed from (the encoder: z is detached)."""
     policy = GralpPolicy(small_config(num_train_timesteps=5, num_inference_steps=5))
     cdae, n, h, dz, eps_floor = policy.cdae, 4, policy.config.horizon, policy.config.latent_dim, 1e-3
     w = torch.randn(dz, h * A, generator=torch.Generator().manual_seed(1), requires_grad=True)
     steps = []
 
-    def linear_in_z(noisy, k, state, z, keep):
+    def tanh_of_z(noisy, k, state, z, keep):
         steps.append(k)
-        return (z @ w).view_as(noisy)
+        return (torch.tanh(z) @ w).view_as(noisy)
 
-    monkeypatch.setattr(cdae.denoiser, "forward", linear_in_z)
-    z = torch.randn(n, dz, requires_grad=True)
+    monkeypatch.setattr(cdae.denoiser, "forward", tanh_of_z)
+    encoder = torch.randn(n, dz, requires_grad=True)
+    z = 1.5 * encoder  # z computed from the encoder's output
     torch.manual_seed(3)
     torch.randn(n, h, A)  # the loss's diffusion noise, then its projection v
     v = torch.randn(n, h * A)
     abar = _cosine_abar_by_hand(5)[5 // 2]
     c = math.sqrt(1 - abar) / math.sqrt(abar)
-    g = (c * v @ w.detach().T).norm(dim=-1)
+    g = (c * (1 - torch.tanh(z.detach()) ** 2) * (v @ w.detach().T)).norm(dim=-1)
     torch.manual_seed(3)
     loss, norm = zforce_loss(cdae, torch.zeros(n, h, A), torch.zeros(n, S + E), z, torch.ones(n, 1), eps_floor)
     assert [k.tolist() for k in steps] == [[2] * n]
     assert loss.item() == pytest.approx(-torch.log(g + eps_floor).mean().item(), rel=1e-5)
     assert norm.item() == pytest.approx(g.mean().item(), rel=1e-5)
-    grad_w, grad_z = torch.autograd.grad(loss, [w, z], allow_unused=True)
-    assert grad_z is None and grad_w.abs().sum() > 0
+    grad_w, grad_encoder = torch.autograd.grad(loss, [w, encoder], allow_unused=True)
+    assert grad_encoder is None and grad_w.abs().sum() > 0
+
+
+def test_stage1_loss_feeds_eq5_and_the_kl_from_the_window(monkeypatch):
+    """Stage 1 on make_batch's window, worked out from the batch: each segment that starts inside the episode is
+    noised as a_k = sqrt(abar_k) a + sqrt(1 - abar_k) e (abar by hand), the denoiser sees (a_k, k, s_t, z) with
+    s_t the segment's start state and z a draw of the posterior (not its mean), Eq. 5's target is that e and its
+    prediction the denoiser's output; the logged KL is KL(q(z | tau) || p(z | s_t)) in closed form, the posterior
+    first; and the denoiser's output depends on k."""
+    torch.manual_seed(0)
+    cfg = small_config(num_train_timesteps=5, num_inference_steps=5, use_zforce=False, state_dropout=0.0)
+    policy = GralpPolicy(cfg).train()
+    for block in policy.cdae.denoiser.blocks:  # FiLM starts at zero: give it weights so the conditioning matters
+        nn.init.normal_(block.film.weight, std=0.5)
+    batch = make_batch(cfg)
+    seen, losses = [], []
+    original = policy.cdae.denoiser.forward
+
+    def recording(noisy, k, state, z, keep):
+        out = original(noisy, k, state, z, keep)
+        seen.append((noisy, k, state, z, keep, out))
+        return out
+
+    monkeypatch.setattr(policy.cdae.denoiser, "forward", recording)
+    monkeypatch.setattr(modeling_gralp, "diffusion_loss",
+                        lambda p, e, m: losses.append((p, e)) or diffusion_loss(p, e, m))
+    _, info = policy.forward(batch)
+    ((noisy, k, state, z, keep, out),), ((pred, target),) = seen, losses
+
+    h, length = cfg.horizon, cfg.planner_context
+    s, _, _ = _reference_boundary_states_and_latents(policy, batch)
+    trained = ~batch["observation.state_is_pad"][:, :-1:h]
+    states = torch.cat([batch["observation.state"], batch["observation.environment_state"]], -1)
+    seg_s = states[:, :-1].reshape(-1, length, h, S + E)[trained]
+    seg_a = batch["action"].reshape(-1, length, h, A)[trained]
+    seg_pad = batch["action_is_pad"].reshape(-1, length, h)[trained]
+    torch.testing.assert_close(state, s[trained])
+    assert ((k >= 0) & (k < 5)).all() and torch.equal(keep, torch.ones(len(k), 1))
+    abar = torch.tensor(_cosine_abar_by_hand(5))[k].view(-1, 1, 1)
+    torch.testing.assert_close(noisy, abar.sqrt() * seg_a + (1 - abar).sqrt() * target, rtol=1e-4, atol=1e-5)
+    assert pred is out
+    with torch.no_grad():
+        q = policy.cdae.posterior(seg_s, seg_a, seg_pad)
+        p = policy.cdae.prior(s[trained])
+    standardized = (z.detach() - q.mean) / q.stddev
+    assert standardized.abs().mean() > 0.4  # a draw: E|N(0, 1)| = 0.8; the mean would give 0
+    mq, sq, mp, sp = q.mean, q.stddev, p.mean, p.stddev
+    kl = (torch.log(sp / sq) + (sq ** 2 + (mq - mp) ** 2) / (2 * sp ** 2) - 0.5).sum(-1).mean()
+    assert info["kl"] == pytest.approx(kl.item(), rel=1e-5)
+    with torch.no_grad():
+        at_1 = original(noisy, torch.ones_like(k), state, z, keep)
+        at_3 = original(noisy, torch.full_like(k, 3), state, z, keep)
+    assert (at_1 - at_3).abs().max() > 1e-3
 
 
 @pytest.mark.parametrize(("use", "expected_share"), [(True, 0.5), (False, 0.0)])
