@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Break the method on purpose, one change at a time, and check that the tests notice.
 
-    python scripts/check_mutations.py            # every mutation (about 40 minutes on 2 cores)
+    python scripts/check_mutations.py            # every mutation (about 50 minutes on 2 cores)
     python scripts/check_mutations.py -k awr     # the mutations whose name contains "awr"
 
 For each mutation below, the repository's package and tests are copied to a scratch folder, one exact piece
