@@ -204,6 +204,7 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -1096,8 +1097,15 @@ def test_every_mutation_is_listed_here():
     module = importlib.util.module_from_spec(spec)
     sys.modules["check_mutations"] = module
     spec.loader.exec_module(module)
+    # each entry "- ``name``, what changes: ``test_a``, ``test_b``" names exactly the tests the script runs for
+    # that mutation; "the same test(s)" stands for the entry above's
+    entries, listed = __doc__.split("\n- ``")[1:], {}
+    previous: set[str] = set()
+    for entry in entries:
+        name, text = entry.split("``", 1)
+        tests = set(re.findall(r"``(test_\w+)``", text)) | (previous if "the same test" in text else set())
+        listed[name], previous = tests, tests
+    assert len(entries) == len(listed) == len(module.MUTATIONS)
     for mutation in module.MUTATIONS:
-        assert f"``{mutation.name}``" in __doc__, mutation.name
-        for test in mutation.tests:
-            assert f"``{test.split('::')[1]}``" in __doc__, test
-    assert __doc__.count("\n- ``") == len(module.MUTATIONS)
+        assert mutation.name in listed, mutation.name
+        assert listed[mutation.name] == {test.split("::")[1] for test in mutation.tests}, mutation.name
