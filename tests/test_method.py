@@ -3,8 +3,8 @@
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (75 of 75 caught on 2026-12-24,
-in 36 minutes beside two training runs; the 25 added after that run, ``prior_proposals_are_the_head`` to
-``denoiser_ignores_the_step`` below, each caught when run alone with ``-k`` the same day; some catch
+in 36 minutes beside two training runs; the 28 added after that run, ``prior_proposals_are_the_head`` to
+``awr_advantage_from_the_target_v`` below, each caught when run alone with ``-k`` on 2026-12-24/25; some catch
 errors in the data, env and camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
@@ -161,6 +161,12 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``stage1_decodes_the_posterior_mean``, stage 1 decodes the posterior's mean instead of a draw: the same test
 - ``stage1_state_is_the_segment_end``, the decoder conditioned on s_t+H instead of s_t: the same test
 - ``denoiser_ignores_the_step``, the denoiser's FiLM input without the diffusion step: the same test
+- ``v_next_from_the_online_critic``, the bootstrap V(s_t+H) of Eq. 8 read from the online critic, not the target:
+  ``test_stage2_loss_is_the_papers_equations``
+- ``v_next_at_the_segment_start``, Eq. 8 bootstrapping from V(s_t) instead of V(s_t+H):
+  ``test_stage2_loss_is_the_papers_equations``, ``test_horizon_one_plans_every_step_with_one_step_targets``
+- ``awr_advantage_from_the_target_v``, the AWR advantage against the target critic's V instead of the online one:
+  ``test_stage2_loss_is_the_papers_equations``
 - ``goal_keys_swapped``, the Dict rule puts ``desired_goal`` before ``achieved_goal``: ``test_dict_observation_rule``
 - ``goal_radius_045``, PointMaze's goal radius 0.45 (gymnasium-robotics') instead of maze2d's 0.5:
   ``test_goal_radius_is_half_a_cell_by_hand``
