@@ -211,6 +211,7 @@ from __future__ import annotations
 
 import math
 import re
+from typing import NamedTuple
 
 import pytest
 import torch
@@ -431,19 +432,38 @@ def test_planner_is_causal_and_ignores_padded_tokens():
 
 
 # ---- the stage 2 loss, wired: Eq. 8-12 by hand -------------------------------------------------
-def _reference_boundary_states_and_latents(policy: GralpPolicy, batch: dict) -> tuple[torch.Tensor, ...]:
-    """The window's chunk-boundary states s_t, s_t+H, (B, L, S) each, and the posterior means of its segments."""
+class _ReferenceWindow(NamedTuple):
+    """A batch's window cut into its L segments by hand."""
+
+    s: torch.Tensor  # (B, L, S) chunk-boundary states s_t
+    s_next: torch.Tensor  # (B, L, S) s_t+H
+    valid: torch.Tensor  # (B, L) segments that start inside the episode
+    seg_s: torch.Tensor  # (B, L, H, S) each segment's states, actions and action padding
+    seg_a: torch.Tensor
+    seg_pad: torch.Tensor
+
+
+def _reference_window(policy: GralpPolicy, batch: dict) -> _ReferenceWindow:
     c = policy.config
     h, length = c.horizon, c.planner_context
     states = torch.cat([batch["observation.state"], batch["observation.environment_state"]], -1)
     b = states.shape[0]
     s_all = states[:, ::h]  # chunk-boundary states, (B, L + 1, S)
-    seg_s = states[:, :-1].reshape(b, length, h, -1)
-    seg_a = batch["action"].reshape(b, length, h, -1)
-    seg_pad = batch["action_is_pad"].reshape(b, length, h)
+    return _ReferenceWindow(s_all[:, :-1], s_all[:, 1:], ~batch["observation.state_is_pad"][:, ::h][:, :-1],
+                            states[:, :-1].reshape(b, length, h, -1), batch["action"].reshape(b, length, h, -1),
+                            batch["action_is_pad"].reshape(b, length, h))
+
+
+def _reference_latents(policy: GralpPolicy, w: _ReferenceWindow) -> torch.Tensor:
+    """The posterior means of the window's segments, (B, L, Dz)."""
     with torch.no_grad():
-        z = policy.cdae.posterior(seg_s.flatten(0, 1), seg_a.flatten(0, 1), seg_pad.flatten(0, 1)).mean
-    return s_all[:, :-1], s_all[:, 1:], z.view(b, length, -1)
+        z = policy.cdae.posterior(w.seg_s.flatten(0, 1), w.seg_a.flatten(0, 1), w.seg_pad.flatten(0, 1)).mean
+    return z.view(*w.valid.shape, -1)
+
+
+def _gaussian_kl_by_hand(m1, s1, m2, s2):
+    """KL(N(m1, s1^2) || N(m2, s2^2)) of diagonal Gaussians, summed over the last dim."""
+    return (torch.log(s2 / s1) + (s1 ** 2 + (m1 - m2) ** 2) / (2 * s2 ** 2) - 0.5).sum(-1)
 
 
 def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -> torch.Tensor:
@@ -452,8 +472,8 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
     h, length = c.horizon, c.planner_context
     b = batch["action"].shape[0]
     pad = batch["observation.state_is_pad"]
-    s, s_next, z = _reference_boundary_states_and_latents(policy, batch)
-    valid = ~pad[:, ::h][:, :-1]
+    window = _reference_window(policy, batch)
+    s, s_next, valid, z = window.s, window.s_next, window.valid, _reference_latents(policy, window)
     with torch.no_grad():
         prior = policy.cdae.prior(s)
         target = policy.critic_target
@@ -503,10 +523,7 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
     weights = torch.exp((q_t - v.detach()) / c.awr_temperature).clamp(max=c.awr_weight_clip)
     m, sd = plan.mean, plan.stddev
     nll = (0.5 * ((z - m) / sd) ** 2 + sd.log() + 0.5 * math.log(2 * math.pi)).sum(-1)
-
-    def kl(m1, s1, m2, s2):
-        return (torch.log(s2 / s1) + (s1 ** 2 + (m1 - m2) ** 2) / (2 * s2 ** 2) - 0.5).sum(-1)
-
+    kl = _gaussian_kl_by_hand
     l_pi = ((weights * nll + c.planner_kl_weight * kl(m, sd, prior.mean, prior.stddev)) * vmask).sum() / vmask.sum()
     head = policy.proposal(s)
     l_prop = (kl(m.detach(), sd.detach(), head.mean, head.stddev) * vmask).sum() / vmask.sum()
@@ -542,8 +559,9 @@ def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, ep
     expected = _reference_stage2_loss(policy, batch, mu)
     if use_cql:  # mu(z) is drawn around the posterior latents, from the state prior and from the proposal head
         (z_d, prior, head, n, noise_std), = calls
-        s, _, want_z = _reference_boundary_states_and_latents(policy, batch)
-        torch.testing.assert_close(z_d, want_z)
+        window = _reference_window(policy, batch)
+        s = window.s
+        torch.testing.assert_close(z_d, _reference_latents(policy, window))
         torch.testing.assert_close(prior.mean, policy.cdae.prior(s).mean)
         torch.testing.assert_close(head.mean, policy.proposal(s).mean)
         assert (n, noise_std) == (cfg.cql_num_samples, cfg.cql_noise_std)
@@ -630,11 +648,9 @@ def test_diffusion_loss_is_the_noise_error_over_unpadded_steps(monkeypatch):
     policy = GralpPolicy(small_config()).train()
     batch = make_batch(policy.config)
     policy.forward(batch)
-    h, length = policy.config.horizon, policy.config.planner_context
-    segments = batch["action_is_pad"].reshape(-1, length, h)
-    trained = ~batch["observation.state_is_pad"][:, :-1:h]  # segments that start inside the episode
-    (mask,) = seen
-    assert torch.equal(mask, segments[trained]) and mask.any()  # make_batch's row 1 ends inside its last segment
+    window = _reference_window(policy, batch)
+    (mask,) = seen  # make_batch's row 1 ends inside its last segment, so the mask has padding
+    assert torch.equal(mask, window.seg_pad[window.valid]) and mask.any()
 
 
 def test_forward_process_and_one_step_prediction_by_hand():
@@ -715,25 +731,20 @@ def test_stage1_loss_feeds_eq5_and_the_kl_from_the_window(monkeypatch):
     _, info = policy.forward(batch)
     ((noisy, k, state, z, keep, out),), ((pred, target),) = seen, losses
 
-    h, length = cfg.horizon, cfg.planner_context
-    s, _, _ = _reference_boundary_states_and_latents(policy, batch)
-    trained = ~batch["observation.state_is_pad"][:, :-1:h]
-    states = torch.cat([batch["observation.state"], batch["observation.environment_state"]], -1)
-    seg_s = states[:, :-1].reshape(-1, length, h, S + E)[trained]
-    seg_a = batch["action"].reshape(-1, length, h, A)[trained]
-    seg_pad = batch["action_is_pad"].reshape(-1, length, h)[trained]
-    torch.testing.assert_close(state, s[trained])
+    window = _reference_window(policy, batch)
+    trained = window.valid
+    s0, seg_s, seg_a, seg_pad = window.s[trained], window.seg_s[trained], window.seg_a[trained], window.seg_pad[trained]
+    torch.testing.assert_close(state, s0)
     assert ((k >= 0) & (k < 5)).all() and torch.equal(keep, torch.ones(len(k), 1))
     abar = torch.tensor(_cosine_abar_by_hand(5))[k].view(-1, 1, 1)
     torch.testing.assert_close(noisy, abar.sqrt() * seg_a + (1 - abar).sqrt() * target, rtol=1e-4, atol=1e-5)
     assert pred is out
     with torch.no_grad():
         q = policy.cdae.posterior(seg_s, seg_a, seg_pad)
-        p = policy.cdae.prior(s[trained])
+        p = policy.cdae.prior(s0)
     standardized = (z.detach() - q.mean) / q.stddev
     assert standardized.abs().mean() > 0.4  # a draw: E|N(0, 1)| = 0.8; the mean would give 0
-    mq, sq, mp, sp = q.mean, q.stddev, p.mean, p.stddev
-    kl = (torch.log(sp / sq) + (sq ** 2 + (mq - mp) ** 2) / (2 * sp ** 2) - 0.5).sum(-1).mean()
+    kl = _gaussian_kl_by_hand(q.mean, q.stddev, p.mean, p.stddev).mean()
     assert info["kl"] == pytest.approx(kl.item(), rel=1e-5)
     with torch.no_grad():
         at_1 = original(noisy, torch.ones_like(k), state, z, keep)
@@ -898,15 +909,17 @@ def test_cem_refits_to_its_elites_with_the_std_floor():
     both rounds are reproduced from the seed."""
     seen = []
 
+    def value(c):
+        return -100.0 * (c[..., 0] - 1.0) ** 2
+
     def score(c):
         seen.append(c)
-        return -100.0 * (c[..., 0] - 1.0) ** 2
+        return value(c)
 
     torch.manual_seed(0)
     eps1, eps2 = torch.randn(1, 200, 2), torch.randn(1, 200, 2)
     round1 = eps1  # mean 0, std 1 (above the floor)
-    elites = round1[0, score(round1)[0].topk(10).indices]
-    seen.clear()
+    elites = round1[0, value(round1)[0].topk(10).indices]
     mean, std = elites.mean(dim=0), elites.std(dim=0, unbiased=False)
     assert std[0] < 0.3 < std[1]
     round2 = mean + torch.stack([torch.tensor(0.3), std[1]]) * eps2
