@@ -35,6 +35,7 @@ CEM_SCORES = f"{METHOD}::test_cem_scores_each_candidate_by_q_min_of_its_state"
 CEM_RETURNS_ITS_BEST_CANDIDATE = f"{METHOD}::test_cem_returns_its_best_candidate"
 CONSERVATIVE_GAP_VALUES_AND_GRADIENTS = f"{METHOD}::test_conservative_gap_values_and_gradients"
 SOFT_MAXIMUM_FIXED_POINT = f"{METHOD}::test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state"
+MEAN_AND_HINGE_FIXED_POINTS = f"{METHOD}::test_mean_and_hinge_cql_keep_the_order_of_in_support_modes"
 DECODE_IS_DDIM_OF_THE_DENOISER_GIVEN_S_AND_Z = f"{METHOD}::test_decode_is_ddim_of_the_denoiser_given_s_and_z"
 EXPECTILE_LOSS_WEIGHTS_THE_TWO_SIDES = f"{METHOD}::test_expectile_loss_weights_the_two_sides"
 H_STEP_TARGET_AT_EPISODE_ENDS = f"{POLICY}::test_h_step_target_at_episode_ends"
@@ -127,7 +128,10 @@ MUTATIONS = [
              (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
     Mutation("hinge_pushes_the_data_latent", "lerobot_gralp/critics.py",
              "(q_proposals - q_data.detach().unsqueeze(-1))", "(q_proposals - q_data.unsqueeze(-1))",
-             (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
+             (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS, MEAN_AND_HINGE_FIXED_POINTS)),
+    Mutation("mean_data_term_detached", "lerobot_gralp/critics.py",
+             "return q_proposals.mean(dim=-1) - q_data\n", "return q_proposals.mean(dim=-1) - q_data.detach()\n",
+             (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, MEAN_AND_HINGE_FIXED_POINTS)),
     Mutation("expectile_is_mse", "lerobot_gralp/critics.py",
              "w = torch.where(u < 0, 1.0 - expectile, expectile)", "w = torch.full_like(u, 0.5)",
              (EXPECTILE_LOSS_WEIGHTS_THE_TWO_SIDES, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),

@@ -4,7 +4,8 @@ These tests are written so that an error in the method makes one of them fail. E
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (75 of 75 caught on 2026-12-24,
 in 36 minutes beside two training runs; the 28 added after that run, ``prior_proposals_are_the_head`` to
-``awr_advantage_from_the_target_v`` below, each caught when run alone with ``-k`` on 2026-12-24/25; some catch
+``awr_advantage_from_the_target_v`` below, and ``mean_data_term_detached``, each caught when run alone with ``-k``
+on 2026-12-24/25; some catch
 errors in the data, env and camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
@@ -19,7 +20,10 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state``
 - ``cql_gap_dropped_in_wiring``, the stage-2 loss drops the CQL gap: ``test_stage2_loss_is_the_papers_equations``
 - ``hinge_pushes_the_data_latent``, the hinge estimator lets its gradient reach Q(s, z_D):
-  ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations``
+  ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations``,
+  ``test_mean_and_hinge_cql_keep_the_order_of_in_support_modes``
+- ``mean_data_term_detached``, the literal mean of Eq. 10 with Q(s, z_D) detached:
+  ``test_conservative_gap_values_and_gradients``, ``test_mean_and_hinge_cql_keep_the_order_of_in_support_modes``
 - ``expectile_is_mse``, expectile replaced by plain MSE: ``test_expectile_loss_weights_the_two_sides``,
   ``test_stage2_loss_is_the_papers_equations``
 - ``q_min_is_max``, ``q_min`` takes the max of Q1 and Q2: ``test_q_min_is_the_elementwise_minimum``,
@@ -341,6 +345,40 @@ def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
     assert fixed_point([0.0, 0.5, 0.6, 0.7], [0.1, 0.2, 0.3, 0.4], 0.3, 1e-4) == pytest.approx(
         [0.3] + [0.5889] * 3, abs=1e-3)
     assert fixed_point([1.0, 0.0], [0.5, 0.5], 0.1, 1e-4) == pytest.approx([0.9, 0.1], abs=1e-3)
+
+
+def test_mean_and_hinge_cql_keep_the_order_of_in_support_modes():
+    """The table of the soft-maximum test above, for the literal mean of Eq. 10 and for the hinge: the
+    compression of docs/method.md ("Known limit: several modes") is the soft maximum's.
+
+    Sample k (share p_k) has z_D = mode k and one proposal in each of the other K - 1 modes (one in its own mode
+    would tie with z_D exactly, which continuous samples never do). Setting the update of Q_m to 0:
+    * ``"mean"``: p_m (Q_m - r_m) - alpha p_m + alpha (1 - p_m) / (K - 1) = 0, so
+      Q_m = r_m + alpha (1 - (1 - p_m) / ((K - 1) p_m)): the modes stay at their returns when the data show them
+      equally often, and a rarer mode moves down by its deficit. r = (0, 0.5, 0.6, 0.7), p = (0.1, 0.2, 0.3, 0.4),
+      alpha 0.3: (1 - p) / (3 p) = (3, 4/3, 7/9, 1/2), so Q = (-0.6, 0.4, 0.6667, 0.85).
+    * ``"hinge"`` (Q(s, z_D) detached): a proposal in mode m is pushed by alpha / (K - 1) for each sample whose
+      own mode scores lower, so p_m (Q_m - r_m) + alpha sum_{k: Q_k < Q_m} p_k / (K - 1) = 0. Six equal shares,
+      alpha 0.3: Q_m = r_m - 0.06 (number of lower modes) = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7) for r = 0.2 .. 1.0.
+    The hinge's update is no gradient of one loss (the reference is detached), so the fixed point is found by
+    iterating the update the optimiser applies, preconditioned by the shares.
+    """
+    def fixed_point(r, p, alpha, estimator):
+        r, p = torch.tensor(r, dtype=torch.float64), torch.tensor(p, dtype=torch.float64)
+        others = torch.tensor([[j for j in range(len(r)) if j != k] for k in range(len(r))])
+        q = r.clone().requires_grad_(True)
+        for _ in range(2000):
+            gap = conservative_gap(q, q[others], estimator, temperature=1.0)
+            (grad,) = torch.autograd.grad(cql_q_loss(q, r, gap, alpha, weight=p)[0], q)
+            with torch.no_grad():
+                q -= 0.5 * grad * p.sum() / p
+        return q.detach().tolist()
+
+    assert fixed_point([0.0, 0.5, 0.6, 0.7], [0.1, 0.2, 0.3, 0.4], 0.3, "mean") == pytest.approx(
+        [-0.6, 0.4, 0.6 + 0.2 / 3, 0.85], abs=1e-6)
+    rewards = [0.2, 0.36, 0.52, 0.68, 0.84, 1.0]
+    assert fixed_point(rewards, [1 / 6] * 6, 0.3, "mean") == pytest.approx(rewards, abs=1e-6)
+    assert fixed_point(rewards, [1 / 6] * 6, 0.3, "hinge") == pytest.approx([0.2, 0.3, 0.4, 0.5, 0.6, 0.7], abs=1e-6)
 
 
 def test_expectile_loss_weights_the_two_sides():
