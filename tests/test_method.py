@@ -21,9 +21,9 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``cql_gap_dropped_in_wiring``, the stage-2 loss drops the CQL gap: ``test_stage2_loss_is_the_papers_equations``
 - ``hinge_pushes_the_data_latent``, the hinge estimator lets its gradient reach Q(s, z_D):
   ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations``,
-  ``test_mean_and_hinge_cql_keep_the_order_of_in_support_modes``
+  ``test_mean_and_hinge_cql_fixed_points_on_one_state``
 - ``mean_data_term_detached``, the literal mean of Eq. 10 with Q(s, z_D) detached:
-  ``test_conservative_gap_values_and_gradients``, ``test_mean_and_hinge_cql_keep_the_order_of_in_support_modes``
+  ``test_conservative_gap_values_and_gradients``, ``test_mean_and_hinge_cql_fixed_points_on_one_state``
 - ``expectile_is_mse``, expectile replaced by plain MSE: ``test_expectile_loss_weights_the_two_sides``,
   ``test_stage2_loss_is_the_papers_equations``
 - ``q_min_is_max``, ``q_min`` takes the max of Q1 and Q2: ``test_q_min_is_the_elementwise_minimum``,
@@ -347,16 +347,18 @@ def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
     assert fixed_point([1.0, 0.0], [0.5, 0.5], 0.1, 1e-4) == pytest.approx([0.9, 0.1], abs=1e-3)
 
 
-def test_mean_and_hinge_cql_keep_the_order_of_in_support_modes():
-    """The table of the soft-maximum test above, for the literal mean of Eq. 10 and for the hinge: the
-    compression of docs/method.md ("Known limit: several modes") is the soft maximum's.
+def test_mean_and_hinge_cql_fixed_points_on_one_state():
+    """The table of the soft-maximum test above, for the literal mean of Eq. 10 and for the hinge: with equally
+    common modes both keep the returns' order, where the soft maximum ties them (docs/method.md, "Known limit:
+    several modes"); with a rare best mode the mean puts it last.
 
     Sample k (share p_k) has z_D = mode k and one proposal in each of the other K - 1 modes (one in its own mode
     would tie with z_D exactly, which continuous samples never do). Setting the update of Q_m to 0:
     * ``"mean"``: p_m (Q_m - r_m) - alpha p_m + alpha (1 - p_m) / (K - 1) = 0, so
       Q_m = r_m + alpha (1 - (1 - p_m) / ((K - 1) p_m)): the modes stay at their returns when the data show them
       equally often, and a rarer mode moves down by its deficit. r = (0, 0.5, 0.6, 0.7), p = (0.1, 0.2, 0.3, 0.4),
-      alpha 0.3: (1 - p) / (3 p) = (3, 4/3, 7/9, 1/2), so Q = (-0.6, 0.4, 0.6667, 0.85).
+      alpha 0.3: (1 - p) / (3 p) = (3, 4/3, 7/9, 1/2), so Q = (-0.6, 0.4, 0.6667, 0.85); the shares reversed,
+      (1 - p) / (3 p) = (1/2, 7/9, 4/3, 3) and Q = (0.15, 0.5667, 0.5, 0.1): the best mode last.
     * ``"hinge"`` (Q(s, z_D) detached): a proposal in mode m is pushed by alpha / (K - 1) for each sample whose
       own mode scores lower, so p_m (Q_m - r_m) + alpha sum_{k: Q_k < Q_m} p_k / (K - 1) = 0. Six equal shares,
       alpha 0.3: Q_m = r_m - 0.06 (number of lower modes) = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7) for r = 0.2 .. 1.0.
@@ -376,6 +378,8 @@ def test_mean_and_hinge_cql_keep_the_order_of_in_support_modes():
 
     assert fixed_point([0.0, 0.5, 0.6, 0.7], [0.1, 0.2, 0.3, 0.4], 0.3, "mean") == pytest.approx(
         [-0.6, 0.4, 0.6 + 0.2 / 3, 0.85], abs=1e-6)
+    assert fixed_point([0.0, 0.5, 0.6, 0.7], [0.4, 0.3, 0.2, 0.1], 0.3, "mean") == pytest.approx(
+        [0.15, 0.5 + 0.2 / 3, 0.5, 0.1], abs=1e-6)
     rewards = [0.2, 0.36, 0.52, 0.68, 0.84, 1.0]
     assert fixed_point(rewards, [1 / 6] * 6, 0.3, "mean") == pytest.approx(rewards, abs=1e-6)
     assert fixed_point(rewards, [1 / 6] * 6, 0.3, "hinge") == pytest.approx([0.2, 0.3, 0.4, 0.5, 0.6, 0.7], abs=1e-6)
