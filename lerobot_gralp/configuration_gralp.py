@@ -14,7 +14,7 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from .cdae import DECODE_AGGREGATES
-from .critics import CQL_ESTIMATORS
+from .critics import CQL_ESTIMATORS, PROPOSAL_SOURCES
 from .optim import GralpAdamConfig, GralpSchedulerConfig
 
 #: Camera backbones and poolings (:mod:`lerobot_gralp.vision`).
@@ -37,10 +37,10 @@ ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_e
 #: can share one trained CDAE (``scripts/sweep.py`` does).
 STAGE2_FIELDS = ACTING_FIELDS | frozenset({
     "critic_hidden_dim", "critic_layers", "discount", "expectile", "value_target", "cql_alpha", "cql_estimator",
-    "cql_temperature", "cql_num_samples", "cql_noise_std", "target_update_tau", "reward_scale", "episode_end",
-    "reward_from", "planner_layers", "planner_heads", "planner_dim", "planner_dropout", "planner_components",
-    "use_rtg", "awr_temperature",
-    "awr_weight_clip", "planner_kl_weight", "use_cql", "stage2_steps", "critic_lr", "planner_lr",
+    "cql_temperature", "cql_num_samples", "cql_noise_std", "cql_proposal_sources", "target_update_tau",
+    "reward_scale", "episode_end", "reward_from", "planner_layers", "planner_heads", "planner_dim",
+    "planner_dropout", "planner_components", "use_rtg", "awr_temperature", "awr_weight_clip", "planner_kl_weight",
+    "use_cql", "stage2_steps", "critic_lr", "planner_lr",
 })
 
 
@@ -175,6 +175,12 @@ class GralpConfig(PreTrainedConfig):
             variations of dataset skills at s) and samples of the proposal head.
         cql_noise_std: std of the Gaussian perturbations of encoder latents (ours: 0.5, about the spread of
             the posterior latents on the RoboSuite data).
+        cql_proposal_sources: which of the three sources of mu(z) are drawn (``critics.PROPOSAL_SOURCES``), in
+            that order: ``"perturbed"`` (z_D + noise), ``"prior"`` (p(z|s)), ``"head"`` (the proposal head).
+            Default all three, as Sec. 3.4. The prior's samples also land on the other in-support skills of s, and
+            the soft maximum then pushes the better of them down whenever a worse one is the data latent
+            (docs/method.md, "Known limit: several modes"); ``("perturbed",)`` keeps the proposals near each
+            sample's own skill (measured on the ring bandit, docs/RESULTS.md).
         target_update_tau: Polyak rate of the target critic, applied in ``update()``. Ours: 0.05 (IQL's 0.005
             lags ~200 steps per H-step backup: at the quickstart budgets values had not propagated to the start
             of the episodes, docs/method.md); for runs of 100k steps and more a smaller rate is also fine.
@@ -313,6 +319,7 @@ class GralpConfig(PreTrainedConfig):
     cql_temperature: float = 0.02
     cql_num_samples: int = 4
     cql_noise_std: float = 0.5
+    cql_proposal_sources: tuple[str, ...] = ("perturbed", "prior", "head")
     target_update_tau: float = 0.05
     reward_scale: float = 1.0
     episode_end: Literal["auto", "terminal", "timeout"] = "auto"
@@ -390,6 +397,10 @@ class GralpConfig(PreTrainedConfig):
                      "cem_min_std", "grad_clip_norm"):
             value = getattr(self, name)
             _check(value >= 0.0, name, ">= 0", value)
+        sources = self.cql_proposal_sources
+        _check(len(sources) > 0 and len(set(sources)) == len(sources) and set(sources) <= set(PROPOSAL_SOURCES),
+               "cql_proposal_sources", f"a non-empty subset of {PROPOSAL_SOURCES} without repeats", sources)
+        self.cql_proposal_sources = tuple(s for s in PROPOSAL_SOURCES if s in sources)  # the documented order
         _check(self.cql_estimator in CQL_ESTIMATORS, "cql_estimator", f"one of {CQL_ESTIMATORS}", self.cql_estimator)
         for name in ("zforce_eps", "latent_min_std", "awr_temperature", "reward_scale", "cql_temperature", "cdae_lr",
                      "critic_lr", "planner_lr"):

@@ -110,18 +110,29 @@ def expectile_value_loss(v: Tensor, q_target: Tensor, expectile: float, weight: 
     return (weight * w * u.pow(2)).sum() / weight.sum().clamp(min=1.0)
 
 
-def cql_proposals(z_data: Tensor, prior: Independent, proposal: Independent, n: int, noise_std: float) -> Tensor:
-    """Samples of mu(z) (Sec. 3.4): (..., 3n, Dz).
+#: The sources of mu(z) :func:`cql_proposals` draws from, in the order it draws them.
+PROPOSAL_SOURCES = ("perturbed", "prior", "head")
 
-    * Gaussian perturbations of the encoder latent: z_D + noise_std * eps,
-    * local variations of dataset skills: samples of the state prior p(z|s), which is trained to cover
-      the skills the dataset shows at s,
-    * samples of the proposal head trained to match the planner.
+
+def cql_proposals(z_data: Tensor, prior: Independent, proposal: Independent, n: int, noise_std: float,
+                  sources: tuple[str, ...] = PROPOSAL_SOURCES) -> Tensor:
+    """Samples of mu(z) (Sec. 3.4): (..., n len(sources), Dz), n from each source in ``sources``, in the order of
+    :data:`PROPOSAL_SOURCES`:
+
+    * ``"perturbed"``: Gaussian perturbations of the encoder latent, z_D + noise_std * eps,
+    * ``"prior"``: local variations of dataset skills: samples of the state prior p(z|s), which is trained to
+      cover the skills the dataset shows at s,
+    * ``"head"``: samples of the proposal head trained to match the planner.
     """
-    perturbed = z_data.unsqueeze(-2) + noise_std * torch.randn(
-        *z_data.shape[:-1], n, z_data.shape[-1], device=z_data.device
-    )
-    return torch.cat([perturbed, sample_n(prior, n), sample_n(proposal, n)], dim=-2).detach()
+    drawn = []
+    if "perturbed" in sources:
+        drawn.append(z_data.unsqueeze(-2) + noise_std * torch.randn(
+            *z_data.shape[:-1], n, z_data.shape[-1], device=z_data.device))
+    if "prior" in sources:
+        drawn.append(sample_n(prior, n))
+    if "head" in sources:
+        drawn.append(sample_n(proposal, n))
+    return torch.cat(drawn, dim=-2).detach()
 
 
 def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temperature: float,

@@ -384,7 +384,8 @@ class GralpPolicy(PreTrainedPolicy):
         q1, q2 = self.critic.q(s, z)
         proposal = self.proposal(s)
         if c.use_cql and c.cql_alpha > 0:
-            mu = cql_proposals(z, behaviour, detached(proposal), c.cql_num_samples, c.cql_noise_std)
+            mu = cql_proposals(z, behaviour, detached(proposal), c.cql_num_samples, c.cql_noise_std,
+                             c.cql_proposal_sources)
             q1_mu, q2_mu = self.critic.q(s.unsqueeze(2).expand(-1, -1, mu.shape[2], -1), mu)
             v_state = self.critic_target.v(s) if c.cql_estimator == "hinge_value" else None
             gap_1 = conservative_gap(q1, q1_mu, c.cql_estimator, c.cql_temperature, v_state)

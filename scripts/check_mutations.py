@@ -67,6 +67,7 @@ MIXTURE_CEM = f"{METHOD}::test_mixture_cem_searches_inside_each_component_and_sk
 MIXTURE_ACTING = f"{METHOD}::test_mixture_planner_acts_from_its_best_eligible_component"
 MIXTURE_ROWS = f"{METHOD}::test_mixture_cem_keeps_each_rows_components_and_states_apart"
 CQL_PROPOSALS = f"{METHOD}::test_cql_proposals_are_perturbed_data_then_prior_then_head_samples"
+CQL_PROPOSAL_SOURCES = f"{METHOD}::test_cql_proposals_draw_only_the_chosen_sources_in_their_order"
 DIFFUSION_LOSS = f"{METHOD}::test_diffusion_loss_is_the_noise_error_over_unpadded_steps"
 FORWARD_PROCESS = f"{METHOD}::test_forward_process_and_one_step_prediction_by_hand"
 ZFORCE_BY_HAND = f"{METHOD}::test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step"
@@ -289,14 +290,19 @@ MUTATIONS = [
              'ctx["rtg"][:, -1] = self.critic.v(state)', 'ctx["rtg"][:, -1] = 0.0',
              (RTG_TOKEN,)),
     Mutation("prior_proposals_are_the_head", "lerobot_gralp/critics.py",
-             "sample_n(prior, n), sample_n(proposal, n)", "sample_n(proposal, n), sample_n(proposal, n)",
-             (CQL_PROPOSALS,)),
+             "drawn.append(sample_n(prior, n))", "drawn.append(sample_n(proposal, n))",
+             (CQL_PROPOSALS, CQL_PROPOSAL_SOURCES)),
     Mutation("proposal_noise_ignored", "lerobot_gralp/critics.py",
-             "perturbed = z_data.unsqueeze(-2) + noise_std * torch.randn(",
-             "perturbed = z_data.unsqueeze(-2) + 0.0 * torch.randn(", (CQL_PROPOSALS,)),
+             "drawn.append(z_data.unsqueeze(-2) + noise_std * torch.randn(",
+             "drawn.append(z_data.unsqueeze(-2) + 0.0 * torch.randn(", (CQL_PROPOSALS, CQL_PROPOSAL_SOURCES)),
+    Mutation("proposal_sources_ignored", "lerobot_gralp/critics.py",
+             'if "prior" in sources:', "if True:", (CQL_PROPOSAL_SOURCES,)),
     Mutation("cql_proposals_from_the_head_in_wiring", "lerobot_gralp/modeling_gralp.py",
              "mu = cql_proposals(z, behaviour, detached(proposal),",
              "mu = cql_proposals(z, detached(proposal), detached(proposal),", (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
+    Mutation("proposal_sources_not_passed", "lerobot_gralp/modeling_gralp.py",
+             "c.cql_noise_std,\n                             c.cql_proposal_sources)", "c.cql_noise_std)",
+             (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
     Mutation("expectile_unweighted", "lerobot_gralp/critics.py",
              "return (weight * w * u.pow(2)).sum() / weight.sum().clamp(min=1.0)", "return (w * u.pow(2)).mean()",
              (EXPECTILE_LOSS_WEIGHTS_THE_TWO_SIDES, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),

@@ -64,7 +64,11 @@ EARLIER_DEFAULTS = {"zforce_max_norm": None, "decode_starts": 1}
 VARIANTS = {"cql": {}, "no_cql": {"use_cql": False}}
 #: other critics, run with --extra NAME (diagnostics of why a critic does or does not rank the modes)
 EXTRA = {"cql_mean": {"cql_estimator": "mean"}, "cql_alpha0.05": {"cql_alpha": 0.05},
-         "cql_hinge_value": {"cql_estimator": "hinge_value"}, "cql_T1": {"cql_temperature": 1.0}}
+         "cql_hinge_value": {"cql_estimator": "hinge_value"}, "cql_T1": {"cql_temperature": 1.0},
+         # mu(z) without the prior's samples, which land on every mode of the state (docs/method.md, "Known limit:
+         # several modes"): perturbations of z_D only, and those with the proposal head's samples
+         "cql_local": {"cql_proposal_sources": ("perturbed",)},
+         "cql_local_head": {"cql_proposal_sources": ("perturbed", "head")}}
 
 
 def reward(actions: np.ndarray) -> np.ndarray:
@@ -325,8 +329,8 @@ def main() -> None:
     parser.add_argument("--draw-seed", type=int, default=0)
     parser.add_argument("--extra", nargs="*", choices=sorted(EXTRA), default=[],
                         help="other critics to train beside the two of the figure")
-    parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(VARIANTS),
-                        help="the stage-2 variants to train (default: both of the figure)")
+    parser.add_argument("--variants", nargs="*", choices=sorted(VARIANTS), default=list(VARIANTS),
+                        help="the stage-2 variants to train (default: both of the figure; none: only --extra)")
     parser.add_argument("--acting", action="append", default=[], metavar="NAME=JSON",
                         help="also act with these acting-time settings (GralpConfig fields), each trained model")
     parser.add_argument("--earlier-defaults", action="store_true",

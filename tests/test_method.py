@@ -227,6 +227,7 @@ from lerobot_gralp import modeling_gralp
 from lerobot_gralp.cdae import diffusion_loss, kl_loss, zforce_loss
 from lerobot_gralp.cem import cem_refine, mixture_cem_refine
 from lerobot_gralp.critics import (
+    PROPOSAL_SOURCES,
     LatentCritic,
     conservative_gap,
     cql_proposals,
@@ -308,6 +309,31 @@ def test_cql_proposals_are_perturbed_data_then_prior_then_head_samples():
     assert (eps[0] - eps[1]).abs().mean() > 0.5  # each row draws its own perturbations
     exact = cql_proposals(z_data, prior, head, 2, 0.0)[:, :2]
     assert torch.equal(exact, z_data.detach().unsqueeze(1).expand(-1, 2, -1))
+
+
+def test_cql_proposals_draw_only_the_chosen_sources_in_their_order():
+    """``cql_proposal_sources`` picks the blocks of mu(z): the prior (at +100) and the head (at -100) show which
+    block came from where, and each block is the same draw as with every source (perturbations first, then the
+    prior, then the head, from one random stream: the default draws exactly what it drew before the option)."""
+    z_data = torch.zeros(2, 3)
+    prior = diag_gaussian(torch.full((2, 3), 100.0), torch.full((2, 3), 0.5))
+    head = diag_gaussian(torch.full((2, 3), -100.0), torch.full((2, 3), 2.0))
+
+    def draw(sources):
+        torch.manual_seed(0)
+        return cql_proposals(z_data, prior, head, 5, 0.3, sources)
+
+    every = draw(("perturbed", "prior", "head"))
+    torch.manual_seed(0)
+    assert torch.equal(every, cql_proposals(z_data, prior, head, 5, 0.3))  # the default: all three
+    torch.manual_seed(0)
+    torch.testing.assert_close(every[:, :5], 0.3 * torch.randn(2, 5, 3))  # z_D = 0: the noise itself
+    assert torch.equal(draw(("perturbed",)), every[:, :5])
+    local_head = draw(("perturbed", "head"))
+    assert local_head.shape == (2, 10, 3) and torch.equal(local_head[:, :5], every[:, :5])
+    assert (local_head[:, 5:] < -90).all()  # the head's block, no prior sample among them
+    prior_only = draw(("prior",))
+    assert prior_only.shape == (2, 5, 3) and (prior_only > 90).all()
 
 
 def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
@@ -572,16 +598,17 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
     return l_v + l_q + l_pi + l_prop
 
 
-@pytest.mark.parametrize(("estimator", "use_cql", "episode_end", "value_target"), [
-    ("hinge", True, "terminal", "q"), ("hinge", True, "timeout", "y"), ("logsumexp", True, "terminal", "q"),
-    ("logsumexp_detached", True, "timeout", "q"), ("mean", True, "terminal", "y"), ("hinge", False, "terminal", "q"),
-    ("hinge_value", True, "timeout", "y"), ("logsumexp", True, "timeout", "y"),
+@pytest.mark.parametrize(("estimator", "use_cql", "episode_end", "value_target", "sources"), [
+    ("hinge", True, "terminal", "q", PROPOSAL_SOURCES), ("hinge", True, "timeout", "y", PROPOSAL_SOURCES),
+    ("logsumexp", True, "terminal", "q", PROPOSAL_SOURCES), ("logsumexp_detached", True, "timeout", "q", ("head",)),
+    ("mean", True, "terminal", "y", PROPOSAL_SOURCES), ("hinge", False, "terminal", "q", PROPOSAL_SOURCES),
+    ("hinge_value", True, "timeout", "y", PROPOSAL_SOURCES), ("logsumexp", True, "timeout", "y", ("perturbed",)),
 ])
-def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, episode_end, value_target):
+def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, episode_end, value_target, sources):
     torch.manual_seed(0)
     cfg = small_config(stage1_steps=0, planner_dropout=0.0, cql_estimator=estimator, use_cql=use_cql,
                        episode_end=episode_end, cql_alpha=0.7, expectile=0.8, awr_temperature=0.5,
-                       value_target=value_target, reward_scale=2.5)
+                       value_target=value_target, reward_scale=2.5, cql_proposal_sources=sources)
     policy = GralpPolicy(cfg)
     with torch.no_grad():  # a target critic that differs from the online one
         for p in policy.critic_target.parameters():
@@ -600,13 +627,13 @@ def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, ep
     loss, info = policy.forward(batch)
     expected = _reference_stage2_loss(policy, batch, mu)
     if use_cql:  # mu(z) is drawn around the posterior latents, from the state prior and from the proposal head
-        (z_d, prior, head, n, noise_std), = calls
+        (z_d, prior, head, n, noise_std, drawn_sources), = calls
         window = _reference_window(policy, batch)
         s = window.s
         torch.testing.assert_close(z_d, _reference_latents(policy, window))
         torch.testing.assert_close(prior.mean, policy.cdae.prior(s).mean)
         torch.testing.assert_close(head.mean, policy.proposal(s).mean)
-        assert (n, noise_std) == (cfg.cql_num_samples, cfg.cql_noise_std)
+        assert (n, noise_std, drawn_sources) == (cfg.cql_num_samples, cfg.cql_noise_std, sources)
     else:
         assert calls == []
     torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)

@@ -88,13 +88,13 @@ from ..envs.pointmaze_env import FPS as POINTMAZE_FPS
 from .d4rl import kitchen_task_names, kitchen_terminal
 from .layout import (
     ACTION,
-    POINTMAZE_ACTION_DIM,
     ADROIT_ACTION_DIMS,
     ADROIT_OBS_DIMS,
     KITCHEN_ACTION_DIM,
     KITCHEN_GYMNASIUM_OBS_DIM,
     OBS_ENV_STATE,
     OBS_STATE,
+    POINTMAZE_ACTION_DIM,
     Layout,
     adroit_layout,
     adroit_state,
