@@ -122,6 +122,10 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``prior_proposals_are_the_head``, mu(z)'s prior block drawn from the proposal head:
   ``test_cql_proposals_are_perturbed_data_then_prior_then_head_samples``
 - ``proposal_noise_ignored``, mu(z)'s perturbations of z_D without their noise: the same test
+- ``proposal_sources_ignored``, mu(z) draws the prior's block whatever ``cql_proposal_sources`` says:
+  ``test_cql_proposals_draw_only_the_chosen_sources_in_their_order``
+- ``proposal_sources_not_passed``, the stage-2 loss draws every source whatever the config says:
+  ``test_stage2_loss_is_the_papers_equations``
 - ``cql_proposals_from_the_head_in_wiring``, the stage-2 loss passes the proposal head as the prior of mu(z):
   ``test_stage2_loss_is_the_papers_equations``
 - ``expectile_unweighted``, the expectile loss ignores its padding weights:
