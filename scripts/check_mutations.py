@@ -35,6 +35,7 @@ CEM_SCORES = f"{METHOD}::test_cem_scores_each_candidate_by_q_min_of_its_state"
 CEM_RETURNS_ITS_BEST_CANDIDATE = f"{METHOD}::test_cem_returns_its_best_candidate"
 CONSERVATIVE_GAP_VALUES_AND_GRADIENTS = f"{METHOD}::test_conservative_gap_values_and_gradients"
 SOFT_MAXIMUM_FIXED_POINT = f"{METHOD}::test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state"
+SOFT_MAXIMUM_LOCAL_PROPOSALS = f"{METHOD}::test_soft_maximum_cql_keeps_the_modes_apart_when_proposals_stay_local"
 MEAN_AND_HINGE_FIXED_POINTS = f"{METHOD}::test_mean_and_hinge_cql_fixed_points_on_one_state"
 DECODE_IS_DDIM_OF_THE_DENOISER_GIVEN_S_AND_Z = f"{METHOD}::test_decode_is_ddim_of_the_denoiser_given_s_and_z"
 EXPECTILE_LOSS_WEIGHTS_THE_TWO_SIDES = f"{METHOD}::test_expectile_loss_weights_the_two_sides"
@@ -119,7 +120,8 @@ MUTATIONS = [
     Mutation("soft_maximum_gap_zero", "lerobot_gralp/critics.py",
              "return temperature * torch.logsumexp(both / temperature, dim=-1) - data",
              "return torch.zeros_like(data)",
-             (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
+             (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,
+              SOFT_MAXIMUM_LOCAL_PROPOSALS)),
     Mutation("soft_maximum_data_term_detached", "lerobot_gralp/critics.py",
              'data = q_data if estimator == "logsumexp" else q_data.detach()', "data = q_data.detach()",
              (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, SOFT_MAXIMUM_FIXED_POINT)),

@@ -377,6 +377,26 @@ def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
     assert fixed_point([1.0, 0.0], [0.5, 0.5], 0.1, 1e-4) == pytest.approx([0.9, 0.1], abs=1e-3)
 
 
+def test_soft_maximum_cql_keeps_the_modes_apart_when_proposals_stay_local():
+    """The table of the test above with each sample's proposals off the support beside its own mode only (what
+    ``cql_proposal_sources=("perturbed",)`` aims at: no proposal on another mode), one entry Q_off_k per mode
+    with no data and so no TD term: the gap T log(e^(Q_off_k / T) + e^(Q_k / T)) - Q_k pushes Q_off_k down until
+    it is a few T below Q_k, and Q_k up by alpha (1 - p_D), which fades with it, so each mode settles at its own
+    return and the order survives; the same six modes tie at 0.62 when the proposals cover every mode."""
+    r = torch.tensor([0.2, 0.36, 0.52, 0.68, 0.84, 1.0], dtype=torch.float64)
+    p = torch.full((6,), 1 / 6, dtype=torch.float64)
+    q = r.clone().requires_grad_(True)
+    off = r.clone().requires_grad_(True)  # the proposals start level with the data
+    opt = torch.optim.Adam([q, off], lr=0.01)
+    for _ in range(3000):
+        opt.zero_grad()
+        gap = conservative_gap(q, off.unsqueeze(-1), "logsumexp", 0.02)
+        cql_q_loss(q, r, gap, 0.3, weight=p)[0].backward()
+        opt.step()
+    assert q.detach().tolist() == pytest.approx(r.tolist(), abs=0.01)
+    assert (off < q - 0.05).all()
+
+
 def test_mean_and_hinge_cql_fixed_points_on_one_state():
     """The table of the soft-maximum test above, for the literal mean of Eq. 10 and for the hinge: with equally
     common modes both keep the returns' order, where the soft maximum ties them (docs/method.md, "Known limit:
