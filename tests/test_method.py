@@ -4,8 +4,8 @@ These tests are written so that an error in the method makes one of them fail. E
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (75 of 75 caught on 2026-12-24,
 in 36 minutes beside two training runs; the 28 added after that run, ``prior_proposals_are_the_head`` to
-``awr_advantage_from_the_target_v`` below, and ``mean_data_term_detached``, each caught when run alone with ``-k``
-on 2026-12-24/25; some catch
+``awr_advantage_from_the_target_v`` below, ``mean_data_term_detached``, ``proposal_sources_ignored`` and
+``proposal_sources_not_passed``, each caught when run alone with ``-k`` on 2026-12-24/25; some catch
 errors in the data, env and camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
@@ -14,7 +14,8 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``cql_gap_zero``, the CQL gap set to 0: ``test_conservative_gap_values_and_gradients``,
   ``test_stage2_loss_is_the_papers_equations``
 - ``soft_maximum_gap_zero``, the default estimator's (the soft maximum's) gap set to 0:
-  ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations``
+  ``test_conservative_gap_values_and_gradients``, ``test_stage2_loss_is_the_papers_equations``,
+  ``test_soft_maximum_cql_keeps_the_modes_apart_when_proposals_stay_local``
 - ``soft_maximum_data_term_detached``, the soft maximum's gap gives Q(s, z_D) no gradient (as
   ``logsumexp_detached``): ``test_conservative_gap_values_and_gradients``,
   ``test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state``
@@ -120,8 +121,9 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``rtg_token_not_v_when_acting``, ``use_rtg=true``: the acting RTG token is not V(s):
   ``test_rtg_token_is_the_target_in_training_and_v_when_acting``
 - ``prior_proposals_are_the_head``, mu(z)'s prior block drawn from the proposal head:
-  ``test_cql_proposals_are_perturbed_data_then_prior_then_head_samples``
-- ``proposal_noise_ignored``, mu(z)'s perturbations of z_D without their noise: the same test
+  ``test_cql_proposals_are_perturbed_data_then_prior_then_head_samples``,
+  ``test_cql_proposals_draw_only_the_chosen_sources_in_their_order``
+- ``proposal_noise_ignored``, mu(z)'s perturbations of z_D without their noise: the same tests
 - ``proposal_sources_ignored``, mu(z) draws the prior's block whatever ``cql_proposal_sources`` says:
   ``test_cql_proposals_draw_only_the_chosen_sources_in_their_order``
 - ``proposal_sources_not_passed``, the stage-2 loss draws every source whatever the config says:
