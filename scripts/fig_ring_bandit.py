@@ -258,6 +258,15 @@ def report(rows: list[dict]) -> None:
         for key in keyed:
             by_mode = np.mean([r[key]["critic"]["q_data_by_mode"] for r in rows], axis=0)
             print(f"{key} | " + ", ".join(f"{x:.2f}" for x in by_mode))
+    for row in (r for r in rows if "data_actions" in r):  # the drawn seed: how far apart the modes' latents lie
+        modes = np.argmin(((np.asarray(row["data_actions"])[:, None] - CENTRES) ** 2).sum(-1), axis=1)
+        for key in [k for k in (*VARIANTS, *EXTRA) if "maps" in row.get(k, {})]:
+            z = np.asarray(row[key]["maps"]["z_data"])
+            centres = np.stack([z[modes == m].mean(0) for m in range(len(ANGLES))])
+            apart = np.sqrt(((centres[:, None] - centres[None]) ** 2).sum(-1)) + np.diag([np.inf] * len(ANGLES))
+            width = np.mean([z[modes == m].std(0).mean() for m in range(len(ANGLES))])
+            print(f"seed {row['seed']} {key}: data latents of neighbouring modes {apart.min(1).mean():.2f} apart "
+                  f"(centre to nearest centre, mean over modes), each mode {width:.2f} wide (mean std per axis)")
 
 
 def figure(rows: list[dict], path: Path, draw_seed: int) -> None:
