@@ -2,11 +2,9 @@
 
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
-change again in a scratch copy of the repository and checks that its tests fail (75 of 75 caught on 2026-12-24,
-in 36 minutes beside two training runs; the 28 added after that run, ``prior_proposals_are_the_head`` to
-``awr_advantage_from_the_target_v`` below, ``mean_data_term_detached``, ``proposal_sources_ignored`` and
-``proposal_sources_not_passed``, each caught when run alone with ``-k`` on 2026-12-24/25; some catch
-errors in the data, env and camera code, in the test files named beside them).
+change again in a scratch copy of the repository and checks that its tests fail (106 of 106 caught in one run on
+2026-12-25, in 24 minutes beside one or two other runs; some catch errors in the data, env and camera code, in
+the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
