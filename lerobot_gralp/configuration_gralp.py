@@ -37,7 +37,8 @@ ACTING_FIELDS = frozenset({"use_cem", "cem_iterations", "cem_population", "cem_e
 #: can share one trained CDAE (``scripts/sweep.py`` does).
 STAGE2_FIELDS = ACTING_FIELDS | frozenset({
     "critic_hidden_dim", "critic_layers", "discount", "expectile", "value_target", "cql_alpha", "cql_estimator",
-    "cql_temperature", "cql_num_samples", "cql_noise_std", "cql_proposal_sources", "target_update_tau",
+    "cql_temperature", "cql_num_samples", "cql_noise_std", "cql_proposal_sources", "cql_support_width",
+    "cql_support_state_width", "target_update_tau",
     "reward_scale", "episode_end", "reward_from", "planner_layers", "planner_heads", "planner_dim",
     "planner_dropout", "planner_components", "use_rtg", "awr_temperature", "awr_weight_clip", "planner_kl_weight",
     "use_cql", "stage2_steps", "critic_lr", "planner_lr",
@@ -179,8 +180,16 @@ class GralpConfig(PreTrainedConfig):
             that order: ``"perturbed"`` (z_D + noise), ``"prior"`` (p(z|s)), ``"head"`` (the proposal head).
             Default all three, as Sec. 3.4. The prior's samples also land on the other in-support skills of s, and
             the soft maximum then pushes the better of them down whenever a worse one is the data latent
-            (docs/method.md, "Known limit: several modes"); ``("perturbed",)`` keeps the proposals near each
-            sample's own skill (measured on the ring bandit, docs/RESULTS.md).
+            (docs/method.md, "Known limit: several modes"). Fewer sources were measured not to fix that on the
+            ring bandit (docs/RESULTS.md, "Ring bandit"): perturbations wide enough to reach off the support also
+            reach the other skills, and narrower ones leave the latents far from the data unranked.
+        cql_support_width: width, in latent units, of the support discount of the soft maximum
+            (``critics.support_discount``): a proposal within about this distance of a data latent of the batch
+            whose state is within about ``cql_support_state_width`` of the sample's is taken as in the data's
+            support and drops out of the soft maximum, so another skill the data show at s is not pushed down
+            against this sample's data latent, while a proposal off the support still is. ``None`` (default): no
+            discount, every proposal counts (Eq. 10). Only with the ``"logsumexp"`` estimators.
+        cql_support_state_width: width of the state kernel of that discount, in units of the normalised state.
         target_update_tau: Polyak rate of the target critic, applied in ``update()``. Ours: 0.05 (IQL's 0.005
             lags ~200 steps per H-step backup: at the quickstart budgets values had not propagated to the start
             of the episodes, docs/method.md); for runs of 100k steps and more a smaller rate is also fine.
@@ -320,6 +329,8 @@ class GralpConfig(PreTrainedConfig):
     cql_num_samples: int = 4
     cql_noise_std: float = 0.5
     cql_proposal_sources: tuple[str, ...] = ("perturbed", "prior", "head")
+    cql_support_width: float | None = None
+    cql_support_state_width: float = 0.1
     target_update_tau: float = 0.05
     reward_scale: float = 1.0
     episode_end: Literal["auto", "terminal", "timeout"] = "auto"
@@ -401,6 +412,12 @@ class GralpConfig(PreTrainedConfig):
         _check(len(sources) > 0 and len(set(sources)) == len(sources) and set(sources) <= set(PROPOSAL_SOURCES),
                "cql_proposal_sources", f"a non-empty subset of {PROPOSAL_SOURCES} without repeats", sources)
         self.cql_proposal_sources = tuple(s for s in PROPOSAL_SOURCES if s in sources)  # the documented order
+        _check(self.cql_support_width is None or self.cql_support_width > 0, "cql_support_width", "None or > 0",
+               self.cql_support_width)
+        _check(self.cql_support_width is None or self.cql_estimator in ("logsumexp", "logsumexp_detached"),
+               "cql_support_width", f"None with cql_estimator={self.cql_estimator!r} (the discount weighs the soft "
+               "maximum's proposals: 'logsumexp' or 'logsumexp_detached')", self.cql_support_width)
+        _check(self.cql_support_state_width > 0, "cql_support_state_width", "> 0", self.cql_support_state_width)
         _check(self.cql_estimator in CQL_ESTIMATORS, "cql_estimator", f"one of {CQL_ESTIMATORS}", self.cql_estimator)
         for name in ("zforce_eps", "latent_min_std", "awr_temperature", "reward_scale", "cql_temperature", "cdae_lr",
                      "critic_lr", "planner_lr"):

@@ -72,7 +72,9 @@ EXTRA = {"cql_mean": {"cql_estimator": "mean"}, "cql_alpha0.05": {"cql_alpha": 0
          # ... and perturbations within a mode's neighbourhood: the modes' latents lie ~0.8 apart, 0.07 wide
          "cql_local_noise0.2": {"cql_proposal_sources": ("perturbed",), "cql_noise_std": 0.2},
          "cql_local_noise0.1": {"cql_proposal_sources": ("perturbed",), "cql_noise_std": 0.1},
-         "cql_local_head_noise0.2": {"cql_proposal_sources": ("perturbed", "head"), "cql_noise_std": 0.2}}
+         "cql_local_head_noise0.2": {"cql_proposal_sources": ("perturbed", "head"), "cql_noise_std": 0.2},
+         # every source, each proposal discounted by its closeness to the data latents (critics.support_discount)
+         "cql_support0.1": {"cql_support_width": 0.1}, "cql_support0.2": {"cql_support_width": 0.2}}
 
 
 def reward(actions: np.ndarray) -> np.ndarray:

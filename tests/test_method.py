@@ -3,7 +3,8 @@
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (106 of 106 caught in one run on
-2026-12-25, in 24 minutes beside one or two other runs; some catch errors in the data, env and camera code, in
+2026-12-25, in 24 minutes beside one or two other runs; the five ``support_discount_*`` below, added after it,
+each caught when run alone with ``-k``; some catch errors in the data, env and camera code, in
 the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
@@ -124,6 +125,14 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``proposal_noise_ignored``, mu(z)'s perturbations of z_D without their noise: the same tests
 - ``proposal_sources_ignored``, mu(z) draws the prior's block whatever ``cql_proposal_sources`` says:
   ``test_cql_proposals_draw_only_the_chosen_sources_in_their_order``
+- ``support_discount_state_kernel_ignored``, the support discount counts data latents of every state:
+  ``test_support_discount_is_one_on_data_latents_of_nearby_states_and_zero_off_them``
+- ``support_discount_counts_padding``, padded positions count as data latents: the same test
+- ``support_discount_mean_not_max``, the discount averages over the batch's data latents: the same test
+- ``support_discount_not_in_the_soft_maximum``, the discount left out of the soft maximum's logits:
+  ``test_discounted_soft_maximum_leaves_in_support_proposals_alone``
+- ``support_discount_not_passed``, the stage-2 loss ignores ``cql_support_width``:
+  ``test_stage2_loss_is_the_papers_equations``
 - ``proposal_sources_not_passed``, the stage-2 loss draws every source whatever the config says:
   ``test_stage2_loss_is_the_papers_equations``
 - ``cql_proposals_from_the_head_in_wiring``, the stage-2 loss passes the proposal head as the prior of mu(z):
@@ -238,6 +247,7 @@ from lerobot_gralp.critics import (
     cql_q_loss,
     expectile_value_loss,
     polyak_update,
+    support_discount,
 )
 from lerobot_gralp.modeling_gralp import GralpPolicy
 from lerobot_gralp.nn_utils import Mish, diag_gaussian
@@ -338,6 +348,45 @@ def test_cql_proposals_draw_only_the_chosen_sources_in_their_order():
     assert (local_head[:, 5:] < -90).all()  # the head's block, no prior sample among them
     prior_only = draw(("prior",))
     assert prior_only.shape == (2, 5, 3) and (prior_only > 90).all()
+
+
+def test_support_discount_is_one_on_data_latents_of_nearby_states_and_zero_off_them():
+    """d_ij = max_b k_s(s_i, s_b) k_z(z_ij, z_b), worked out by hand: two samples with data latents 0 and 1
+    (Dz = 1), proposals at 0, 0.5, 1 and 5, latent width 0.1, state width 1. At one shared state every proposal on
+    either data latent is on the support (d = 1) and those between or beyond are not (exp(-0.5^2 / 0.02) =
+    exp(-12.5)); with the states 10 apart only the sample's own data latent counts (exp(-100 / 2) ~ 0 for the
+    other's); padding is no data."""
+    z = torch.tensor([[[0.0]], [[1.0]]])  # (B=2, L=1, Dz=1)
+    mu = torch.tensor([0.0, 0.5, 1.0, 5.0]).view(1, 1, 4, 1).expand(2, 1, 4, 1)
+    valid = torch.ones(2, 1)
+    same = support_discount(mu, z, torch.zeros(2, 1, 3), valid, latent_width=0.1, state_width=1.0)
+    torch.testing.assert_close(same, torch.tensor([1.0, math.exp(-12.5), 1.0, 0.0]).expand(2, 1, 4))
+    apart = support_discount(mu, z, torch.tensor([[[0.0, 0, 0]], [[10.0, 0, 0]]]), valid, 0.1, 1.0)
+    torch.testing.assert_close(apart[0, 0], torch.tensor([1.0, math.exp(-12.5), math.exp(-50.0), 0.0]))
+    torch.testing.assert_close(apart[1, 0], torch.tensor([math.exp(-50.0), math.exp(-12.5), 1.0, 0.0]))
+    padded = support_discount(mu, z, torch.zeros(2, 1, 3), torch.tensor([[1.0], [0.0]]), 0.1, 1.0)
+    torch.testing.assert_close(padded[1, 0], torch.tensor([1.0, math.exp(-12.5), 0.0, 0.0]))  # latent 1 is padding
+    # the kernel's width: a proposal 0.1 from a data latent at the same state is exp(-1/2) on the support
+    torch.testing.assert_close(support_discount(torch.full((1, 1, 1, 1), 0.1), z[:1], torch.zeros(1, 1, 3),
+                                                valid[:1], 0.1, 1.0), torch.full((1, 1, 1), math.exp(-0.5)))
+
+
+def test_discounted_soft_maximum_leaves_in_support_proposals_alone():
+    """The gap with discounts d: T log(sum_j (1 - d_j) e^(Q_j / T) + e^(Q_D / T)) - Q_D. A proposal on the support
+    (d = 1) drops out, one off it (d = 0) counts in full, d = 1/2 halves its weight; no discount is the plain soft
+    maximum. Q_D = 0, T = 1, Q_mu = (2, 1): d = (1, 0) gives log(e + 1) - 0 = 1.3133, d = (1/2, 0) gives
+    log(e^2 / 2 + e + 1) = 1.8201, d = 0 gives log(e^2 + e + 1) = 2.4076."""
+    q_data, q_mu = torch.zeros(1), torch.tensor([[2.0, 1.0]])
+    gap = lambda d: conservative_gap(q_data, q_mu, "logsumexp", 1.0, discount=d).item()  # noqa: E731
+    assert gap(torch.tensor([[1.0, 0.0]])) == pytest.approx(math.log(math.e + 1), abs=1e-4)
+    assert gap(torch.tensor([[0.5, 0.0]])) == pytest.approx(math.log(math.e**2 / 2 + math.e + 1), abs=1e-5)
+    assert gap(torch.zeros(1, 2)) == pytest.approx(math.log(math.e**2 + math.e + 1), abs=1e-5)
+    assert gap(None) == pytest.approx(math.log(math.e**2 + math.e + 1), abs=1e-5)
+    # the proposal on the support gets no gradient; the one off it its softmax weight e / (e + 1)
+    q = q_mu.clone().requires_grad_(True)
+    discounted = conservative_gap(q_data, q, "logsumexp", 1.0, discount=torch.tensor([[1.0, 0.0]]))
+    (grad,) = torch.autograd.grad(discounted.sum(), q)
+    torch.testing.assert_close(grad, torch.tensor([[0.0, math.e / (math.e + 1)]]), atol=1e-5, rtol=0)
 
 
 def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
@@ -558,6 +607,17 @@ def _gaussian_kl_by_hand(m1, s1, m2, s2):
     return (torch.log(s2 / s1) + (s1 ** 2 + (m1 - m2) ** 2) / (2 * s2 ** 2) - 0.5).sum(-1)
 
 
+def _reference_support_discount(policy: GralpPolicy, s, z, valid, mu) -> torch.Tensor:
+    """d of each proposal (B, L, M): max over the batch's valid data latents b of
+    exp(-|s - s_b|^2 / (2 sigma_s^2)) exp(-|mu_j - z_b|^2 / (2 sigma_z^2)); 0 without the discount."""
+    c = policy.config
+    if c.cql_support_width is None:
+        return torch.zeros(mu.shape[:-1])
+    near = torch.exp(-((s[:, :, None, None] - s[None, None]) ** 2).sum(-1) / (2 * c.cql_support_state_width**2))
+    on = torch.exp(-((mu[:, :, :, None, None] - z[None, None, None]) ** 2).sum(-1) / (2 * c.cql_support_width**2))
+    return (near[:, :, None] * valid.float()[None, None, None] * on).flatten(-2).amax(-1)
+
+
 def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -> torch.Tensor:
     """Algorithm 1 lines 13-16 written out from the paper's equations, independently of the policy's code."""
     c = policy.config
@@ -605,8 +665,9 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
                 gap = q_mu.mean(-1) - q
             else:
                 data = q if c.cql_estimator == "logsumexp" else q.detach()
-                both = torch.cat([q_mu, data.unsqueeze(-1)], -1)
-                gap = c.cql_temperature * torch.log(torch.exp(both / c.cql_temperature).sum(-1)) - data
+                on = _reference_support_discount(policy, s, z, valid, mu)
+                t = c.cql_temperature
+                gap = t * torch.log(((1 - on) * torch.exp(q_mu / t)).sum(-1) + torch.exp(data / t)) - data
             l_q = l_q + c.cql_alpha * (gap * fit).sum() / fit.sum()
     # AWR planner (Eq. 11-12) with KL to the prior; the proposal head follows the planner
     prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], 1)
@@ -622,17 +683,24 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
     return l_v + l_q + l_pi + l_prop
 
 
-@pytest.mark.parametrize(("estimator", "use_cql", "episode_end", "value_target", "sources"), [
-    ("hinge", True, "terminal", "q", PROPOSAL_SOURCES), ("hinge", True, "timeout", "y", PROPOSAL_SOURCES),
-    ("logsumexp", True, "terminal", "q", PROPOSAL_SOURCES), ("logsumexp_detached", True, "timeout", "q", ("head",)),
-    ("mean", True, "terminal", "y", PROPOSAL_SOURCES), ("hinge", False, "terminal", "q", PROPOSAL_SOURCES),
-    ("hinge_value", True, "timeout", "y", PROPOSAL_SOURCES), ("logsumexp", True, "timeout", "y", ("perturbed",)),
+@pytest.mark.parametrize(("estimator", "use_cql", "episode_end", "value_target", "sources", "support"), [
+    ("hinge", True, "terminal", "q", PROPOSAL_SOURCES, None), ("hinge", True, "timeout", "y", PROPOSAL_SOURCES, None),
+    ("logsumexp", True, "terminal", "q", PROPOSAL_SOURCES, None),
+    ("logsumexp_detached", True, "timeout", "q", ("head",), None),
+    ("mean", True, "terminal", "y", PROPOSAL_SOURCES, None), ("hinge", False, "terminal", "q", PROPOSAL_SOURCES, None),
+    ("hinge_value", True, "timeout", "y", PROPOSAL_SOURCES, None),
+    ("logsumexp", True, "timeout", "y", ("perturbed",), None),
+    ("logsumexp", True, "terminal", "q", PROPOSAL_SOURCES, (1.0, 2.0)),
+    ("logsumexp_detached", True, "timeout", "y", PROPOSAL_SOURCES, (0.7, 3.0)),
 ])
-def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, episode_end, value_target, sources):
+def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, episode_end, value_target, sources,
+                                             support):
     torch.manual_seed(0)
+    width, state_width = support or (None, 0.1)
     cfg = small_config(stage1_steps=0, planner_dropout=0.0, cql_estimator=estimator, use_cql=use_cql,
                        episode_end=episode_end, cql_alpha=0.7, expectile=0.8, awr_temperature=0.5,
-                       value_target=value_target, reward_scale=2.5, cql_proposal_sources=sources)
+                       value_target=value_target, reward_scale=2.5, cql_proposal_sources=sources,
+                       cql_support_width=width, cql_support_state_width=state_width)
     policy = GralpPolicy(cfg)
     with torch.no_grad():  # a target critic that differs from the online one
         for p in policy.critic_target.parameters():
@@ -658,6 +726,9 @@ def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, ep
         torch.testing.assert_close(prior.mean, policy.cdae.prior(s).mean)
         torch.testing.assert_close(head.mean, policy.proposal(s).mean)
         assert (n, noise_std, drawn_sources) == (cfg.cql_num_samples, cfg.cql_noise_std, sources)
+        if support is not None:  # a discount that weighs the proposals, neither all 0 nor all 1
+            on = _reference_support_discount(policy, s, z_d, window.valid, mu)
+            assert on.min() < 0.2 and on.max() > 0.8, (on.min(), on.max())
     else:
         assert calls == []
     torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)

@@ -81,6 +81,10 @@ def train_steps(policy: GralpPolicy, n: int, seed: int = 0) -> list[dict]:
         ("beta_schedule", "cubic", "beta_schedule must be one of"),
         ("critic_layers", 1, "critic_layers must be an integer >= 2"),
         ("cql_estimator", "max", "cql_estimator must be one of"),
+        ("cql_proposal_sources", ("prior", "prior"), "cql_proposal_sources must be a non-empty subset of"),
+        ("cql_proposal_sources", (), "cql_proposal_sources must be a non-empty subset of"),
+        ("cql_support_width", 0.0, "cql_support_width must be None or > 0"),
+        ("cql_support_state_width", -1.0, "cql_support_state_width must be > 0"),
         ("planner_components", 0, "planner_components must be an integer >= 1"),
         ("planner_min_component_weight", 1.0, "planner_min_component_weight must be in [0, 1)"),
     ],
@@ -88,6 +92,13 @@ def train_steps(policy: GralpPolicy, n: int, seed: int = 0) -> list[dict]:
 def test_config_validation_names_field_and_range(field, value, message):
     with pytest.raises(ValueError, match=re.escape(f"GralpConfig.{message}")):
         small_config(**{field: value})
+
+
+def test_support_discount_needs_the_soft_maximum():
+    with pytest.raises(ValueError, match=re.escape("GralpConfig.cql_support_width must be None with "
+                                                   "cql_estimator='hinge' (the discount weighs the soft maximum")):
+        small_config(cql_support_width=0.1, cql_estimator="hinge")
+    assert small_config(cql_support_width=0.1, cql_estimator="logsumexp_detached").cql_support_width == 0.1
 
 
 def test_config_delta_indices_cover_context_segment_and_successor():
