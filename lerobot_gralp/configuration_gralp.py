@@ -188,7 +188,9 @@ class GralpConfig(PreTrainedConfig):
             whose state is within about ``cql_support_state_width`` of the sample's is taken as in the data's
             support and drops out of the soft maximum, so another skill the data show at s is not pushed down
             against this sample's data latent, while a proposal off the support still is. ``None`` (default): no
-            discount, every proposal counts (Eq. 10). Only with the ``"logsumexp"`` estimators.
+            discount, every proposal counts (Eq. 10). Only with the ``"logsumexp"`` estimators. On the ring
+            bandit it did not keep the modes' values apart (docs/RESULTS.md, "Ring bandit"): kept for the
+            comparison.
         cql_support_state_width: width of the state kernel of that discount, in units of the normalised state.
         target_update_tau: Polyak rate of the target critic, applied in ``update()``. Ours: 0.05 (IQL's 0.005
             lags ~200 steps per H-step backup: at the quickstart budgets values had not propagated to the start
