@@ -171,9 +171,10 @@ class GralpConfig(PreTrainedConfig):
         cql_temperature: temperature T of the soft maximum, in units of Q (i.e. of reward_scale * reward). The push
             on Q(s, z_D) fades once z_D beats the proposals by about T ln(M (1 - p_D) / p_D): at T = 0.1 that is
             half the return range of 0/1 rewards, at 0.02 (ours) a tenth.
-        cql_num_samples: latents drawn per state from each of the three proposal sources of mu(z):
-            Gaussian perturbations of the encoder latent, samples of the state prior p(z|s) (local
-            variations of dataset skills at s) and samples of the proposal head.
+        cql_num_samples: latents drawn per state from each proposal source of mu(z) that
+            ``cql_proposal_sources`` names (default all three): Gaussian perturbations of the encoder latent,
+            samples of the state prior p(z|s) (local variations of dataset skills at s) and samples of the
+            proposal head.
         cql_noise_std: std of the Gaussian perturbations of encoder latents (ours: 0.5, about the spread of
             the posterior latents on the RoboSuite data).
         cql_proposal_sources: which of the three sources of mu(z) are drawn (``critics.PROPOSAL_SOURCES``), in
@@ -183,15 +184,15 @@ class GralpConfig(PreTrainedConfig):
             (docs/method.md, "Known limit: several modes"). Fewer sources were measured not to fix that on the
             ring bandit (docs/RESULTS.md, "Ring bandit"): perturbations wide enough to reach off the support also
             reach the other skills, and narrower ones leave the latents far from the data unranked.
-        cql_support_width: width, in latent units, of the support discount of the soft maximum
-            (``critics.support_discount``): a proposal within about this distance of a data latent of the batch
-            whose state is within about ``cql_support_state_width`` of the sample's is taken as in the data's
-            support and drops out of the soft maximum, so another skill the data show at s is not pushed down
-            against this sample's data latent, while a proposal off the support still is. ``None`` (default): no
-            discount, every proposal counts (Eq. 10). Only with the ``"logsumexp"`` estimators. On the ring
-            bandit it did not keep the modes' values apart (docs/RESULTS.md, "Ring bandit"): kept for the
-            comparison.
-        cql_support_state_width: width of the state kernel of that discount, in units of the normalised state.
+        cql_support_width: width, in latent units, of the support test of the soft maximum
+            (``critics.support_discount``): a proposal whose kernel closeness d to the batch's data latents at
+            states near the sample's (within about ``cql_support_state_width``) exceeds 1/2 is taken as on the
+            data's support and left out of the soft maximum, so another skill the data show at s is not pushed
+            down against this sample's data latent, while a proposal off the support still is. ``None``
+            (default): every proposal counts (Eq. 10). Only with the ``"logsumexp"`` estimators. Measured on the
+            ring bandit (docs/RESULTS.md, "Ring bandit"); kept for the comparison.
+        cql_support_state_width: width of the state kernel of that test, in units of the state features the
+            critic reads (the normalised state, and camera features where there are cameras).
         target_update_tau: Polyak rate of the target critic, applied in ``update()``. Ours: 0.05 (IQL's 0.005
             lags ~200 steps per H-step backup: at the quickstart budgets values had not propagated to the start
             of the episodes, docs/method.md); for runs of 100k steps and more a smaller rate is also fine.
@@ -414,13 +415,13 @@ class GralpConfig(PreTrainedConfig):
         _check(len(sources) > 0 and len(set(sources)) == len(sources) and set(sources) <= set(PROPOSAL_SOURCES),
                "cql_proposal_sources", f"a non-empty subset of {PROPOSAL_SOURCES} without repeats", sources)
         self.cql_proposal_sources = tuple(s for s in PROPOSAL_SOURCES if s in sources)  # the documented order
+        _check(self.cql_estimator in CQL_ESTIMATORS, "cql_estimator", f"one of {CQL_ESTIMATORS}", self.cql_estimator)
         _check(self.cql_support_width is None or self.cql_support_width > 0, "cql_support_width", "None or > 0",
                self.cql_support_width)
         _check(self.cql_support_width is None or self.cql_estimator in ("logsumexp", "logsumexp_detached"),
-               "cql_support_width", f"None with cql_estimator={self.cql_estimator!r} (the discount weighs the soft "
-               "maximum's proposals: 'logsumexp' or 'logsumexp_detached')", self.cql_support_width)
+               "cql_support_width", f"None with cql_estimator={self.cql_estimator!r} (the support test picks the "
+               "soft maximum's proposals: 'logsumexp' or 'logsumexp_detached')", self.cql_support_width)
         _check(self.cql_support_state_width > 0, "cql_support_state_width", "> 0", self.cql_support_state_width)
-        _check(self.cql_estimator in CQL_ESTIMATORS, "cql_estimator", f"one of {CQL_ESTIMATORS}", self.cql_estimator)
         for name in ("zforce_eps", "latent_min_std", "awr_temperature", "reward_scale", "cql_temperature", "cdae_lr",
                      "critic_lr", "planner_lr"):
             value = getattr(self, name)

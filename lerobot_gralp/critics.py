@@ -137,30 +137,33 @@ def cql_proposals(z_data: Tensor, prior: Independent, proposal: Independent, n: 
 
 def support_discount(proposals: Tensor, z_data: Tensor, state: Tensor, valid: Tensor, latent_width: float,
                      state_width: float) -> Tensor:
-    """How much each proposal of mu(z) lies on the data's support at its state: (B, L, M) in [0, 1].
+    """How close each proposal of mu(z) lies to the data's support at its state: (B, L, M) in [0, 1].
 
     proposals: (B, L, M, Dz), z_data: (B, L, Dz) the batch's data latents, state: (B, L, S) their states,
     valid: (B, L) (padding is no data). d_ij = max_b k_s(s_i, s_b) k_z(z_ij, z_b) over the batch's data
     latents b, with Gaussian kernels k(x, x') = exp(-|x - x'|^2 / (2 width^2)): 1 for a proposal on a data latent
-    of the same state, 0 far from every data latent of every nearby state. :func:`conservative_gap` takes
-    log(1 - d) off each proposal's soft-maximum logit, so a proposal on another in-support skill of s (one the
-    data show there) is not pushed down against this sample's data latent, while one off the support still is.
+    of the same state, 0 far from every data latent of every nearby state. The stage-2 loss leaves the proposals
+    with d > 1/2 out of the soft maximum (:func:`conservative_gap`'s ``on_support``), so a proposal on another
+    in-support skill of s (one the data show there) is not pushed down against this sample's data latent, while
+    one off the support still is.
     """
     zb, sb = z_data.flatten(0, 1), state.flatten(0, 1)  # (N, Dz), (N, S)
-    near = torch.exp(-torch.cdist(state.flatten(0, 1), sb).pow(2) / (2 * state_width**2))  # (N, N)
+    exact = "donot_use_mm_for_euclid_dist"  # d = 1 on a data latent, not 1 - 1e-3 from the matmul's rounding
+    near = torch.exp(-torch.cdist(sb, sb, compute_mode=exact).pow(2) / (2 * state_width**2))  # (N, N)
     near = near * valid.flatten().to(near.dtype)  # padding is no data
     b, length, m, dz = proposals.shape
-    on = torch.exp(-torch.cdist(proposals.reshape(b * length, m, dz), zb.expand(b * length, -1, -1)).pow(2)
-                   / (2 * latent_width**2))  # (N, M, N)
+    on = torch.exp(-torch.cdist(proposals.reshape(-1, dz), zb, compute_mode=exact).pow(2)
+                   / (2 * latent_width**2)).view(b * length, m, -1)  # (N, M, N)
     return (near.unsqueeze(1) * on).amax(dim=-1).reshape(b, length, m)
 
 
 def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temperature: float,
-                     v_state: Tensor | None = None, discount: Tensor | None = None) -> Tensor:
+                     v_state: Tensor | None = None, on_support: Tensor | None = None) -> Tensor:
     """The bracket of Eq. 10, E_mu[Q(s, z)] - Q(s, z_D), per sample, in one of five estimators.
 
-    q_data: (...), q_proposals: (..., M), v_state: (...) V(s) (``"hinge_value"`` only), discount: (..., M) in
-    [0, 1] or None (:func:`support_discount`, the soft maximum only: each proposal's weight in it is 1 - d)
+    q_data: (...), q_proposals: (..., M), v_state: (...) V(s) (``"hinge_value"`` only), on_support: (..., M)
+    bool or None (the soft maximum only: the proposals left out of it, those :func:`support_discount` puts on the
+    data's support)
     -> (...). alpha times this is added to the TD loss
     (:func:`cql_q_loss`). What each estimator does to Q on the data (z_D), where the TD term pulls Q back with
     gradient (Q - y):
@@ -185,8 +188,8 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
       than this sample's is not pushed down to this sample's value; Q(s, z_D) again gets no conservative
       gradient.
     """
-    if discount is not None and estimator not in ("logsumexp", "logsumexp_detached"):
-        raise ValueError(f"a support discount weighs the soft maximum's proposals; got estimator {estimator!r}")
+    if on_support is not None and estimator not in ("logsumexp", "logsumexp_detached"):
+        raise ValueError(f"proposals on the support are left out of the soft maximum only; got {estimator!r}")
     if estimator == "mean":
         return q_proposals.mean(dim=-1) - q_data
     if estimator == "hinge":
@@ -198,9 +201,9 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
     if estimator in ("logsumexp", "logsumexp_detached"):
         data = q_data if estimator == "logsumexp" else q_data.detach()
         both = torch.cat([q_proposals, data.unsqueeze(-1)], dim=-1) / temperature
-        if discount is not None:  # log(1 - d) off each proposal's logit; 1 - 1e-6 keeps it finite at d = 1
-            weight = torch.log1p(-discount.clamp(0.0, 1.0 - 1e-6))
-            both = both + torch.cat([weight, torch.zeros_like(weight[..., :1])], dim=-1)
+        if on_support is not None:  # left out: weight 0 (z_D itself always counts, so the sum stays > 0)
+            both = both.masked_fill(torch.cat([on_support, torch.zeros_like(on_support[..., :1])], dim=-1),
+                                    float("-inf"))
         return temperature * torch.logsumexp(both, dim=-1) - data
     raise ValueError(f"unknown CQL estimator {estimator!r}; expected one of {CQL_ESTIMATORS}")
 

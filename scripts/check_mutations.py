@@ -70,7 +70,7 @@ MIXTURE_ROWS = f"{METHOD}::test_mixture_cem_keeps_each_rows_components_and_state
 CQL_PROPOSALS = f"{METHOD}::test_cql_proposals_are_perturbed_data_then_prior_then_head_samples"
 CQL_PROPOSAL_SOURCES = f"{METHOD}::test_cql_proposals_draw_only_the_chosen_sources_in_their_order"
 SUPPORT_DISCOUNT = f"{METHOD}::test_support_discount_is_one_on_data_latents_of_nearby_states_and_zero_off_them"
-DISCOUNTED_SOFT_MAXIMUM = f"{METHOD}::test_discounted_soft_maximum_leaves_in_support_proposals_alone"
+DISCOUNTED_SOFT_MAXIMUM = f"{METHOD}::test_soft_maximum_leaves_out_the_proposals_on_the_support"
 DIFFUSION_LOSS = f"{METHOD}::test_diffusion_loss_is_the_noise_error_over_unpadded_steps"
 FORWARD_PROCESS = f"{METHOD}::test_forward_process_and_one_step_prediction_by_hand"
 ZFORCE_BY_HAND = f"{METHOD}::test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step"
@@ -305,7 +305,7 @@ MUTATIONS = [
              "mu = cql_proposals(z, behaviour, detached(proposal),",
              "mu = cql_proposals(z, detached(proposal), detached(proposal),", (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
     Mutation("support_discount_state_kernel_ignored", "lerobot_gralp/critics.py",
-             "near = torch.exp(-torch.cdist(state.flatten(0, 1), sb).pow(2) / (2 * state_width**2))",
+             "near = torch.exp(-torch.cdist(sb, sb, compute_mode=exact).pow(2) / (2 * state_width**2))",
              "near = torch.ones(len(sb), len(sb))", (SUPPORT_DISCOUNT,)),
     Mutation("support_discount_counts_padding", "lerobot_gralp/critics.py",
              "near = near * valid.flatten().to(near.dtype)", "near = near", (SUPPORT_DISCOUNT,)),
@@ -313,7 +313,7 @@ MUTATIONS = [
              "return (near.unsqueeze(1) * on).amax(dim=-1)", "return (near.unsqueeze(1) * on).mean(dim=-1)",
              (SUPPORT_DISCOUNT,)),
     Mutation("support_discount_not_in_the_soft_maximum", "lerobot_gralp/critics.py",
-             "both = both + torch.cat([weight, torch.zeros_like(weight[..., :1])], dim=-1)", "both = both",
+             "both = both.masked_fill(torch.cat([on_support,", "both = both.masked_fill(torch.cat([on_support & False,",
              (DISCOUNTED_SOFT_MAXIMUM,)),
     Mutation("support_discount_not_passed", "lerobot_gralp/modeling_gralp.py",
              "on_support = None if c.cql_support_width is None else support_discount(",

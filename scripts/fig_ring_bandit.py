@@ -73,8 +73,9 @@ EXTRA = {"cql_mean": {"cql_estimator": "mean"}, "cql_alpha0.05": {"cql_alpha": 0
          "cql_local_noise0.2": {"cql_proposal_sources": ("perturbed",), "cql_noise_std": 0.2},
          "cql_local_noise0.1": {"cql_proposal_sources": ("perturbed",), "cql_noise_std": 0.1},
          "cql_local_head_noise0.2": {"cql_proposal_sources": ("perturbed", "head"), "cql_noise_std": 0.2},
-         # every source, each proposal discounted by its closeness to the data latents (critics.support_discount)
-         "cql_support0.1": {"cql_support_width": 0.1}, "cql_support0.2": {"cql_support_width": 0.2}}
+         # every source, the proposals on the data's support left out of the soft maximum (critics.support_discount;
+         # results/mechanisms/ring_bandit_val_support was made by an earlier, softer version: weights 1 - d)
+         "cql_support_out0.1": {"cql_support_width": 0.1}, "cql_support_out0.2": {"cql_support_width": 0.2}}
 
 
 def reward(actions: np.ndarray) -> np.ndarray:

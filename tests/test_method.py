@@ -129,8 +129,8 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_support_discount_is_one_on_data_latents_of_nearby_states_and_zero_off_them``
 - ``support_discount_counts_padding``, padded positions count as data latents: the same test
 - ``support_discount_mean_not_max``, the discount averages over the batch's data latents: the same test
-- ``support_discount_not_in_the_soft_maximum``, the discount left out of the soft maximum's logits:
-  ``test_discounted_soft_maximum_leaves_in_support_proposals_alone``
+- ``support_discount_not_in_the_soft_maximum``, the proposals on the support kept in the soft maximum:
+  ``test_soft_maximum_leaves_out_the_proposals_on_the_support``
 - ``support_discount_not_passed``, the stage-2 loss ignores ``cql_support_width``:
   ``test_stage2_loss_is_the_papers_equations``
 - ``proposal_sources_not_passed``, the stage-2 loss draws every source whatever the config says:
@@ -360,33 +360,39 @@ def test_support_discount_is_one_on_data_latents_of_nearby_states_and_zero_off_t
     mu = torch.tensor([0.0, 0.5, 1.0, 5.0]).view(1, 1, 4, 1).expand(2, 1, 4, 1)
     valid = torch.ones(2, 1)
     same = support_discount(mu, z, torch.zeros(2, 1, 3), valid, latent_width=0.1, state_width=1.0)
-    torch.testing.assert_close(same, torch.tensor([1.0, math.exp(-12.5), 1.0, 0.0]).expand(2, 1, 4))
+    exact = {"atol": 0.0, "rtol": 1e-4}  # exp(-12.5) = 3.7e-6 and exp(-50) are checked, not lost in an atol
+    torch.testing.assert_close(same, torch.tensor([1.0, math.exp(-12.5), 1.0, 0.0]).expand(2, 1, 4), **exact)
     apart = support_discount(mu, z, torch.tensor([[[0.0, 0, 0]], [[10.0, 0, 0]]]), valid, 0.1, 1.0)
-    torch.testing.assert_close(apart[0, 0], torch.tensor([1.0, math.exp(-12.5), math.exp(-50.0), 0.0]))
-    torch.testing.assert_close(apart[1, 0], torch.tensor([math.exp(-50.0), math.exp(-12.5), 1.0, 0.0]))
+    torch.testing.assert_close(apart[0, 0], torch.tensor([1.0, math.exp(-12.5), math.exp(-50.0), 0.0]), **exact)
+    torch.testing.assert_close(apart[1, 0], torch.tensor([math.exp(-50.0), math.exp(-12.5), 1.0, 0.0]), **exact)
     padded = support_discount(mu, z, torch.zeros(2, 1, 3), torch.tensor([[1.0], [0.0]]), 0.1, 1.0)
-    torch.testing.assert_close(padded[1, 0], torch.tensor([1.0, math.exp(-12.5), 0.0, 0.0]))  # latent 1 is padding
+    # data latent 1 is padding: the proposal on it is only exp(-50) close to latent 0
+    torch.testing.assert_close(padded[1, 0], torch.tensor([1.0, math.exp(-12.5), math.exp(-50.0), 0.0]), **exact)
     # the kernel's width: a proposal 0.1 from a data latent at the same state is exp(-1/2) on the support
     torch.testing.assert_close(support_discount(torch.full((1, 1, 1, 1), 0.1), z[:1], torch.zeros(1, 1, 3),
                                                 valid[:1], 0.1, 1.0), torch.full((1, 1, 1), math.exp(-0.5)))
 
 
-def test_discounted_soft_maximum_leaves_in_support_proposals_alone():
-    """The gap with discounts d: T log(sum_j (1 - d_j) e^(Q_j / T) + e^(Q_D / T)) - Q_D. A proposal on the support
-    (d = 1) drops out, one off it (d = 0) counts in full, d = 1/2 halves its weight; no discount is the plain soft
-    maximum. Q_D = 0, T = 1, Q_mu = (2, 1): d = (1, 0) gives log(e + 1) - 0 = 1.3133, d = (1/2, 0) gives
-    log(e^2 / 2 + e + 1) = 1.8201, d = 0 gives log(e^2 + e + 1) = 2.4076."""
-    q_data, q_mu = torch.zeros(1), torch.tensor([[2.0, 1.0]])
-    gap = lambda d: conservative_gap(q_data, q_mu, "logsumexp", 1.0, discount=d).item()  # noqa: E731
-    assert gap(torch.tensor([[1.0, 0.0]])) == pytest.approx(math.log(math.e + 1), abs=1e-4)
-    assert gap(torch.tensor([[0.5, 0.0]])) == pytest.approx(math.log(math.e**2 / 2 + math.e + 1), abs=1e-5)
-    assert gap(torch.zeros(1, 2)) == pytest.approx(math.log(math.e**2 + math.e + 1), abs=1e-5)
-    assert gap(None) == pytest.approx(math.log(math.e**2 + math.e + 1), abs=1e-5)
-    # the proposal on the support gets no gradient; the one off it its softmax weight e / (e + 1)
+def test_soft_maximum_leaves_out_the_proposals_on_the_support():
+    """``on_support`` proposals drop out of the soft maximum: T log(sum_{j off} e^(Q_j / T) + e^(Q_D / T)) - Q_D.
+    At the default T = 0.02, Q_D = 0 and Q_mu = (0.66, 0.1), a best-mode proposal 0.66 above a worst-mode data
+    latent: with the first left out the gap is 0.02 log(e^5 + 1) = 0.100135, with none left out
+    0.02 log(e^33 + e^5 + 1) = 0.66000 (the proposal on the support would dominate it), with both left out 0 (z_D
+    alone). The proposal left out gets no gradient; the other its softmax weight e^5 / (e^5 + 1)."""
+    q_data, q_mu = torch.zeros(1, dtype=torch.float64), torch.tensor([[0.66, 0.1]], dtype=torch.float64)
+    gap = lambda out: conservative_gap(q_data, q_mu, "logsumexp", 0.02, on_support=out).item()  # noqa: E731
+    assert gap(torch.tensor([[True, False]])) == pytest.approx(0.02 * math.log(math.exp(5) + 1), abs=1e-9)
+    assert gap(torch.tensor([[False, False]])) == pytest.approx(0.02 * math.log(math.exp(33) + math.exp(5) + 1),
+                                                                abs=1e-9)
+    assert gap(None) == gap(torch.tensor([[False, False]]))
+    assert gap(torch.tensor([[True, True]])) == 0.0
     q = q_mu.clone().requires_grad_(True)
-    discounted = conservative_gap(q_data, q, "logsumexp", 1.0, discount=torch.tensor([[1.0, 0.0]]))
-    (grad,) = torch.autograd.grad(discounted.sum(), q)
-    torch.testing.assert_close(grad, torch.tensor([[0.0, math.e / (math.e + 1)]]), atol=1e-5, rtol=0)
+    left_out = conservative_gap(q_data, q, "logsumexp", 0.02, on_support=torch.tensor([[True, False]]))
+    (grad,) = torch.autograd.grad(left_out.sum(), q)
+    assert grad[0, 0].item() == 0.0
+    assert grad[0, 1].item() == pytest.approx(math.exp(5) / (math.exp(5) + 1), abs=1e-9)
+    with pytest.raises(ValueError, match="left out of the soft maximum only"):
+        conservative_gap(q_data, q_mu, "hinge", 0.02, on_support=torch.tensor([[True, False]]))
 
 
 def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
@@ -665,9 +671,9 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
                 gap = q_mu.mean(-1) - q
             else:
                 data = q if c.cql_estimator == "logsumexp" else q.detach()
-                on = _reference_support_discount(policy, s, z, valid, mu)
+                kept = (_reference_support_discount(policy, s, z, valid, mu) <= 0.5).float()  # d > 1/2: left out
                 t = c.cql_temperature
-                gap = t * torch.log(((1 - on) * torch.exp(q_mu / t)).sum(-1) + torch.exp(data / t)) - data
+                gap = t * torch.log((kept * torch.exp(q_mu / t)).sum(-1) + torch.exp(data / t)) - data
             l_q = l_q + c.cql_alpha * (gap * fit).sum() / fit.sum()
     # AWR planner (Eq. 11-12) with KL to the prior; the proposal head follows the planner
     prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], 1)
@@ -726,7 +732,7 @@ def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, ep
         torch.testing.assert_close(prior.mean, policy.cdae.prior(s).mean)
         torch.testing.assert_close(head.mean, policy.proposal(s).mean)
         assert (n, noise_std, drawn_sources) == (cfg.cql_num_samples, cfg.cql_noise_std, sources)
-        if support is not None:  # a discount that weighs the proposals, neither all 0 nor all 1
+        if support is not None:  # some proposals are left out and some are not
             on = _reference_support_discount(policy, s, z_d, window.valid, mu)
             assert on.min() < 0.2 and on.max() > 0.8, (on.min(), on.max())
     else:

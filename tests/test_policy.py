@@ -83,6 +83,7 @@ def train_steps(policy: GralpPolicy, n: int, seed: int = 0) -> list[dict]:
         ("cql_estimator", "max", "cql_estimator must be one of"),
         ("cql_proposal_sources", ("prior", "prior"), "cql_proposal_sources must be a non-empty subset of"),
         ("cql_proposal_sources", (), "cql_proposal_sources must be a non-empty subset of"),
+        ("cql_proposal_sources", ("prior", "bogus"), "cql_proposal_sources must be a non-empty subset of"),
         ("cql_support_width", 0.0, "cql_support_width must be None or > 0"),
         ("cql_support_state_width", -1.0, "cql_support_state_width must be > 0"),
         ("planner_components", 0, "planner_components must be an integer >= 1"),
@@ -96,7 +97,7 @@ def test_config_validation_names_field_and_range(field, value, message):
 
 def test_support_discount_needs_the_soft_maximum():
     with pytest.raises(ValueError, match=re.escape("GralpConfig.cql_support_width must be None with "
-                                                   "cql_estimator='hinge' (the discount weighs the soft maximum")):
+                                                   "cql_estimator='hinge' (the support test picks the soft maximum")):
         small_config(cql_support_width=0.1, cql_estimator="hinge")
     assert small_config(cql_support_width=0.1, cql_estimator="logsumexp_detached").cql_support_width == 0.1
 
