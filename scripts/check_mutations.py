@@ -120,7 +120,7 @@ MUTATIONS = [
              "return torch.zeros_like(q_data)",
              (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("soft_maximum_gap_zero", "lerobot_gralp/critics.py",
-             "return temperature * torch.logsumexp(both / temperature, dim=-1) - data",
+             "return temperature * torch.logsumexp(both, dim=-1) - data",
              "return torch.zeros_like(data)",
              (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,
               SOFT_MAXIMUM_LOCAL_PROPOSALS)),

@@ -1298,3 +1298,5 @@ def test_every_mutation_is_listed_here():
     for mutation in module.MUTATIONS:
         assert mutation.name in listed, mutation.name
         assert listed[mutation.name] == {test.split("::")[1] for test in mutation.tests}, mutation.name
+        # the text it replaces is still in the code, once (an edit elsewhere can make a mutation stale)
+        assert (REPO_ROOT / mutation.file).read_text().count(mutation.old) == 1, mutation.name
