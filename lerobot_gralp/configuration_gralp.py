@@ -14,7 +14,7 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from .cdae import DECODE_AGGREGATES
-from .critics import CQL_ESTIMATORS, PROPOSAL_SOURCES
+from .critics import CQL_ESTIMATORS, PROPOSAL_SOURCES, SOFT_MAXIMUM_ESTIMATORS
 from .optim import GralpAdamConfig, GralpSchedulerConfig
 
 #: Camera backbones and poolings (:mod:`lerobot_gralp.vision`).
@@ -179,11 +179,10 @@ class GralpConfig(PreTrainedConfig):
             the posterior latents on the RoboSuite data).
         cql_proposal_sources: which of the three sources of mu(z) are drawn (``critics.PROPOSAL_SOURCES``), in
             that order: ``"perturbed"`` (z_D + noise), ``"prior"`` (p(z|s)), ``"head"`` (the proposal head).
-            Default all three, as Sec. 3.4. The prior's samples also land on the other in-support skills of s, and
-            the soft maximum then pushes the better of them down whenever a worse one is the data latent
-            (docs/method.md, "Known limit: several modes"). Fewer sources were measured not to fix that on the
-            ring bandit (docs/RESULTS.md, "Ring bandit"): perturbations wide enough to reach off the support also
-            reach the other skills, and narrower ones leave the latents far from the data unranked.
+            Default all three, as Sec. 3.4. Fewer sources were measured not to undo the soft maximum's compression
+            of several skills at one state (docs/method.md, "Known limit: several modes") on the ring bandit
+            (docs/RESULTS.md, "Ring bandit"): with the perturbations of std 0.5 the skills stay as close as with
+            all three, and narrower ones leave the latents far from the data unranked.
         cql_support_width: width, in latent units, of the support test of the soft maximum
             (``critics.support_discount``): a proposal whose kernel closeness d to the batch's data latents at
             states near the sample's (within about ``cql_support_state_width``) exceeds 1/2 is taken as on the
@@ -331,7 +330,7 @@ class GralpConfig(PreTrainedConfig):
     cql_temperature: float = 0.02
     cql_num_samples: int = 4
     cql_noise_std: float = 0.5
-    cql_proposal_sources: tuple[str, ...] = ("perturbed", "prior", "head")
+    cql_proposal_sources: tuple[str, ...] = PROPOSAL_SOURCES
     cql_support_width: float | None = None
     cql_support_state_width: float = 0.1
     target_update_tau: float = 0.05
@@ -418,7 +417,7 @@ class GralpConfig(PreTrainedConfig):
         _check(self.cql_estimator in CQL_ESTIMATORS, "cql_estimator", f"one of {CQL_ESTIMATORS}", self.cql_estimator)
         _check(self.cql_support_width is None or self.cql_support_width > 0, "cql_support_width", "None or > 0",
                self.cql_support_width)
-        _check(self.cql_support_width is None or self.cql_estimator in ("logsumexp", "logsumexp_detached"),
+        _check(self.cql_support_width is None or self.cql_estimator in SOFT_MAXIMUM_ESTIMATORS,
                "cql_support_width", f"None with cql_estimator={self.cql_estimator!r} (the support test picks the "
                "soft maximum's proposals: 'logsumexp' or 'logsumexp_detached')", self.cql_support_width)
         _check(self.cql_support_state_width > 0, "cql_support_state_width", "> 0", self.cql_support_state_width)

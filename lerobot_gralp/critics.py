@@ -188,7 +188,7 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
       than this sample's is not pushed down to this sample's value; Q(s, z_D) again gets no conservative
       gradient.
     """
-    if on_support is not None and estimator not in ("logsumexp", "logsumexp_detached"):
+    if on_support is not None and estimator not in SOFT_MAXIMUM_ESTIMATORS:
         raise ValueError(f"proposals on the support are left out of the soft maximum only; got {estimator!r}")
     if estimator == "mean":
         return q_proposals.mean(dim=-1) - q_data
@@ -198,7 +198,7 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
         if v_state is None:
             raise ValueError("the 'hinge_value' CQL estimator needs v_state, the state's value V(s)")
         return (q_proposals - v_state.detach().unsqueeze(-1)).clamp(min=0.0).mean(dim=-1)
-    if estimator in ("logsumexp", "logsumexp_detached"):
+    if estimator in SOFT_MAXIMUM_ESTIMATORS:
         data = q_data if estimator == "logsumexp" else q_data.detach()
         both = torch.cat([q_proposals, data.unsqueeze(-1)], dim=-1) / temperature
         if on_support is not None:  # left out: weight 0 (z_D itself always counts, so the sum stays > 0)
@@ -210,6 +210,8 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
 
 #: The estimators :func:`conservative_gap` knows.
 CQL_ESTIMATORS = ("hinge", "hinge_value", "logsumexp", "logsumexp_detached", "mean")
+#: The estimators that take a soft maximum over the proposals (and so an ``on_support`` mask).
+SOFT_MAXIMUM_ESTIMATORS = ("logsumexp", "logsumexp_detached")
 
 
 def cql_q_loss(q_data: Tensor, y: Tensor, gap: Tensor | None, alpha: float, weight: Tensor

@@ -65,8 +65,8 @@ VARIANTS = {"cql": {}, "no_cql": {"use_cql": False}}
 #: other critics, run with --extra NAME (diagnostics of why a critic does or does not rank the modes)
 EXTRA = {"cql_mean": {"cql_estimator": "mean"}, "cql_alpha0.05": {"cql_alpha": 0.05},
          "cql_hinge_value": {"cql_estimator": "hinge_value"}, "cql_T1": {"cql_temperature": 1.0},
-         # mu(z) without the prior's samples, which land on every mode of the state (docs/method.md, "Known limit:
-         # several modes"): perturbations of z_D only, and those with the proposal head's samples
+         # mu(z) without the prior's samples, which cover every mode of the state: perturbations of z_D only, and
+         # those with the proposal head's samples (docs/RESULTS.md, "Ring bandit": neither keeps the modes apart)
          "cql_local": {"cql_proposal_sources": ("perturbed",)},
          "cql_local_head": {"cql_proposal_sources": ("perturbed", "head")},
          # ... and perturbations within a mode's neighbourhood: the modes' latents lie ~0.8 apart, 0.07 wide
@@ -82,6 +82,11 @@ def reward(actions: np.ndarray) -> np.ndarray:
     """The bandit's reward of actions (..., 2): the highest mode bump at each action."""
     d2 = ((actions[..., None, :] - CENTRES) ** 2).sum(-1)
     return (HEIGHTS * np.exp(-d2 / (2 * BUMP_WIDTH**2))).max(-1)
+
+
+def nearest_mode(actions: np.ndarray) -> np.ndarray:
+    """The ring mode whose centre is nearest each action (n, 2) -> (n,)."""
+    return np.argmin(((actions[:, None] - CENTRES) ** 2).sum(-1), axis=1)
 
 
 def ring_actions(per_mode: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -186,7 +191,7 @@ def maps(policy, pre, batches, rewards: np.ndarray, modes: np.ndarray, grid: int
 def run_seed(args, seed: int, data) -> dict:
     actions = data.dataset.hf_dataset.with_format("numpy")["action"]
     actions = np.stack(actions).astype(np.float32)
-    modes = np.argmin(((actions[:, None] - CENTRES) ** 2).sum(-1), axis=1)
+    modes = nearest_mode(actions)
     toy = {**TOY, **(EARLIER_DEFAULTS if args.earlier_defaults else {})}
     row = {"seed": seed, "toy": toy, "earlier_defaults": args.earlier_defaults, "stage1": args.stage1,
            "stage2": args.stage2, "batch_size": args.batch_size, "per_mode": args.per_mode,
@@ -262,7 +267,7 @@ def report(rows: list[dict]) -> None:
             by_mode = np.mean([r[key]["critic"]["q_data_by_mode"] for r in rows], axis=0)
             print(f"{key} | " + ", ".join(f"{x:.2f}" for x in by_mode))
     for row in (r for r in rows if "data_actions" in r):  # the drawn seed: how far apart the modes' latents lie
-        modes = np.argmin(((np.asarray(row["data_actions"])[:, None] - CENTRES) ** 2).sum(-1), axis=1)
+        modes = nearest_mode(np.asarray(row["data_actions"]))
         for key in [k for k in (*VARIANTS, *EXTRA) if "maps" in row.get(k, {})]:
             z = np.asarray(row[key]["maps"]["z_data"])
             centres = np.stack([z[modes == m].mean(0) for m in range(len(ANGLES))])
