@@ -14,7 +14,7 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from .cdae import DECODE_AGGREGATES
-from .critics import CQL_ESTIMATORS, PROPOSAL_SOURCES, SOFT_MAXIMUM_ESTIMATORS
+from .critics import CQL_ESTIMATORS, PROPOSAL_SOURCES, SUPPORT_TEST_ESTIMATORS
 from .optim import GralpAdamConfig, GralpSchedulerConfig
 
 #: Camera backbones and poolings (:mod:`lerobot_gralp.vision`).
@@ -183,13 +183,13 @@ class GralpConfig(PreTrainedConfig):
             of several skills at one state (docs/method.md, "Known limit: several modes") on the ring bandit
             (docs/RESULTS.md, "Ring bandit"): with the perturbations of std 0.5 the skills stay as close as with
             all three, and narrower ones leave the latents far from the data unranked.
-        cql_support_width: width, in latent units, of the support test of the soft maximum
-            (``critics.support_discount``): a proposal whose kernel closeness d to the batch's data latents at
+        cql_support_width: width, in latent units, of the support test of the conservative term
+            (``critics.support_closeness``): a proposal whose kernel closeness d to the batch's data latents at
             states near the sample's (within about ``cql_support_state_width``) exceeds 1/2 is taken as on the
-            data's support and left out of the soft maximum, so another skill the data show at s is not pushed
-            down against this sample's data latent, while a proposal off the support still is. ``None``
-            (default): every proposal counts (Eq. 10). Only with the ``"logsumexp"`` estimators. Measured on the
-            ring bandit (docs/RESULTS.md, "Ring bandit"); kept for the comparison.
+            data's support and left out (of the soft maximum; a hinge term of 0), so another skill the data show
+            at s is not pushed down against this sample's data latent, while a proposal off the support still is.
+            ``None`` (default): every proposal counts (Eq. 10). With every ``cql_estimator`` but ``"mean"``.
+            Measured on the ring bandit (docs/RESULTS.md, "Ring bandit"); kept for the comparison.
         cql_support_state_width: width of the state kernel of that test, in units of the state features the
             critic reads (the normalised state, and camera features where there are cameras).
         target_update_tau: Polyak rate of the target critic, applied in ``update()``. Ours: 0.05 (IQL's 0.005
@@ -417,9 +417,9 @@ class GralpConfig(PreTrainedConfig):
         _check(self.cql_estimator in CQL_ESTIMATORS, "cql_estimator", f"one of {CQL_ESTIMATORS}", self.cql_estimator)
         _check(self.cql_support_width is None or self.cql_support_width > 0, "cql_support_width", "None or > 0",
                self.cql_support_width)
-        _check(self.cql_support_width is None or self.cql_estimator in SOFT_MAXIMUM_ESTIMATORS,
-               "cql_support_width", f"None with cql_estimator={self.cql_estimator!r} (the support test picks the "
-               "soft maximum's proposals: 'logsumexp' or 'logsumexp_detached')", self.cql_support_width)
+        _check(self.cql_support_width is None or self.cql_estimator in SUPPORT_TEST_ESTIMATORS,
+               "cql_support_width", f"None with cql_estimator={self.cql_estimator!r} (the support test leaves "
+               f"proposals out of the estimators {SUPPORT_TEST_ESTIMATORS})", self.cql_support_width)
         _check(self.cql_support_state_width > 0, "cql_support_state_width", "> 0", self.cql_support_state_width)
         for name in ("zforce_eps", "latent_min_std", "awr_temperature", "reward_scale", "cql_temperature", "cdae_lr",
                      "critic_lr", "planner_lr"):

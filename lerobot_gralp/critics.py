@@ -135,8 +135,8 @@ def cql_proposals(z_data: Tensor, prior: Independent, proposal: Independent, n: 
     return torch.cat(drawn, dim=-2).detach()
 
 
-def support_discount(proposals: Tensor, z_data: Tensor, state: Tensor, valid: Tensor, latent_width: float,
-                     state_width: float) -> Tensor:
+def support_closeness(proposals: Tensor, z_data: Tensor, state: Tensor, valid: Tensor, latent_width: float,
+                      state_width: float) -> Tensor:
     """How close each proposal of mu(z) lies to the data's support at its state: (B, L, M) in [0, 1].
 
     proposals: (B, L, M, Dz), z_data: (B, L, Dz) the batch's data latents, state: (B, L, S) their states,
@@ -162,8 +162,8 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
     """The bracket of Eq. 10, E_mu[Q(s, z)] - Q(s, z_D), per sample, in one of five estimators.
 
     q_data: (...), q_proposals: (..., M), v_state: (...) V(s) (``"hinge_value"`` only), on_support: (..., M)
-    bool or None (the soft maximum only: the proposals left out of it, those :func:`support_discount` puts on the
-    data's support)
+    bool or None (every estimator but the mean: the proposals left out, those :func:`support_closeness` puts on
+    the data's support; out of the soft maximum, or a hinge term of 0, still counted in the hinge's mean over M)
     -> (...). alpha times this is added to the TD loss
     (:func:`cql_q_loss`). What each estimator does to Q on the data (z_D), where the TD term pulls Q back with
     gradient (Q - y):
@@ -188,16 +188,20 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
       than this sample's is not pushed down to this sample's value; Q(s, z_D) again gets no conservative
       gradient.
     """
-    if on_support is not None and estimator not in SOFT_MAXIMUM_ESTIMATORS:
-        raise ValueError(f"proposals on the support are left out of the soft maximum only; got {estimator!r}")
+    if on_support is not None and estimator not in SUPPORT_TEST_ESTIMATORS:
+        raise ValueError(f"proposals on the support are left out by {SUPPORT_TEST_ESTIMATORS} only; got {estimator!r}")
     if estimator == "mean":
         return q_proposals.mean(dim=-1) - q_data
-    if estimator == "hinge":
-        return (q_proposals - q_data.detach().unsqueeze(-1)).clamp(min=0.0).mean(dim=-1)
-    if estimator == "hinge_value":
-        if v_state is None:
+    if estimator in ("hinge", "hinge_value"):
+        if estimator == "hinge":
+            hinge = (q_proposals - q_data.detach().unsqueeze(-1)).clamp(min=0.0)
+        elif v_state is None:
             raise ValueError("the 'hinge_value' CQL estimator needs v_state, the state's value V(s)")
-        return (q_proposals - v_state.detach().unsqueeze(-1)).clamp(min=0.0).mean(dim=-1)
+        else:
+            hinge = (q_proposals - v_state.detach().unsqueeze(-1)).clamp(min=0.0)
+        if on_support is not None:  # left out: a term of 0, still counted in the mean over the M proposals
+            hinge = hinge.masked_fill(on_support, 0.0)
+        return hinge.mean(dim=-1)
     if estimator in SOFT_MAXIMUM_ESTIMATORS:
         data = q_data if estimator == "logsumexp" else q_data.detach()
         both = torch.cat([q_proposals, data.unsqueeze(-1)], dim=-1) / temperature
@@ -210,8 +214,10 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
 
 #: The estimators :func:`conservative_gap` knows.
 CQL_ESTIMATORS = ("hinge", "hinge_value", "logsumexp", "logsumexp_detached", "mean")
-#: The estimators that take a soft maximum over the proposals (and so an ``on_support`` mask).
+#: The estimators that take a soft maximum over the proposals.
 SOFT_MAXIMUM_ESTIMATORS = ("logsumexp", "logsumexp_detached")
+#: The estimators that can leave the proposals on the data's support out (``on_support``): all but the mean.
+SUPPORT_TEST_ESTIMATORS = ("hinge", "hinge_value", *SOFT_MAXIMUM_ESTIMATORS)
 
 
 def cql_q_loss(q_data: Tensor, y: Tensor, gap: Tensor | None, alpha: float, weight: Tensor

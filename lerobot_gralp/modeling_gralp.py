@@ -55,7 +55,7 @@ from .critics import (
     expectile_value_loss,
     h_step_target,
     polyak_update,
-    support_discount,
+    support_closeness,
 )
 from .nn_utils import detached
 from .planner import (
@@ -389,7 +389,7 @@ class GralpPolicy(PreTrainedPolicy):
                              c.cql_proposal_sources)
             q1_mu, q2_mu = self.critic.q(s.unsqueeze(2).expand(-1, -1, mu.shape[2], -1), mu)
             v_state = self.critic_target.v(s) if c.cql_estimator == "hinge_value" else None
-            on_support = None if c.cql_support_width is None else support_discount(
+            on_support = None if c.cql_support_width is None else support_closeness(
                 mu, z, s, valid, c.cql_support_width, c.cql_support_state_width) > 0.5
             gap_1 = conservative_gap(q1, q1_mu, c.cql_estimator, c.cql_temperature, v_state, on_support)
             gap_2 = conservative_gap(q2, q2_mu, c.cql_estimator, c.cql_temperature, v_state, on_support)

@@ -231,8 +231,9 @@ def ms_per_call(fn, indices: list[int]) -> float:
 
 
 def loading(args) -> None:
-    import lerobot_policy_gralp  # noqa: F401  (registers --policy.type=gralp)
     import torch
+
+    import lerobot_policy_gralp  # noqa: F401  (registers --policy.type=gralp)
 
     torch.set_num_threads(1)
     configs = {"gralp": ("gralp", {}), "gralp reward_from=success": ("gralp", {"reward_from": "success"}),

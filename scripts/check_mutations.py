@@ -69,8 +69,9 @@ MIXTURE_ACTING = f"{METHOD}::test_mixture_planner_acts_from_its_best_eligible_co
 MIXTURE_ROWS = f"{METHOD}::test_mixture_cem_keeps_each_rows_components_and_states_apart"
 CQL_PROPOSALS = f"{METHOD}::test_cql_proposals_are_perturbed_data_then_prior_then_head_samples"
 CQL_PROPOSAL_SOURCES = f"{METHOD}::test_cql_proposals_draw_only_the_chosen_sources_in_their_order"
-SUPPORT_DISCOUNT = f"{METHOD}::test_support_discount_is_one_on_data_latents_of_nearby_states_and_zero_off_them"
-DISCOUNTED_SOFT_MAXIMUM = f"{METHOD}::test_soft_maximum_leaves_out_the_proposals_on_the_support"
+SUPPORT_CLOSENESS = f"{METHOD}::test_support_closeness_is_one_on_data_latents_of_nearby_states_and_zero_off_them"
+HINGE_SUPPORT = f"{METHOD}::test_hinges_leave_out_the_proposals_on_the_support"
+SUPPORT_SOFT_MAXIMUM = f"{METHOD}::test_soft_maximum_leaves_out_the_proposals_on_the_support"
 DIFFUSION_LOSS = f"{METHOD}::test_diffusion_loss_is_the_noise_error_over_unpadded_steps"
 FORWARD_PROCESS = f"{METHOD}::test_forward_process_and_one_step_prediction_by_hand"
 ZFORCE_BY_HAND = f"{METHOD}::test_zforce_is_the_barrier_on_the_one_step_prediction_at_the_middle_step"
@@ -116,8 +117,8 @@ class Mutation:
 
 MUTATIONS = [
     Mutation("cql_gap_zero", "lerobot_gralp/critics.py",
-             "return (q_proposals - q_data.detach().unsqueeze(-1)).clamp(min=0.0).mean(dim=-1)",
-             "return torch.zeros_like(q_data)",
+             "hinge = (q_proposals - q_data.detach().unsqueeze(-1)).clamp(min=0.0)",
+             "hinge = torch.zeros_like(q_proposals)",
              (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("soft_maximum_gap_zero", "lerobot_gralp/critics.py",
              "return temperature * torch.logsumexp(both, dim=-1) - data",
@@ -304,20 +305,23 @@ MUTATIONS = [
     Mutation("cql_proposals_from_the_head_in_wiring", "lerobot_gralp/modeling_gralp.py",
              "mu = cql_proposals(z, behaviour, detached(proposal),",
              "mu = cql_proposals(z, detached(proposal), detached(proposal),", (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
-    Mutation("support_discount_state_kernel_ignored", "lerobot_gralp/critics.py",
+    Mutation("support_closeness_state_kernel_ignored", "lerobot_gralp/critics.py",
              "near = torch.exp(-torch.cdist(sb, sb, compute_mode=exact).pow(2) / (2 * state_width**2))",
-             "near = torch.ones(len(sb), len(sb))", (SUPPORT_DISCOUNT,)),
-    Mutation("support_discount_counts_padding", "lerobot_gralp/critics.py",
-             "near = near * valid.flatten().to(near.dtype)", "near = near", (SUPPORT_DISCOUNT,)),
-    Mutation("support_discount_mean_not_max", "lerobot_gralp/critics.py",
+             "near = torch.ones(len(sb), len(sb))", (SUPPORT_CLOSENESS,)),
+    Mutation("support_closeness_counts_padding", "lerobot_gralp/critics.py",
+             "near = near * valid.flatten().to(near.dtype)", "near = near", (SUPPORT_CLOSENESS,)),
+    Mutation("support_closeness_mean_not_max", "lerobot_gralp/critics.py",
              "return (near.unsqueeze(1) * on).amax(dim=-1)", "return (near.unsqueeze(1) * on).mean(dim=-1)",
-             (SUPPORT_DISCOUNT,)),
-    Mutation("support_discount_not_in_the_soft_maximum", "lerobot_gralp/critics.py",
+             (SUPPORT_CLOSENESS,)),
+    Mutation("support_closeness_not_in_the_soft_maximum", "lerobot_gralp/critics.py",
              "both = both.masked_fill(torch.cat([on_support,", "both = both.masked_fill(torch.cat([on_support & False,",
-             (DISCOUNTED_SOFT_MAXIMUM,)),
-    Mutation("support_discount_not_passed", "lerobot_gralp/modeling_gralp.py",
-             "on_support = None if c.cql_support_width is None else support_discount(",
-             "on_support = None if True else support_discount(", (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
+             (SUPPORT_SOFT_MAXIMUM,)),
+    Mutation("hinge_keeps_the_proposals_on_the_support", "lerobot_gralp/critics.py",
+             "hinge = hinge.masked_fill(on_support, 0.0)", "hinge = hinge", (HINGE_SUPPORT,
+                                                                             STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
+    Mutation("support_closeness_not_passed", "lerobot_gralp/modeling_gralp.py",
+             "on_support = None if c.cql_support_width is None else support_closeness(",
+             "on_support = None if True else support_closeness(", (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
     Mutation("proposal_sources_not_passed", "lerobot_gralp/modeling_gralp.py",
              "c.cql_noise_std,\n                             c.cql_proposal_sources)", "c.cql_noise_std)",
              (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),

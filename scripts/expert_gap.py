@@ -209,7 +209,7 @@ def _closes_by_phase(order: tuple[str, ...], phases: list[str], closes: list[tup
     closes, so a policy that copies the expert reads ``release 1/5 (expert 1)``)."""
     counts = []
     for phase in (phase for phase in order if phase in phases):
-        here = [c for p, c in zip(phases, closes) if p == phase]
+        here = [c for p, c in zip(phases, closes, strict=True) if p == phase]
         counts.append(f"{phase} {sum(policy for policy, _ in here)}/{len(here)} (expert {sum(e for _, e in here)})")
     return "policy closes the gripper, per expert phase: " + ", ".join(counts)
 

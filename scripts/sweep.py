@@ -338,7 +338,7 @@ def evaluate(policy, pre, post, args) -> dict:
 
 
 @functools.cache
-def git_commit(repo: Path = Path(__file__).resolve().parent.parent) -> str:
+def git_commit(repo: Path = Path(__file__).resolve().parent.parent) -> str:  # noqa: B008 (evaluated once)
     """The commit the running code came from, with ``-dirty`` when the package, scripts or configs differ from it
     (a file edited, staged or not yet tracked; git-ignored files such as ``__pycache__`` do not count).
 

@@ -396,7 +396,7 @@ def test_a_run_whose_folder_is_held_is_skipped_the_rest_run_and_the_command_then
 def write_frames(root: Path, episodes: list[dict]) -> None:
     rows = []
     for e, ep in enumerate(episodes):
-        for f, (r, d, s) in enumerate(zip(ep["reward"], ep["done"], ep["success"])):
+        for f, (r, d, s) in enumerate(zip(ep["reward"], ep["done"], ep["success"], strict=True)):
             rows.append({"episode_index": e, "frame_index": f, "next.reward": float(r), "next.done": bool(d),
                          "next.success": bool(s), "observation.state": [0.0]})
     (root / "data" / "chunk-000").mkdir(parents=True)

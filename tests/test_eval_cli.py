@@ -72,7 +72,7 @@ def test_collect_train_and_lerobot_eval_in_robosuite(tmp_path):
     counts = [tuple(map(int, re.fullmatch(r"\w+ (\d+)/(\d+) \(expert (\d+)\)", c).groups()))
               for c in counts.split(", ")]
     # ... out of the 6 steps, and the expert, which keeps the gripper open here, closes it on none of them
-    assert [sum(column) for column in zip(*counts)] == [closed, 6, 0], alone
+    assert [sum(column) for column in zip(*counts, strict=True)] == [closed, 6, 0], alone
     frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
     log = run([sys.executable, str(gap), "data", "--repo-id", "local/lift", "--root", str(data)])
     assert f"{frames} frames, 2 episodes, 2 successful" in log

@@ -69,7 +69,7 @@ def test_gripper_closes_are_counted_per_phase_in_the_experts_order():
     phases = ["above", "above", "descend", "grasp", "grasp", "lift", "retreat", "retreat", "retreat"]
     policy = [False, True, False, True, True, True, True, False, True]
     expert = [False, False, False, False, True, True, False, False, False]  # entering grasp: still descend's open
-    assert expert_gap._closes_by_phase(order, phases, list(zip(policy, expert))) == (
+    assert expert_gap._closes_by_phase(order, phases, list(zip(policy, expert, strict=True))) == (
         "policy closes the gripper, per expert phase: above 1/2 (expert 0), descend 0/1 (expert 0), "
         "grasp 2/2 (expert 1), lift 1/1 (expert 1), retreat 2/3 (expert 0)")
 

@@ -14,7 +14,6 @@ import fig_latent_pca as pca  # noqa: E402
 import fig_ring_bandit as ring  # noqa: E402
 import fig_zforce as zforce  # noqa: E402
 import inprocess  # noqa: E402
-
 from synthetic import write_synthetic_dataset  # noqa: E402
 
 

@@ -3,7 +3,7 @@
 These tests are written so that an error in the method makes one of them fail. Each change below was made
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (106 of 106 caught in one run on
-2026-12-25, in 24 minutes beside one or two other runs; the five ``support_discount_*`` below, added after it,
+2026-12-25, in 24 minutes beside one or two other runs; the five ``support_closeness_*`` below, added after it,
 each caught when run alone with ``-k``; some catch errors in the data, env and camera code, in
 the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
@@ -125,13 +125,15 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
 - ``proposal_noise_ignored``, mu(z)'s perturbations of z_D without their noise: the same tests
 - ``proposal_sources_ignored``, mu(z) draws the prior's block whatever ``cql_proposal_sources`` says:
   ``test_cql_proposals_draw_only_the_chosen_sources_in_their_order``
-- ``support_discount_state_kernel_ignored``, the support discount counts data latents of every state:
-  ``test_support_discount_is_one_on_data_latents_of_nearby_states_and_zero_off_them``
-- ``support_discount_counts_padding``, padded positions count as data latents: the same test
-- ``support_discount_mean_not_max``, the discount averages over the batch's data latents: the same test
-- ``support_discount_not_in_the_soft_maximum``, the proposals on the support kept in the soft maximum:
+- ``support_closeness_state_kernel_ignored``, the support closeness counts data latents of every state:
+  ``test_support_closeness_is_one_on_data_latents_of_nearby_states_and_zero_off_them``
+- ``support_closeness_counts_padding``, padded positions count as data latents: the same test
+- ``support_closeness_mean_not_max``, the closeness averages over the batch's data latents: the same test
+- ``support_closeness_not_in_the_soft_maximum``, the proposals on the support kept in the soft maximum:
   ``test_soft_maximum_leaves_out_the_proposals_on_the_support``
-- ``support_discount_not_passed``, the stage-2 loss ignores ``cql_support_width``:
+- ``hinge_keeps_the_proposals_on_the_support``, the hinges count the proposals on the support:
+  ``test_hinges_leave_out_the_proposals_on_the_support``, ``test_stage2_loss_is_the_papers_equations``
+- ``support_closeness_not_passed``, the stage-2 loss ignores ``cql_support_width``:
   ``test_stage2_loss_is_the_papers_equations``
 - ``proposal_sources_not_passed``, the stage-2 loss draws every source whatever the config says:
   ``test_stage2_loss_is_the_papers_equations``
@@ -247,7 +249,7 @@ from lerobot_gralp.critics import (
     cql_q_loss,
     expectile_value_loss,
     polyak_update,
-    support_discount,
+    support_closeness,
 )
 from lerobot_gralp.modeling_gralp import GralpPolicy
 from lerobot_gralp.nn_utils import Mish, diag_gaussian
@@ -350,7 +352,7 @@ def test_cql_proposals_draw_only_the_chosen_sources_in_their_order():
     assert prior_only.shape == (2, 5, 3) and (prior_only > 90).all()
 
 
-def test_support_discount_is_one_on_data_latents_of_nearby_states_and_zero_off_them():
+def test_support_closeness_is_one_on_data_latents_of_nearby_states_and_zero_off_them():
     """d_ij = max_b k_s(s_i, s_b) k_z(z_ij, z_b), worked out by hand: two samples with data latents 0 and 1
     (Dz = 1), proposals at 0, 0.5, 1 and 5, latent width 0.1, state width 1. At one shared state every proposal on
     either data latent is on the support (d = 1) and those between or beyond are not (exp(-0.5^2 / 0.02) =
@@ -359,17 +361,17 @@ def test_support_discount_is_one_on_data_latents_of_nearby_states_and_zero_off_t
     z = torch.tensor([[[0.0]], [[1.0]]])  # (B=2, L=1, Dz=1)
     mu = torch.tensor([0.0, 0.5, 1.0, 5.0]).view(1, 1, 4, 1).expand(2, 1, 4, 1)
     valid = torch.ones(2, 1)
-    same = support_discount(mu, z, torch.zeros(2, 1, 3), valid, latent_width=0.1, state_width=1.0)
+    same = support_closeness(mu, z, torch.zeros(2, 1, 3), valid, latent_width=0.1, state_width=1.0)
     exact = {"atol": 0.0, "rtol": 1e-4}  # exp(-12.5) = 3.7e-6 and exp(-50) are checked, not lost in an atol
     torch.testing.assert_close(same, torch.tensor([1.0, math.exp(-12.5), 1.0, 0.0]).expand(2, 1, 4), **exact)
-    apart = support_discount(mu, z, torch.tensor([[[0.0, 0, 0]], [[10.0, 0, 0]]]), valid, 0.1, 1.0)
+    apart = support_closeness(mu, z, torch.tensor([[[0.0, 0, 0]], [[10.0, 0, 0]]]), valid, 0.1, 1.0)
     torch.testing.assert_close(apart[0, 0], torch.tensor([1.0, math.exp(-12.5), math.exp(-50.0), 0.0]), **exact)
     torch.testing.assert_close(apart[1, 0], torch.tensor([math.exp(-50.0), math.exp(-12.5), 1.0, 0.0]), **exact)
-    padded = support_discount(mu, z, torch.zeros(2, 1, 3), torch.tensor([[1.0], [0.0]]), 0.1, 1.0)
+    padded = support_closeness(mu, z, torch.zeros(2, 1, 3), torch.tensor([[1.0], [0.0]]), 0.1, 1.0)
     # data latent 1 is padding: the proposal on it is only exp(-50) close to latent 0
     torch.testing.assert_close(padded[1, 0], torch.tensor([1.0, math.exp(-12.5), math.exp(-50.0), 0.0]), **exact)
     # the kernel's width: a proposal 0.1 from a data latent at the same state is exp(-1/2) on the support
-    torch.testing.assert_close(support_discount(torch.full((1, 1, 1, 1), 0.1), z[:1], torch.zeros(1, 1, 3),
+    torch.testing.assert_close(support_closeness(torch.full((1, 1, 1, 1), 0.1), z[:1], torch.zeros(1, 1, 3),
                                                 valid[:1], 0.1, 1.0), torch.full((1, 1, 1), math.exp(-0.5)))
 
 
@@ -391,8 +393,27 @@ def test_soft_maximum_leaves_out_the_proposals_on_the_support():
     (grad,) = torch.autograd.grad(left_out.sum(), q)
     assert grad[0, 0].item() == 0.0
     assert grad[0, 1].item() == pytest.approx(math.exp(5) / (math.exp(5) + 1), abs=1e-9)
-    with pytest.raises(ValueError, match="left out of the soft maximum only"):
-        conservative_gap(q_data, q_mu, "hinge", 0.02, on_support=torch.tensor([[True, False]]))
+    with pytest.raises(ValueError, match="proposals on the support are left out by"):
+        conservative_gap(q_data, q_mu, "mean", 0.02, on_support=torch.tensor([[True, False]]))
+
+
+def test_hinges_leave_out_the_proposals_on_the_support():
+    """A hinge term of a proposal on the support is 0, still counted in the mean over the M proposals. Q_D = 0,
+    Q_mu = (0.66, 0.1): the hinge is (0.66 + 0.1) / 2 = 0.38 with none left out and 0.1 / 2 = 0.05 with the first
+    left out; against V(s) = 0.2 (``"hinge_value"``) (0.46 + 0) / 2 = 0.23 and 0. The proposal left out gets no
+    gradient, the other 1 / M = 1/2 where it lies above the reference."""
+    q_data, q_mu = torch.zeros(1, dtype=torch.float64), torch.tensor([[0.66, 0.1]], dtype=torch.float64)
+    v = torch.full((1,), 0.2, dtype=torch.float64)
+    first = torch.tensor([[True, False]])
+    gap = lambda est, out: conservative_gap(q_data, q_mu, est, 0.02, v, on_support=out).item()  # noqa: E731
+    assert gap("hinge", None) == pytest.approx(0.38, abs=1e-12)
+    assert gap("hinge", torch.tensor([[False, False]])) == pytest.approx(0.38, abs=1e-12)
+    assert gap("hinge", first) == pytest.approx(0.05, abs=1e-12)
+    assert gap("hinge_value", None) == pytest.approx(0.23, abs=1e-12)
+    assert gap("hinge_value", first) == 0.0
+    q = q_mu.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(conservative_gap(q_data, q, "hinge", 0.02, on_support=first).sum(), q)
+    assert grad.tolist() == [[0.0, 0.5]]
 
 
 def test_soft_maximum_cql_ties_the_better_in_support_modes_of_one_state():
@@ -613,7 +634,7 @@ def _gaussian_kl_by_hand(m1, s1, m2, s2):
     return (torch.log(s2 / s1) + (s1 ** 2 + (m1 - m2) ** 2) / (2 * s2 ** 2) - 0.5).sum(-1)
 
 
-def _reference_support_discount(policy: GralpPolicy, s, z, valid, mu) -> torch.Tensor:
+def _reference_support_closeness(policy: GralpPolicy, s, z, valid, mu) -> torch.Tensor:
     """d of each proposal (B, L, M): max over the batch's valid data latents b of
     exp(-|s - s_b|^2 / (2 sigma_s^2)) exp(-|mu_j - z_b|^2 / (2 sigma_z^2)); 0 without the discount."""
     c = policy.config
@@ -663,15 +684,15 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
     for q, q_mu in ((q1, q1_mu), (q2, q2_mu)):
         l_q = l_q + 0.5 * ((q - y) ** 2 * fit).sum() / fit.sum()
         if c.use_cql:
+            kept = (_reference_support_closeness(policy, s, z, valid, mu) <= 0.5).float()  # d > 1/2: left out
             if c.cql_estimator == "hinge":
-                gap = torch.relu(q_mu - q.detach().unsqueeze(-1)).mean(-1)
+                gap = (kept * torch.relu(q_mu - q.detach().unsqueeze(-1))).mean(-1)
             elif c.cql_estimator == "hinge_value":
-                gap = torch.relu(q_mu - target.v(s).unsqueeze(-1)).mean(-1)
+                gap = (kept * torch.relu(q_mu - target.v(s).unsqueeze(-1))).mean(-1)
             elif c.cql_estimator == "mean":
                 gap = q_mu.mean(-1) - q
             else:
                 data = q if c.cql_estimator == "logsumexp" else q.detach()
-                kept = (_reference_support_discount(policy, s, z, valid, mu) <= 0.5).float()  # d > 1/2: left out
                 t = c.cql_temperature
                 gap = t * torch.log((kept * torch.exp(q_mu / t)).sum(-1) + torch.exp(data / t)) - data
             l_q = l_q + c.cql_alpha * (gap * fit).sum() / fit.sum()
@@ -698,6 +719,8 @@ def _reference_stage2_loss(policy: GralpPolicy, batch: dict, mu: torch.Tensor) -
     ("logsumexp", True, "timeout", "y", ("perturbed",), None),
     ("logsumexp", True, "terminal", "q", PROPOSAL_SOURCES, (1.0, 2.0)),
     ("logsumexp_detached", True, "timeout", "y", PROPOSAL_SOURCES, (0.7, 3.0)),
+    ("hinge_value", True, "terminal", "q", PROPOSAL_SOURCES, (1.0, 2.0)),
+    ("hinge", True, "timeout", "y", PROPOSAL_SOURCES, (0.7, 3.0)),
 ])
 def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, episode_end, value_target, sources,
                                              support):
@@ -733,7 +756,7 @@ def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, ep
         torch.testing.assert_close(head.mean, policy.proposal(s).mean)
         assert (n, noise_std, drawn_sources) == (cfg.cql_num_samples, cfg.cql_noise_std, sources)
         if support is not None:  # some proposals are left out and some are not
-            on = _reference_support_discount(policy, s, z_d, window.valid, mu)
+            on = _reference_support_closeness(policy, s, z_d, window.valid, mu)
             assert on.min() < 0.2 and on.max() > 0.8, (on.min(), on.max())
     else:
         assert calls == []

@@ -95,11 +95,12 @@ def test_config_validation_names_field_and_range(field, value, message):
         small_config(**{field: value})
 
 
-def test_support_discount_needs_the_soft_maximum():
+def test_support_closeness_is_refused_with_the_mean():
     with pytest.raises(ValueError, match=re.escape("GralpConfig.cql_support_width must be None with "
-                                                   "cql_estimator='hinge' (the support test picks the soft maximum")):
-        small_config(cql_support_width=0.1, cql_estimator="hinge")
-    assert small_config(cql_support_width=0.1, cql_estimator="logsumexp_detached").cql_support_width == 0.1
+                                                   "cql_estimator='mean' (the support test leaves proposals out")):
+        small_config(cql_support_width=0.1, cql_estimator="mean")
+    for estimator in ("hinge", "hinge_value", "logsumexp", "logsumexp_detached"):
+        assert small_config(cql_support_width=0.1, cql_estimator=estimator).cql_support_width == 0.1
 
 
 def test_config_delta_indices_cover_context_segment_and_successor():
