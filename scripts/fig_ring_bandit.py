@@ -214,7 +214,7 @@ def run_seed(args, seed: int, data) -> dict:
         seconds = inprocess.train(model, pre, inprocess.optimizer(model), batches,
                                   range(args.stage1, args.stage1 + args.stage2), args.batch_size, gen,
                                   name=f"seed {seed} {variant}")
-        row[variant] = {"train_s_stage2": seconds,
+        row[variant] = {"overrides": overrides, "train_s_stage2": seconds,  # the config beside ``toy``
                         "cem": landing(act(model, pre, post, seed), actions, modes),
                         "planner_mean": landing(act(model, pre, post, seed, use_cem=False), actions, modes)}
         if args.acting:  # the same model acting otherwise (``--acting``), CEM and decode as set there
