@@ -394,7 +394,7 @@ class GralpPolicy(PreTrainedPolicy):
             gap_1 = conservative_gap(q1, q1_mu, c.cql_estimator, c.cql_temperature, v_state, on_support)
             gap_2 = conservative_gap(q2, q2_mu, c.cql_estimator, c.cql_temperature, v_state, on_support)
         else:  # "W/O CQL" ablation: plain TD
-            gap_1 = gap_2 = None
+            gap_1 = gap_2 = on_support = None
         l_q1, td1, gap1 = cql_q_loss(q1, y, gap_1, c.cql_alpha, td_weight)
         l_q2, td2, gap2 = cql_q_loss(q2, y, gap_2, c.cql_alpha, td_weight)
 
@@ -421,6 +421,8 @@ class GralpPolicy(PreTrainedPolicy):
             "proposal_loss": l_prop.item(),
             "stage2_loss": loss.item(),
         }
+        if on_support is not None:  # the share of the valid samples' proposals the support test left out
+            info["cql_on_support"] = on_support[mask].float().mean().item()
         return loss, info
 
     def encode_window(self, w: Window) -> Tensor:

@@ -133,6 +133,8 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_soft_maximum_leaves_out_the_proposals_on_the_support``
 - ``hinge_keeps_the_proposals_on_the_support``, the hinges count the proposals on the support:
   ``test_hinges_leave_out_the_proposals_on_the_support``, ``test_stage2_loss_is_the_papers_equations``
+- ``cql_on_support_counts_padding``, the logged share of proposals left out counts padded positions:
+  ``test_stage2_loss_is_the_papers_equations``
 - ``support_closeness_not_passed``, the stage-2 loss ignores ``cql_support_width``:
   ``test_stage2_loss_is_the_papers_equations``
 - ``proposal_sources_not_passed``, the stage-2 loss draws every source whatever the config says:
@@ -758,6 +760,9 @@ def test_stage2_loss_is_the_papers_equations(monkeypatch, estimator, use_cql, ep
         if support is not None:  # some proposals are left out and some are not
             on = _reference_support_closeness(policy, s, z_d, window.valid, mu)
             assert on.min() < 0.2 and on.max() > 0.8, (on.min(), on.max())
+            assert info["cql_on_support"] == pytest.approx((on > 0.5)[window.valid].float().mean().item())
+        else:
+            assert "cql_on_support" not in info
     else:
         assert calls == []
     torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
