@@ -187,7 +187,8 @@ class GralpConfig(PreTrainedConfig):
             (``critics.support_closeness``): a proposal whose kernel closeness d to the batch's data latents at
             states near the sample's (within about ``cql_support_state_width``) exceeds 1/2 is taken as on the
             data's support and left out (of the soft maximum; a hinge term of 0), so another skill the data show
-            at s is not pushed down against this sample's data latent, while a proposal off the support still is.
+            at s is not pushed down against this sample's reference (its data latent; V(s) for ``"hinge_value"``),
+            while a proposal off the support still is.
             ``None`` (default): every proposal counts (Eq. 10). With every ``cql_estimator`` but ``"mean"``.
             Measured on the ring bandit (docs/RESULTS.md, "Ring bandit"); kept for the comparison.
         cql_support_state_width: width of the state kernel of that test, in units of the state features the

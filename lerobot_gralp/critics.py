@@ -143,9 +143,10 @@ def support_closeness(proposals: Tensor, z_data: Tensor, state: Tensor, valid: T
     valid: (B, L) (padding is no data). d_ij = max_b k_s(s_i, s_b) k_z(z_ij, z_b) over the batch's data
     latents b, with Gaussian kernels k(x, x') = exp(-|x - x'|^2 / (2 width^2)): 1 for a proposal on a data latent
     of the same state, 0 far from every data latent of every nearby state. The stage-2 loss leaves the proposals
-    with d > 1/2 out of the soft maximum (:func:`conservative_gap`'s ``on_support``), so a proposal on another
-    in-support skill of s (one the data show there) is not pushed down against this sample's data latent, while
-    one off the support still is.
+    with d > 1/2 out of the conservative term (:func:`conservative_gap`'s ``on_support``: out of the soft maximum,
+    or a hinge term of 0), so a proposal on another in-support skill of s (one the data show there) is not pushed
+    down against this sample's reference (its data latent, or V(s) for ``"hinge_value"``), while one off the
+    support still is.
     """
     zb, sb = z_data.flatten(0, 1), state.flatten(0, 1)  # (N, Dz), (N, S)
     exact = "donot_use_mm_for_euclid_dist"  # d = 1 on a data latent, not 1 - 1e-3 from the matmul's rounding

@@ -76,8 +76,8 @@ EXTRA = {"cql_mean": {"cql_estimator": "mean"}, "cql_alpha0.05": {"cql_alpha": 0
          # every source, the proposals on the data's support left out of the soft maximum (critics.support_closeness;
          # results/mechanisms/ring_bandit_val_support was made by an earlier, softer version: weights 1 - d)
          "cql_support_out0.1": {"cql_support_width": 0.1}, "cql_support_out0.2": {"cql_support_width": 0.2},
-         # the hinge against V(s) (no push on z_D; proposals pushed only while above the state's value), without
-         # and with the proposals on the support left out
+         # the hinge against V(s) (cql_hinge_value above: no push on z_D, proposals pushed only while above the
+         # state's value), with the proposals on the support left out
          "cql_hinge_value_support_out0.1": {"cql_estimator": "hinge_value", "cql_support_width": 0.1}}
 
 

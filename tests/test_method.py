@@ -4,7 +4,8 @@ These tests are written so that an error in the method makes one of them fail. E
 to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
 change again in a scratch copy of the repository and checks that its tests fail (106 of 106 caught in one run on
 2026-12-25, in 24 minutes beside one or two other runs; the five ``support_closeness_*`` below, added after it,
-each caught when run alone with ``-k``; some catch errors in the data, env and camera code, in
+each caught when run alone with ``-k``, as were ``hinge_keeps_the_proposals_on_the_support`` and
+``cql_on_support_counts_padding``, added later; some catch errors in the data, env and camera code, in
 the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
@@ -638,7 +639,7 @@ def _gaussian_kl_by_hand(m1, s1, m2, s2):
 
 def _reference_support_closeness(policy: GralpPolicy, s, z, valid, mu) -> torch.Tensor:
     """d of each proposal (B, L, M): max over the batch's valid data latents b of
-    exp(-|s - s_b|^2 / (2 sigma_s^2)) exp(-|mu_j - z_b|^2 / (2 sigma_z^2)); 0 without the discount."""
+    exp(-|s - s_b|^2 / (2 sigma_s^2)) exp(-|mu_j - z_b|^2 / (2 sigma_z^2)); 0 without the support test."""
     c = policy.config
     if c.cql_support_width is None:
         return torch.zeros(mu.shape[:-1])
