@@ -193,13 +193,11 @@ def conservative_gap(q_data: Tensor, q_proposals: Tensor, estimator: str, temper
         raise ValueError(f"proposals on the support are left out by {SUPPORT_TEST_ESTIMATORS} only; got {estimator!r}")
     if estimator == "mean":
         return q_proposals.mean(dim=-1) - q_data
+    if estimator == "hinge_value" and v_state is None:
+        raise ValueError("the 'hinge_value' CQL estimator needs v_state, the state's value V(s)")
     if estimator in ("hinge", "hinge_value"):
-        if estimator == "hinge":
-            hinge = (q_proposals - q_data.detach().unsqueeze(-1)).clamp(min=0.0)
-        elif v_state is None:
-            raise ValueError("the 'hinge_value' CQL estimator needs v_state, the state's value V(s)")
-        else:
-            hinge = (q_proposals - v_state.detach().unsqueeze(-1)).clamp(min=0.0)
+        reference = q_data.detach() if estimator == "hinge" else v_state.detach()
+        hinge = (q_proposals - reference.unsqueeze(-1)).clamp(min=0.0)
         if on_support is not None:  # left out: a term of 0, still counted in the mean over the M proposals
             hinge = hinge.masked_fill(on_support, 0.0)
         return hinge.mean(dim=-1)

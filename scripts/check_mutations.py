@@ -117,7 +117,7 @@ class Mutation:
 
 MUTATIONS = [
     Mutation("cql_gap_zero", "lerobot_gralp/critics.py",
-             "hinge = (q_proposals - q_data.detach().unsqueeze(-1)).clamp(min=0.0)",
+             "hinge = (q_proposals - reference.unsqueeze(-1)).clamp(min=0.0)",
              "hinge = torch.zeros_like(q_proposals)",
              (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS)),
     Mutation("soft_maximum_gap_zero", "lerobot_gralp/critics.py",
@@ -133,7 +133,7 @@ MUTATIONS = [
              "l_q1, td1, gap1 = cql_q_loss(q1, y, None, c.cql_alpha, td_weight)",
              (STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS,)),
     Mutation("hinge_pushes_the_data_latent", "lerobot_gralp/critics.py",
-             "(q_proposals - q_data.detach().unsqueeze(-1))", "(q_proposals - q_data.unsqueeze(-1))",
+             'reference = q_data.detach() if estimator == "hinge"', 'reference = q_data if estimator == "hinge"',
              (CONSERVATIVE_GAP_VALUES_AND_GRADIENTS, STAGE2_LOSS_IS_THE_PAPERS_EQUATIONS, MEAN_AND_HINGE_FIXED_POINTS)),
     Mutation("mean_data_term_detached", "lerobot_gralp/critics.py",
              "return q_proposals.mean(dim=-1) - q_data\n", "return q_proposals.mean(dim=-1) - q_data.detach()\n",
