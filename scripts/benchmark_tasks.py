@@ -85,6 +85,7 @@ DATASETS: dict[str, Data] = {
     "lift-mixed-floor": Data("Lift", stats_floor_of=("lift-mixed", 0.01)),
     "lift-mixed-success-floor": Data("Lift", stats_floor_of=("lift-mixed-success", 0.01)),
     "can-clean-floor": Data("PickPlaceCan", stats_floor_of=("can-clean", 0.01)),
+    "can-mixed-floor": Data("PickPlaceCan", stats_floor_of=("can-mixed", 0.01)),
     "can-mixed-success-floor": Data("PickPlaceCan", stats_floor_of=("can-mixed-success", 0.01)),
     "lift-varied": Data("Lift", ("--task", "Lift", "--episodes", "50", "--varied", "--seed", "0")),
     "can-varied": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--varied", "--seed", "0")),
