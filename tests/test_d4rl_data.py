@@ -349,6 +349,21 @@ def test_minari_door_reward_convention_is_read_only_where_certain(fx, tmp_path):
         assert np.all(converted < raw - 1e-3) if changed else np.array_equal(converted, raw)
 
 
+def test_minari_door_reward_convention_ignores_another_envs_version(fx, tmp_path):
+    """With --env door given, the version of an env spec that is not Adroit's (here ``SomeLab/Arm-v3``) does
+    not count as AdroitHandDoor-v3's: the convention still cannot be read, so --source-reward is required."""
+    d = _copy_minari(fx, tmp_path, "door")
+    spec = json.loads(json.loads((d / "data" / "metadata.json").read_text())["env_spec"])
+    spec.update(id="SomeLab/Arm-v3")
+    _set_minari_metadata(d, env_spec=json.dumps(spec))
+    with pytest.raises(DataError, match="--source-reward") as info:
+        minari_conv.convert(d, repo_id="local/md", root=tmp_path / "md", env="door")
+    assert "SomeLab/Arm-v3" in str(info.value)
+    assert not (tmp_path / "md").exists()
+    minari_conv.convert(d, repo_id="local/md", root=tmp_path / "md", env="door", source_reward="d4rl")
+    assert read_gralp_meta(tmp_path / "md")["source_reward_convention"] == "d4rl"
+
+
 def test_minari_kitchen_dict_observations(fx, manifest, tmp_path):
     eps = _minari_episodes(minari_dir(fx, "kitchen"))
     minari_conv.convert(minari_dir(fx, "kitchen") / "data", repo_id="local/mk", root=tmp_path / "mk")

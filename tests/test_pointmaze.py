@@ -469,3 +469,18 @@ def test_failure_probe_directions_and_way_out_by_hand(monkeypatch):
     # (4, 6): down to (5, 6). (6, 5): right, into the goal cell.
     assert [maze_failures.way_out(MEDIUM, c) for c in [(2, 5), (5, 4), (4, 6), (6, 5), (6, 6)]] == [
         "left", "up", "down", "right", "at the goal"]
+
+
+def test_malformed_minari_dataset_id_is_bad_input(tmp_path):
+    """A --minari-dataset-id without -vN is the user's input (exit 2, naming it); other errors stay errors."""
+    args = argparse.Namespace(minari_dataset_id="gralp/maze-no-version", minari_root=None, root=str(tmp_path / "x"))
+    with pytest.raises(DataError, match="'gralp/maze-no-version' is not a Minari dataset id"):
+        collect._minari_target(args)
+    args.minari_dataset_id = "gralp/bad id!-v0"  # minari's own parser refuses it
+    with pytest.raises(DataError, match="is not a Minari dataset id"):
+        collect._minari_target(args)
+    args.minari_dataset_id = None  # not the user's input but a bug upstream: no input error
+    with pytest.raises(AttributeError):
+        collect._minari_target(args)
+    args.minari_dataset_id = "gralp/maze-v0"
+    assert collect._minari_target(args) == (tmp_path / "x-minari", tmp_path / "x-minari" / "gralp/maze-v0")

@@ -412,11 +412,14 @@ def convert(
     elif env not in ENVS:
         raise DataError(f"unknown env '{env}'; supported: {', '.join(ENVS)}", file=data_dir)
     else:
-        version = env_spec_version(spec_id)
-        inferred = infer_env(spec_id, None, file=meta_file)[0]  # from the env spec only: the id can be anything
+        # from the env spec only: the dataset id can be anything
+        inferred, inferred_version = infer_env(spec_id, None, file=meta_file)
         if env != GENERIC and inferred not in (GENERIC, env):
             raise DataError(f"--env {env} disagrees with the dataset's env spec {spec_id!r} ({inferred})",
                             file=meta_file, key="env_spec")
+        # the spec's -vN is the env's version only where the spec is that env's (another env's -v3 says nothing
+        # about an Adroit reward convention)
+        version = inferred_version if inferred == env else None
     n_episodes = dataset.total_episodes
     if n_episodes == 0:
         raise DataError("the dataset holds no episodes", file=data_file)

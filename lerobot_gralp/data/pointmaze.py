@@ -188,11 +188,14 @@ def _minari_target(args) -> tuple[Path, Path]:
     """(MINARI_DATASETS_PATH, the dataset folder) of ``--minari-dataset-id``; refuses an existing dataset."""
     from minari.dataset.minari_dataset import parse_dataset_id
 
+    dataset_id = args.minari_dataset_id
     try:
-        parse_dataset_id(args.minari_dataset_id)
-    except Exception as e:  # minari raises its own error types for malformed ids
-        raise DataError(f"--minari-dataset-id {args.minari_dataset_id!r} is not a Minari dataset id "
-                        f"([namespace/]name-vN): {e}") from None
+        if not dataset_id.rpartition("-v")[2].isdigit():  # minari's own parser fails on a missing -vN with a TypeError
+            raise ValueError("no version (-vN) at its end")
+        parse_dataset_id(dataset_id)
+    except ValueError as e:  # minari's error for a malformed id, or ours above
+        raise DataError(f"--minari-dataset-id {dataset_id!r} is not a Minari dataset id ([namespace/]name-vN): {e}") \
+            from None
     root = Path(args.minari_root or f"{os.path.abspath(args.root)}-minari")
     folder = root / args.minari_dataset_id
     if folder.exists():
