@@ -87,6 +87,9 @@ DATASETS: dict[str, Data] = {
     "can-clean-floor": Data("PickPlaceCan", stats_floor_of=("can-clean", 0.01)),
     "can-mixed-floor": Data("PickPlaceCan", stats_floor_of=("can-mixed", 0.01)),
     "can-mixed-success-floor": Data("PickPlaceCan", stats_floor_of=("can-mixed-success", 0.01)),
+    # flawed: every episode's first grasp attempt closes 5 cm short of the cube, then the expert retries
+    "lift-flawed": Data("Lift", ("--task", "Lift", "--episodes", "50", "--early-close", "1", "--seed", "0")),
+    "lift-flawed-floor": Data("Lift", stats_floor_of=("lift-flawed", 0.01)),
     "lift-varied": Data("Lift", ("--task", "Lift", "--episodes", "50", "--varied", "--seed", "0")),
     "can-varied": Data("PickPlaceCan", ("--task", "PickPlaceCan", "--episodes", "100", "--varied", "--seed", "0")),
     "lift-varied-floor": Data("Lift", stats_floor_of=("lift-varied", 0.01)),

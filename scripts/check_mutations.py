@@ -97,6 +97,7 @@ CAMERAS_FROZEN_IN_STAGE2 = f"{VISION}::test_camera_encoder_trains_in_stage1_and_
 CROPS_RANDOM_IN_TRAINING_ONLY = f"{VISION}::test_image_encoder_crops_randomly_in_training_only"
 CENTRE_CROP = f"{VISION}::test_centre_crop_by_hand"
 RANDOM_CROP = f"{VISION}::test_random_crop_takes_one_window_per_image"
+EARLY_CLOSE_TEST = "tests/test_robosuite_env.py::test_early_close_misses_once_then_grasps"
 METAWORLD_REPLAY = "tests/test_metaworld.py::test_collector_records_lerobot_envs_observations_and_the_noisy_expert"
 RESIZE_BY_HAND = f"{VISION}::test_resize_is_antialiased_bilinear_by_hand"
 RESIZE_ENV_FRAMES = f"{VISION}::test_resize_shape_takes_env_frames_of_another_size"
@@ -405,6 +406,20 @@ MUTATIONS = [
              (GOAL_RADIUS,)),
     Mutation("collector_segments_too_long", "lerobot_gralp/data/pointmaze.py",
              "if 1 <= d <= max_segment)", "if 1 <= d <= max_segment + 3)", (COLLECTOR_SEGMENTS,)),
+    # the flawed demos of gralp-collect --early-close (lerobot_gralp/data/scripted.py)
+    Mutation("early_close_twice_as_high", "lerobot_gralp/data/scripted.py",
+             "if self._early_left > 0 and eef[2] <= target[2] + EARLY_CLOSE:",
+             "if self._early_left > 0 and eef[2] <= target[2] + 2 * EARLY_CLOSE:", (EARLY_CLOSE_TEST,)),
+    Mutation("early_close_grasps_at_the_object", "lerobot_gralp/data/scripted.py",
+             "return obj + [0.0, 0.0, depth] if self._grasp_at is None else self._grasp_at",
+             "return obj + [0.0, 0.0, depth]", (EARLY_CLOSE_TEST,)),
+    Mutation("early_close_retry_keeps_the_flawed_spot", "lerobot_gralp/data/scripted.py",
+             "self._grasp_at = None\n            return self._move(obs, target, CLOSE)\n        if np.linalg.norm(cube",
+             "return self._move(obs, target, CLOSE)\n        if np.linalg.norm(cube",
+             (EARLY_CLOSE_TEST,)),
+    Mutation("early_close_not_passed", "lerobot_gralp/data/collect.py",
+             "pause_prob=pause_prob, early_close=early_close)", "pause_prob=pause_prob)",
+             ("tests/test_robosuite_data.py::test_collector_early_close_records_flawed_attempts",)),
     Mutation("minari_version_of_another_env", "lerobot_gralp/data/minari.py",
              "version = inferred_version if inferred == env else None", "version = env_spec_version(spec_id)",
              ("tests/test_d4rl_data.py::test_minari_door_reward_convention_ignores_another_envs_version",)),

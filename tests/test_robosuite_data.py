@@ -614,6 +614,26 @@ def test_collector_fails_on_fewer_successes_unless_allowed(tmp_path, capsys):
     assert len(lengths(load(tmp_path / "fewer")[0])) == 1
 
 
+def test_collector_early_close_records_flawed_attempts(tmp_path, capsys):
+    """--early-close 1: every episode holds two closing runs (the miss, then the grasp), the setting is in
+    meta/gralp.json, and a negative count is bad input (exit 2, nothing written)."""
+    root = tmp_path / "flawed"
+    code = collect_main(["robosuite", "--task", "Lift", "--episodes", "2", "--seed", "3", "--early-close", "1",
+                         "--repo-id", "local/test", "--root", str(root)])
+    assert code == 0
+    ds, a = load(root)
+    assert read_gralp_meta(root)["early_close"] == 1 and a["next.success"].sum() == 2
+    ends = np.cumsum(lengths(ds))
+    for start, end in zip([0, *ends[:-1]], ends, strict=True):
+        closing = (a["action"][start:end, 6] > 0).astype(int)
+        assert np.count_nonzero(np.diff(closing) == 1) == 2  # closes, opens again, closes
+    capsys.readouterr()
+    code = collect_main(["robosuite", "--task", "Lift", "--episodes", "1", "--early-close", "-1",
+                         "--repo-id", "local/test", "--root", str(tmp_path / "bad")])
+    assert code == 2 and "--early-close must be >= 0, got -1" in capsys.readouterr().err
+    assert nothing_at(tmp_path / "bad")
+
+
 def test_collector_removes_what_a_killed_raw_hdf5_run_left(tmp_path):
     raw = tmp_path / "raw" / "demo.hdf5"
     raw.parent.mkdir()

@@ -131,6 +131,65 @@ def test_success_terminates_and_horizon_truncates():
     dense.close()
 
 
+def _closing_runs(actions: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) of each run of steps whose gripper action closes."""
+    closing = np.concatenate([[False], actions[:, 6] > 0, [False]])
+    edges = np.flatnonzero(np.diff(closing.astype(int)))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
+@pytest.mark.parametrize("task", ["Lift", "PickPlaceCan"])
+def test_early_close_misses_once_then_grasps(task):
+    """``early_close=1`` (``gralp-collect --early-close 1``): the first attempt closes once the descent is within
+    EARLY_CLOSE of its grasp target, on nothing (the object stays on the table), the retry goes down open past
+    that height and closes at the target, and the episode still succeeds; ``early_close=0`` is the clean script
+    action for action."""
+    from lerobot_gralp.data.scripted import EARLY_CLOSE
+
+    env = RobosuiteGymEnv(task=task, render_mode=None)
+    obj_key = make_expert(task).OBJECT_KEY
+    depth = make_expert(task).GRASP_DEPTH
+    runs = {}
+    for early in (1, 0):
+        expert = make_expert(task, early_close=early)
+        env.reset(seed=3)
+        expert.reset()
+        eef, obj, actions = [], [], []
+        terminated = truncated = False
+        while not (terminated or truncated):
+            raw = env.raw_observation
+            eef.append(np.array(raw["robot0_eef_pos"]))
+            obj.append(np.array(raw[obj_key]))
+            actions.append(expert.act(raw, env.robosuite_env))
+            _, _, terminated, truncated, _ = env.step(actions[-1])
+        assert terminated, f"early_close={early}: the episode must still succeed"
+        runs[early] = (np.stack(eef), np.stack(obj), np.stack(actions))
+    env.close()
+    clean = run_episode(RobosuiteGymEnv(task=task, render_mode=None), make_expert(task), seed=3)
+    np.testing.assert_array_equal(runs[0][2], clean["actions"])  # early_close=0: the clean script
+
+    eef, obj, actions = runs[1]
+    closings = _closing_runs(actions)
+    assert len(closings) >= 2
+    (first, first_end), (second, _) = closings[0], closings[1]
+    above_target = eef[:, 2] - (obj[:, 2] + depth)  # height of the gripper above its grasp target
+    # the flawed attempt: its first step within EARLY_CLOSE of the target (still open, as every last step of a
+    # descent) starts the grasp, which closes from the next step on and holds the gripper there
+    trigger = first - 1
+    assert above_target[trigger] <= EARLY_CLOSE < above_target[trigger - 1]
+    assert above_target[trigger] > EARLY_CLOSE - 0.03  # one descent step below the threshold at most
+    assert np.abs(eef[first : first + 6, 2] - eef[trigger, 2]).max() < 0.01  # the grasp phase's 6 steps
+    # ... on nothing: the object has not left the table when the gripper opens again
+    assert obj[first_end + 5, 2] - obj[0, 2] < 0.005
+    # the retry passes that height open and closes at the target, as the clean script does
+    retry = np.arange(first_end, second)
+    assert (above_target[retry] <= EARLY_CLOSE).any() and (actions[retry, 6] < 0).all()
+    assert np.linalg.norm(eef[second] - (obj[second] + [0.0, 0.0, depth])) < 0.02
+    clean_first = _closing_runs(runs[0][2])[0][0]
+    assert np.linalg.norm(runs[0][0][clean_first] - (runs[0][1][clean_first] + [0.0, 0.0, depth])) < 0.02
+    assert len(actions) > len(runs[0][2])  # the miss costs steps
+
+
 def test_render_and_pixels():
     env = RobosuiteGymEnv(task="Lift", obs_type="state+pixels", visualization_height=64, visualization_width=96)
     obs, _ = env.reset(seed=0)

@@ -1,15 +1,16 @@
 """``gralp-collect robosuite``: scripted RoboSuite demonstrations straight into a LeRobotDataset.
 
     gralp-collect robosuite --task Lift --episodes 50 --repo-id local/lift-scripted --root OUT \\
-        [--seed 0] [--noise STD] [--keep-failures] [--varied [--pause-prob P]] [--images] [--raw-hdf5 DEMO.hdf5]
-        [--horizon H] [--dense-reward]
+        [--seed 0] [--noise STD] [--keep-failures] [--varied [--pause-prob P]] [--early-close N] [--images]
+        [--raw-hdf5 DEMO.hdf5] [--horizon H] [--dense-reward]
 
 The experts (:mod:`lerobot_gralp.data.scripted`) act through the same gym env that ``lerobot-eval`` uses
 (:class:`lerobot_gralp.envs.robosuite_env.RobosuiteGymEnv`), so observation layout, action scaling, reward and
 success detection are shared with evaluation. ``--varied`` draws a style per episode (two strategies, speed,
 hover height, pauses: :mod:`lerobot_gralp.data.scripted`), recorded per episode in ``meta/gralp.json``
 (``stats.styles``); ``--pause-prob`` sets the pauses' chance per step (below 1; 0 for none: the same attempt seed
-then draws the same strategy, speed and height). Attempt ``i`` is seeded with ``seed + i``. ``--episodes N``
+then draws the same strategy, speed and height). ``--early-close N`` makes the first N grasp attempts of every
+episode flawed (the gripper closes 5 cm short of the object; the expert retries). Attempt ``i`` is seeded with ``seed + i``. ``--episodes N``
 is the number of episodes written: failed attempts are dropped and retried with the next seed (at most
 ``--max-attempts`` attempts, default 10 N), unless ``--keep-failures`` keeps every attempt (then exactly N
 attempts are made); when fewer than N succeed within the attempts, the command fails (exit status 2,
@@ -76,6 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pause-prob", type=float, default=None, metavar="P",
                         help="with --varied: chance per step of starting a 3-8 step pause "
                              f"(default {PAUSE_PROB}; 0: no pauses)")
+    parser.add_argument("--early-close", type=int, default=0, metavar="N",
+                        help="flawed demos: the first N grasp attempts of each episode close the gripper 5 cm above "
+                             "the object, on nothing, before the expert retries and grasps (default 0)")
     add_attempt_arguments(parser)
     parser.add_argument("--images", action="store_true",
                         help="also record 84x84 agentview frames (stored as video; ~10x slower)")
@@ -309,6 +313,9 @@ def _run(args: argparse.Namespace) -> DatasetSummary:
     if pause_prob is not None and not 0.0 <= pause_prob < 1.0:  # at 1 the arm would never move
         raise DataError(f"--pause-prob must be in [0, 1), got {pause_prob}")
     pause_prob = PAUSE_PROB if pause_prob is None else pause_prob
+    early_close = int(getattr(args, "early_close", 0) or 0)
+    if early_close < 0:
+        raise DataError(f"--early-close must be >= 0, got {early_close}")
     horizon = args.horizon if args.horizon is not None else rc.default_horizon(task)
     max_attempts = attempt_budget(args)
     text = args.task_text or rc.task_text(task)
@@ -332,7 +339,7 @@ def _run(args: argparse.Namespace) -> DatasetSummary:
         raw_env_wrapper=recorder.wrap if recorder else None,
     )
     _ = env.robosuite_env  # build the simulator now, so the speed reported is the collection speed
-    expert = make_expert(task, noise=args.noise, varied=varied, pause_prob=pause_prob)
+    expert = make_expert(task, noise=args.noise, varied=varied, pause_prob=pause_prob, early_close=early_close)
     stats = CollectionStats(task=task)
     raw_tmp = raw_path.parent / f".{raw_path.name}.partial-{os.getpid()}" if raw_path else None
 
@@ -360,6 +367,7 @@ def _run(args: argparse.Namespace) -> DatasetSummary:
         "noise": args.noise,
         "varied": varied,
         "pause_prob": pause_prob if varied else None,
+        "early_close": early_close,
         "dense_reward": bool(args.dense_reward),
         "keep_failures": bool(args.keep_failures),
         "raw_hdf5": str(raw_path) if raw_path else None,

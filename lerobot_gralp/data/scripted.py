@@ -25,6 +25,13 @@ policies they teach. ``noise`` adds Gaussian noise to the 6 arm dimensions (the 
 * a speed (the position gain scaled by 0.5-1.0) and a hover height;
 * short pauses: with probability 3% per step (``pause_prob``; ``gralp-collect --pause-prob``) the arm holds
   still for 3-8 steps (gripper unchanged).
+
+``early_close=N`` makes the first N grasp attempts of every episode flawed (``gralp-collect --early-close``):
+the descent stops ``EARLY_CLOSE`` (5 cm) above its grasp target, the gripper closes there on nothing, and the
+expert's own retry (the object is not in the gripper: back above it) then grasps as the clean script does. So
+every episode succeeds, late, and at the state where a flawed attempt closes, the data hold both the flawed
+action and the clean one (the retry's descent passes the same state): behaviour whose failure is the action's,
+not the noise's, and which no filter on whole episodes removes.
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ ROT_GAIN = 2.0  # action per radian of orientation error (1.0 = a 0.5 rad OSC st
 OPEN, CLOSE = -1.0, 1.0
 ALIGN_XY = 0.015  # horizontal gripper-object offset good enough to start descending
 REALIGN_XY = 0.04  # offset during the descent that sends the gripper back up to realign
+EARLY_CLOSE = 0.05  # a flawed attempt closes this far above its grasp target (``early_close``)
 
 
 def _quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -117,10 +125,11 @@ class ScriptedExpert(abc.ABC):
     OBJECT_KEY: str = ""
 
     def __init__(self, noise: float = 0.0, rng: np.random.Generator | None = None, varied: bool = False,
-                 pause_prob: float = PAUSE_PROB):
+                 pause_prob: float = PAUSE_PROB, early_close: int = 0):
         self.noise = float(noise)
         self.varied = bool(varied)
         self.pause_prob = float(pause_prob)
+        self.early_close = int(early_close)
         self.reset(rng if rng is not None else np.random.default_rng())
 
     def reset(self, rng: np.random.Generator | None = None) -> None:
@@ -136,9 +145,25 @@ class ScriptedExpert(abc.ABC):
         self._last_gripper = OPEN
         self._target_rot: np.ndarray | None = None
         self._via: np.ndarray | None = None
+        self._early_left = self.early_close  # flawed grasp attempts still to make this episode
+        self._grasp_at: np.ndarray | None = None  # where a flawed attempt closes (None: at the object)
 
     def _advance(self, phase: str) -> None:
         self.phase, self._phase_steps = phase, 0
+
+    def _closes_early(self, eef: np.ndarray, target: np.ndarray) -> bool:
+        """Whether this descent is a flawed attempt that closes here (``early_close``): once it is ``EARLY_CLOSE``
+        above its target, while the episode has flawed attempts left; the grasp then holds this position."""
+        if self._early_left > 0 and eef[2] <= target[2] + EARLY_CLOSE:
+            self._early_left -= 1
+            self._grasp_at = eef.copy()
+            return True
+        return False
+
+    def _grasp_target(self, obj: np.ndarray, depth: float) -> np.ndarray:
+        """Where the grasp phase holds the gripper while it closes: at the object, or where a flawed attempt
+        stopped."""
+        return obj + [0.0, 0.0, depth] if self._grasp_at is None else self._grasp_at
 
     def _move(self, obs: Mapping[str, np.ndarray], target: np.ndarray, gripper: float) -> np.ndarray:
         eef_pos = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
@@ -205,13 +230,15 @@ class LiftExpert(ScriptedExpert):
             target = cube + [0.0, 0.0, self.GRASP_DEPTH]
             if xy_err > REALIGN_XY:  # pushed the cube away: realign
                 self._advance("above")
-            elif np.linalg.norm(target - eef) < 0.012 or self._phase_steps > 25:
+            elif self._closes_early(eef, target) or np.linalg.norm(target - eef) < 0.012 or self._phase_steps > 25:
                 self._advance("grasp")
             return self._move(obs, target, OPEN)
         if self.phase == "grasp":
+            target = self._grasp_target(cube, self.GRASP_DEPTH)
             if self._phase_steps >= 6:
                 self._advance("lift")
-            return self._move(obs, cube + [0.0, 0.0, self.GRASP_DEPTH], CLOSE)
+                self._grasp_at = None
+            return self._move(obs, target, CLOSE)
         if np.linalg.norm(cube - eef) > self.LOST:  # missed or dropped: try again
             self._advance("above")
             return self._move(obs, cube + [0.0, 0.0, self.hover], OPEN)
@@ -258,13 +285,15 @@ class PickPlaceCanExpert(ScriptedExpert):
             target = can + [0.0, 0.0, self.GRASP_DEPTH]
             if xy_err > REALIGN_XY:
                 self._advance("above")
-            elif np.linalg.norm(target - eef) < 0.012 or self._phase_steps > 25:
+            elif self._closes_early(eef, target) or np.linalg.norm(target - eef) < 0.012 or self._phase_steps > 25:
                 self._advance("grasp")
             return self._move(obs, target, OPEN)
         if self.phase == "grasp":
+            target = self._grasp_target(can, self.GRASP_DEPTH)
             if self._phase_steps >= 6:
                 self._advance("lift")
-            return self._move(obs, can + [0.0, 0.0, self.GRASP_DEPTH], CLOSE)
+                self._grasp_at = None
+            return self._move(obs, target, CLOSE)
         if self.phase == "lift":
             if eef[2] > bin_z + self.CARRY - 0.03 or self._phase_steps > 30:
                 self._advance("carry")
@@ -290,10 +319,10 @@ EXPERTS: dict[str, type[ScriptedExpert]] = {"Lift": LiftExpert, "PickPlaceCan": 
 
 
 def make_expert(task: str, noise: float = 0.0, rng: np.random.Generator | None = None,
-                varied: bool = False, pause_prob: float = PAUSE_PROB) -> ScriptedExpert:
+                varied: bool = False, pause_prob: float = PAUSE_PROB, early_close: int = 0) -> ScriptedExpert:
     if task not in EXPERTS:
         raise ValueError(f"no scripted expert for RoboSuite task '{task}'; available: {sorted(EXPERTS)}")
-    return EXPERTS[task](noise=noise, rng=rng, varied=varied, pause_prob=pause_prob)
+    return EXPERTS[task](noise=noise, rng=rng, varied=varied, pause_prob=pause_prob, early_close=early_close)
 
 
 def run_episode(
