@@ -10,8 +10,8 @@ success detection are shared with evaluation. ``--varied`` draws a style per epi
 hover height, pauses: :mod:`lerobot_gralp.data.scripted`), recorded per episode in ``meta/gralp.json``
 (``stats.styles``); ``--pause-prob`` sets the pauses' chance per step (below 1; 0 for none: the same attempt seed
 then draws the same strategy, speed and height). ``--early-close N`` makes the first N grasp attempts of every
-episode flawed (the gripper closes 5 cm short of the object; the expert retries). Attempt ``i`` is seeded with ``seed + i``. ``--episodes N``
-is the number of episodes written: failed attempts are dropped and retried with the next seed (at most
+episode flawed (the gripper closes 5 cm short of the object; the expert retries). Attempt ``i`` is seeded with
+``seed + i``. ``--episodes N`` is the number of episodes written: failed attempts are dropped and retried with the next seed (at most
 ``--max-attempts`` attempts, default 10 N), unless ``--keep-failures`` keeps every attempt (then exactly N
 attempts are made); when fewer than N succeed within the attempts, the command fails (exit status 2,
 nothing written) unless ``--allow-fewer`` writes the ones it has. Episodes end at success (``next.done``
