@@ -6,17 +6,16 @@
 
 The experts (:mod:`lerobot_gralp.data.scripted`) act through the same gym env that ``lerobot-eval`` uses
 (:class:`lerobot_gralp.envs.robosuite_env.RobosuiteGymEnv`), so observation layout, action scaling, reward and
-success detection are shared with evaluation. ``--varied`` draws a style per episode (two strategies, speed,
-hover height, pauses: :mod:`lerobot_gralp.data.scripted`), recorded per episode in ``meta/gralp.json``
+success detection are shared with evaluation. ``--varied`` draws a style per episode (two strategies, speed, hover
+height, pauses: :mod:`lerobot_gralp.data.scripted`), recorded per episode in ``meta/gralp.json``
 (``stats.styles``); ``--pause-prob`` sets the pauses' chance per step (below 1; 0 for none: the same attempt seed
 then draws the same strategy, speed and height). ``--early-close N`` makes the first N grasp attempts of every
 episode flawed (the gripper closes 5 cm short of the object; the expert retries). Attempt ``i`` is seeded with
-``seed + i``. ``--episodes N`` is the number of episodes written: failed attempts are dropped and retried with the next seed (at most
-``--max-attempts`` attempts, default 10 N), unless ``--keep-failures`` keeps every attempt (then exactly N
-attempts are made); when fewer than N succeed within the attempts, the command fails (exit status 2,
-nothing written) unless ``--allow-fewer`` writes the ones it has. Episodes end at success (``next.done``
-True) or at the horizon (``next.done`` False); ``next.success`` is set per frame; fps is the control
-frequency (20).
+``seed + i``. ``--episodes N`` is the number of episodes written: failed attempts are dropped and retried with the
+next seed (at most ``--max-attempts`` attempts, default 10 N), unless ``--keep-failures`` keeps every attempt (then
+exactly N attempts are made); when fewer than N succeed within the attempts, the command fails (exit status 2,
+nothing written) unless ``--allow-fewer`` writes the ones it has. Episodes end at success (``next.done`` True) or
+at the horizon (``next.done`` False); ``next.success`` is set per frame; fps is the control frequency (20).
 
 ``--raw-hdf5 DEMO.hdf5`` also records the rollouts with RoboSuite's own ``DataCollectionWrapper`` (flattened
 simulator states, actions and the model xml of every episode, in its ``state_*.npz`` / ``model.xml``
