@@ -185,6 +185,7 @@ def test_early_close_misses_once_then_grasps(task):
     retry = np.arange(first_end, second)
     assert (above_target[retry] <= EARLY_CLOSE).any() and (actions[retry, 6] < 0).all()
     assert np.linalg.norm(eef[second] - (obj[second] + [0.0, 0.0, depth])) < 0.02
+    assert np.abs(eef[second : second + 6, 2] - eef[second, 2]).max() < 0.01  # and holds there while closing
     clean_first = _closing_runs(runs[0][2])[0][0]
     assert np.linalg.norm(runs[0][0][clean_first] - (runs[0][1][clean_first] + [0.0, 0.0, depth])) < 0.02
     assert len(actions) > len(runs[0][2])  # the miss costs steps

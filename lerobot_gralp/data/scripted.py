@@ -30,7 +30,7 @@ policies they teach. ``noise`` adds Gaussian noise to the 6 arm dimensions (the 
 the descent stops ``EARLY_CLOSE`` (5 cm) above its grasp target, the gripper closes there on nothing, and the
 expert's own retry (the object is not in the gripper: back above it) then grasps as the clean script does. So
 every episode succeeds, late, and at the state where a flawed attempt closes, the data hold both the flawed
-action and the clean one (the retry's descent passes the same state): behaviour whose failure is the action's,
+action and the clean one (the retry's descent passes close to that state): behaviour whose failure is the action's,
 not the noise's, and which no filter on whole episodes removes.
 """
 
@@ -123,6 +123,8 @@ class ScriptedExpert(abc.ABC):
     HOVER_RANGE: tuple[float, float] = (0.06, 0.12)
     #: the object position key in the raw RoboSuite observation
     OBJECT_KEY: str = ""
+    #: height of the grasp target above the object's centre
+    GRASP_DEPTH: float = 0.0
 
     def __init__(self, noise: float = 0.0, rng: np.random.Generator | None = None, varied: bool = False,
                  pause_prob: float = PAUSE_PROB, early_close: int = 0):
@@ -160,10 +162,23 @@ class ScriptedExpert(abc.ABC):
             return True
         return False
 
-    def _grasp_target(self, obj: np.ndarray, depth: float) -> np.ndarray:
-        """Where the grasp phase holds the gripper while it closes: at the object, or where a flawed attempt
-        stopped."""
-        return obj + [0.0, 0.0, depth] if self._grasp_at is None else self._grasp_at
+    def _descend_or_grasp(self, obs: Mapping[str, np.ndarray], obj: np.ndarray, eef: np.ndarray) -> np.ndarray:
+        """The "descend" and "grasp" phases, the same in every expert: down onto the object with the gripper
+        open (back "above" if it has moved off), then 6 steps closing at the object, or where a flawed attempt
+        stopped (``early_close``)."""
+        target = obj + [0.0, 0.0, self.GRASP_DEPTH]
+        if self.phase == "descend":
+            if np.linalg.norm(obj[:2] - eef[:2]) > REALIGN_XY:  # pushed the object away: realign
+                self._advance("above")
+            elif self._closes_early(eef, target) or np.linalg.norm(target - eef) < 0.012 or self._phase_steps > 25:
+                self._advance("grasp")
+            return self._move(obs, target, OPEN)
+        if self._grasp_at is not None:
+            target = self._grasp_at
+        if self._phase_steps >= 6:
+            self._advance("lift")
+            self._grasp_at = None
+        return self._move(obs, target, CLOSE)
 
     def _move(self, obs: Mapping[str, np.ndarray], target: np.ndarray, gripper: float) -> np.ndarray:
         eef_pos = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
@@ -226,19 +241,8 @@ class LiftExpert(ScriptedExpert):
             if (xy_err < ALIGN_XY and abs(target[2] - eef[2]) < 0.02) or self._phase_steps > 60:
                 self._advance("descend")
             return self._move(obs, target, OPEN)
-        if self.phase == "descend":
-            target = cube + [0.0, 0.0, self.GRASP_DEPTH]
-            if xy_err > REALIGN_XY:  # pushed the cube away: realign
-                self._advance("above")
-            elif self._closes_early(eef, target) or np.linalg.norm(target - eef) < 0.012 or self._phase_steps > 25:
-                self._advance("grasp")
-            return self._move(obs, target, OPEN)
-        if self.phase == "grasp":
-            target = self._grasp_target(cube, self.GRASP_DEPTH)
-            if self._phase_steps >= 6:
-                self._advance("lift")
-                self._grasp_at = None
-            return self._move(obs, target, CLOSE)
+        if self.phase in ("descend", "grasp"):
+            return self._descend_or_grasp(obs, cube, eef)
         if np.linalg.norm(cube - eef) > self.LOST:  # missed or dropped: try again
             self._advance("above")
             return self._move(obs, cube + [0.0, 0.0, self.hover], OPEN)
@@ -281,19 +285,8 @@ class PickPlaceCanExpert(ScriptedExpert):
             if (xy_err < ALIGN_XY and abs(target[2] - eef[2]) < 0.02) or self._phase_steps > 60:
                 self._advance("descend")
             return self._move(obs, target, OPEN)
-        if self.phase == "descend":
-            target = can + [0.0, 0.0, self.GRASP_DEPTH]
-            if xy_err > REALIGN_XY:
-                self._advance("above")
-            elif self._closes_early(eef, target) or np.linalg.norm(target - eef) < 0.012 or self._phase_steps > 25:
-                self._advance("grasp")
-            return self._move(obs, target, OPEN)
-        if self.phase == "grasp":
-            target = self._grasp_target(can, self.GRASP_DEPTH)
-            if self._phase_steps >= 6:
-                self._advance("lift")
-                self._grasp_at = None
-            return self._move(obs, target, CLOSE)
+        if self.phase in ("descend", "grasp"):
+            return self._descend_or_grasp(obs, can, eef)
         if self.phase == "lift":
             if eef[2] > bin_z + self.CARRY - 0.03 or self._phase_steps > 30:
                 self._advance("carry")
