@@ -1,12 +1,12 @@
 """GRALP's math against values worked out by hand on tiny inputs: each loss, each mechanism, each Table-2 switch.
 
-These tests are written so that an error in the method makes one of them fail. Each change below was made
-to the code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every
-change again in a scratch copy of the repository and checks that its tests fail (106 of 106 caught in one run on
-2026-12-25, in 24 minutes beside one or two other runs; the five ``support_closeness_*`` below, added after it,
-each caught when run alone with ``-k``, as were ``hinge_keeps_the_proposals_on_the_support`` and
-``cql_on_support_counts_padding``, added later; some catch errors in the data, env and camera code, in
-the test files named beside them).
+These tests are written so that an error in the method makes one of them fail. Each change below was made to the
+code on purpose and the tests named for it failed; ``python scripts/check_mutations.py`` makes every change again
+in a scratch copy of the repository and checks that its tests fail (106 of 106 caught in one run on 2026-12-25, in
+24 minutes beside one or two other runs; the five ``support_closeness_*`` below, added after it, each caught when
+run alone with ``-k``, as were ``hinge_keeps_the_proposals_on_the_support`` and ``cql_on_support_counts_padding``
+and the six ``minari_*`` / ``early_close_*`` of the data code, added later; some catch errors in the data, env and
+camera code, in the test files named beside them).
 ``test_every_mutation_is_listed_here`` keeps this list and the script's in step.
 
 Each change (its name in ``scripts/check_mutations.py``), and the tests that catch it:
@@ -196,6 +196,17 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_collector_frames_reward_and_segments``
 - ``minari_reset_info_kept``, the Minari reset's success flag taken as the first step's:
   ``test_minari_round_trip_is_the_collected_data_frame_for_frame``
+- ``minari_version_of_another_env``, with ``--env door`` another env's ``-v3`` read as AdroitHandDoor-v3's:
+  ``test_minari_door_reward_convention_ignores_another_envs_version`` (test_d4rl_data.py)
+- ``minari_id_without_version_reaches_minari``, a ``--minari-dataset-id`` without ``-vN`` passed to minari's parser
+  (a TypeError, not bad input): ``test_malformed_minari_dataset_id_is_bad_input`` (test_pointmaze.py)
+- ``early_close_twice_as_high``, a flawed attempt closing 10 cm above its grasp target instead of 5:
+  ``test_early_close_misses_once_then_grasps`` (test_robosuite_env.py)
+- ``early_close_grasps_at_the_object``, a flawed attempt's grasp moving down to the object while it closes:
+  the same test
+- ``early_close_retry_keeps_the_flawed_spot``, the retry's grasp held at the flawed attempt's spot: the same test
+- ``early_close_not_passed``, ``--early-close`` not passed to the expert:
+  ``test_collector_early_close_records_flawed_attempts`` (test_robosuite_data.py)
 - ``waypoint_damping_sign``, the PD controller's damping term added: ``test_waypoint_controller_by_hand``
 - ``evaluation_starts_at_the_segment_length``, evaluation starts as near the goal as the longest segment:
   ``test_umaze_distances_path_and_starts_by_hand``
