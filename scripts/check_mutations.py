@@ -424,7 +424,7 @@ MUTATIONS = [
              "version = inferred_version if inferred == env else None", "version = env_spec_version(spec_id)",
              ("tests/test_d4rl_data.py::test_minari_door_reward_convention_ignores_another_envs_version",)),
     Mutation("minari_id_without_version_reaches_minari", "lerobot_gralp/data/pointmaze.py",
-             'raise ValueError("no version (-vN) at its end")', "pass",
+             'if match is None or match.group("version") is None:', "if match is None:",
              (f"{MAZE}::test_malformed_minari_dataset_id_is_bad_input",)),
     Mutation("minari_reset_info_kept", "lerobot_gralp/data/minari.py",
              "success = success[1:] if len(success) == n + 1 else success",

@@ -198,8 +198,8 @@ Each change (its name in ``scripts/check_mutations.py``), and the tests that cat
   ``test_minari_round_trip_is_the_collected_data_frame_for_frame``
 - ``minari_version_of_another_env``, with ``--env door`` another env's ``-v3`` read as AdroitHandDoor-v3's:
   ``test_minari_door_reward_convention_ignores_another_envs_version`` (test_d4rl_data.py)
-- ``minari_id_without_version_reaches_minari``, a ``--minari-dataset-id`` without ``-vN`` passed to minari's parser
-  (a TypeError, not bad input): ``test_malformed_minari_dataset_id_is_bad_input`` (test_pointmaze.py)
+- ``minari_id_without_version_reaches_minari``, a ``--minari-dataset-id`` without ``-vN`` taken as an id:
+  ``test_malformed_minari_dataset_id_is_bad_input`` (test_pointmaze.py)
 - ``early_close_twice_as_high``, a flawed attempt closing 10 cm above its grasp target instead of 5:
   ``test_early_close_misses_once_then_grasps`` (test_robosuite_env.py)
 - ``early_close_grasps_at_the_object``, a flawed attempt's grasp moving down to the object while it closes:

@@ -476,11 +476,12 @@ def test_malformed_minari_dataset_id_is_bad_input(tmp_path):
     args = argparse.Namespace(minari_dataset_id="gralp/maze-no-version", minari_root=None, root=str(tmp_path / "x"))
     with pytest.raises(DataError, match="'gralp/maze-no-version' is not a Minari dataset id"):
         collect._minari_target(args)
-    args.minari_dataset_id = "gralp/bad id!-v0"  # minari's own parser refuses it
-    with pytest.raises(DataError, match="is not a Minari dataset id"):
-        collect._minari_target(args)
+    for bad in ("gralp/bad id!-v0", "123", "-v1"):  # not minari's pattern; no version
+        args.minari_dataset_id = bad
+        with pytest.raises(DataError, match="is not a Minari dataset id"):
+            collect._minari_target(args)
     args.minari_dataset_id = None  # not the user's input but a bug upstream: no input error
-    with pytest.raises(AttributeError):
+    with pytest.raises(TypeError):
         collect._minari_target(args)
     args.minari_dataset_id = "gralp/maze-v0"
     assert collect._minari_target(args) == (tmp_path / "x-minari", tmp_path / "x-minari" / "gralp/maze-v0")

@@ -186,16 +186,14 @@ def minari_buffer(index: int, seed: int, frames: dict[str, np.ndarray], last: tu
 
 def _minari_target(args) -> tuple[Path, Path]:
     """(MINARI_DATASETS_PATH, the dataset folder) of ``--minari-dataset-id``; refuses an existing dataset."""
-    from minari.dataset.minari_dataset import parse_dataset_id
+    from minari.dataset.minari_dataset import DATASET_ID_RE
 
     dataset_id = args.minari_dataset_id
-    try:
-        if not dataset_id.rpartition("-v")[2].isdigit():  # minari's own parser fails on a missing -vN with a TypeError
-            raise ValueError("no version (-vN) at its end")
-        parse_dataset_id(dataset_id)
-    except ValueError as e:  # minari's error for a malformed id, or ours above
-        raise DataError(f"--minari-dataset-id {dataset_id!r} is not a Minari dataset id ([namespace/]name-vN): {e}") \
-            from None
+    # minari's own pattern, with the version it leaves optional required (its parser fails on a missing -vN
+    # with a TypeError, not with the ValueError of a malformed id)
+    match = DATASET_ID_RE.fullmatch(dataset_id)
+    if match is None or match.group("version") is None:
+        raise DataError(f"--minari-dataset-id {dataset_id!r} is not a Minari dataset id ([namespace/]name-vN)")
     root = Path(args.minari_root or f"{os.path.abspath(args.root)}-minari")
     folder = root / args.minari_dataset_id
     if folder.exists():
