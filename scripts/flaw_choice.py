@@ -12,7 +12,8 @@ passes close to that state open. For each episode this takes the chunk that star
 * |z_close - z_down|, beside the median distance between the posterior latents of two random chunks of the
   episodes (``z scale``): are the two chunks' latents apart?
 
-A diagnosis on held-out episodes (the last 10% by default, as training holds them out):
+A diagnosis on the episodes the checkpoint did not train on (``gralp-diagnose``'s rule,
+``diagnostics.held_out_episodes``), unless ``--episodes`` names others:
 
     python scripts/flaw_choice.py runs/models/lift_flawed_test/defaults/seed0 \
         --repo-id local/lift-flawed --root runs/bench_data/lift-flawed
@@ -21,7 +22,6 @@ A diagnosis on held-out episodes (the last 10% by default, as training holds the
 from __future__ import annotations
 
 import argparse
-import math
 
 import numpy as np
 import torch
@@ -31,9 +31,10 @@ def main() -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_gralp.cem import mixture_cem_refine
+    from lerobot_gralp import diagnostics
     from lerobot_gralp.modeling_gralp import GralpPolicy
     from lerobot_gralp.planner import plan_components
+    from lerobot_gralp.traced import CriticCEM
     from lerobot_gralp.windows import InMemoryWindows, policy_delta_indices
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -41,7 +42,7 @@ def main() -> None:
     parser.add_argument("--repo-id", required=True)
     parser.add_argument("--root", required=True)
     parser.add_argument("--episodes", type=int, nargs="*", default=None,
-                        help="episode indices (default: the last 10%%, the held-out ones)")
+                        help="episode indices (default: those the checkpoint did not train on)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.manual_seed(args.seed)
@@ -52,8 +53,13 @@ def main() -> None:
     dataset = LeRobotDataset(args.repo_id, root=args.root)
     windows = InMemoryWindows(dataset, policy_delta_indices(policy.config, dataset))
     c = policy.config
-    n_eps = dataset.meta.total_episodes
-    episodes = args.episodes if args.episodes else list(range(n_eps - math.ceil(0.1 * n_eps), n_eps))
+    if args.episodes:
+        episodes = args.episodes
+    else:
+        episodes, _, how = diagnostics.held_out_episodes(
+            diagnostics.training_record(args.checkpoint), args.repo_id, args.root, list(dataset.meta.episodes["tasks"]))
+        print(f"episodes: {how}")
+    cem = CriticCEM(policy.critic, c)  # CEM as at acting time
     action = windows.columns["action"].numpy()
     state = np.concatenate([windows.columns[k].numpy() for k in c.state_keys], axis=1)
     scale = state.std(axis=0) + 1e-2  # state distances in units of each feature's spread
@@ -63,11 +69,9 @@ def main() -> None:
         batch = pre(windows.get(torch.tensor(frames)))
         with torch.no_grad():
             w = policy._window(batch)
-            z = policy.encode_window(w)[:, -1]
-            s = w.boundary[:, -2]
-            plan = plan_components(policy.plan_over_window(w, policy.encode_window(w)))
-            weights, means, stds = (x[:, -1] for x in plan)
-        return {"batch": batch, "s": s, "z": z, "plan": (weights, means, stds)}
+            z = policy.encode_window(w)
+            plan = plan_components(policy.plan_over_window(w, z))
+        return {"s": w.boundary[:, -2], "z": z[:, -1], "plan": tuple(x[:, -1] for x in plan)}
 
     def closing_share(s: torch.Tensor, z: torch.Tensor) -> float:
         chains = policy.cdae.decode_chains(s, z)  # (1, M, H, A), normalised units: the gripper's sign is kept
@@ -101,12 +105,9 @@ def main() -> None:
         with torch.no_grad():
             q_close = float(policy.critic.q_min(s, z_close))
             q_down = float(policy.critic.q_min(s, z_down))
-            weights, means, stds = (x[:1] for x in v["plan"])
-            z_cem, q_cem = mixture_cem_refine(lambda cand, s=s: policy.critic.q_min_candidates(s, cand), weights, means,
-                                              stds, c.cem_iterations, c.cem_population, c.cem_elite_fraction,
-                                              c.cem_min_std, c.planner_min_component_weight)
-            row = (q_close, q_down, closing_share(s, z_close), closing_share(s, z_down), float(q_cem),
-                   closing_share(s, z_cem))
+            z_cem = cem(s, *(x[:1] for x in v["plan"]))
+            row = (q_close, q_down, closing_share(s, z_close), closing_share(s, z_down),
+                   float(policy.critic.q_min(s, z_cem)), closing_share(s, z_cem))
         rows.append(row)
         dz = float((z_close - z_down).norm())
         print(f"{ep:>7} {flaw - start:>5} {retry - start:>5} {dist.min():>5.2f} {dz:>5.2f} | "
